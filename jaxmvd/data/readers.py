@@ -1,0 +1,327 @@
+"""Readers for the on-disk layouts of DESIGN "Data", with format auto-detection.
+
+Every reader returns a `Sequence` of camera-to-world poses (metres, OpenCV axes). Missing
+files, count mismatches and malformed poses or intrinsics raise errors naming the file.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from jaxmvd.data.sequence import Sequence, read_depth
+
+FORMATS = ("scannet", "7scenes", "dvmvs", "tum", "colmap")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+# TUM RGB-D calibrations of the three Freiburg Kinects (vision.in.tum.de, "File Formats").
+TUM_INTRINSICS = {
+    "freiburg1": (517.3, 516.5, 318.6, 255.3),
+    "freiburg2": (520.9, 521.0, 325.1, 249.7),
+    "freiburg3": (535.4, 539.2, 320.1, 247.6),
+}
+# 7-Scenes' published calibration, used when a folder has no camera-intrinsics.txt.
+SEVEN_SCENES_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def _natural_key(path: Path):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def _load_matrix(path: Path, shape: tuple[int, ...], what: str) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file not found: {path}")
+    try:
+        values = np.loadtxt(path, dtype=np.float64)
+    except ValueError as err:
+        raise ValueError(f"{path}: cannot parse {what}: {err}") from None
+    if values.size != int(np.prod(shape)):
+        raise ValueError(f"{path}: {what} must have {np.prod(shape)} numbers, found {values.size}")
+    return values.reshape(shape)
+
+
+def _load_intrinsics(path: Path) -> np.ndarray:
+    """3x3 K from a text file holding a 3x3 matrix or a 4x4 one with K top-left (ScanNet)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"intrinsics file not found: {path}")
+    values = np.loadtxt(path, dtype=np.float64)
+    if values.shape == (4, 4):
+        return values[:3, :3]
+    if values.shape != (3, 3):
+        raise ValueError(f"{path}: intrinsics must be a 3x3 (or ScanNet 4x4) matrix, got {values.shape}")
+    return values
+
+
+def _matching(paths: list[Path], folder: Path, suffixes, what: str) -> list[Path]:
+    """For each path, the file in `folder` with the same stem and one of `suffixes`."""
+    out = []
+    for path in paths:
+        stem = path.name.split(".")[0] if what == "7scenes" else path.stem
+        for suffix in suffixes:
+            candidate = folder / (stem + suffix)
+            if candidate.is_file():
+                out.append(candidate)
+                break
+        else:
+            raise FileNotFoundError(
+                f"no {'/'.join(suffixes)} file in {folder} for frame {path.name}"
+            )
+    return out
+
+
+def read_scannet(root: Path) -> Sequence:
+    """ScanNet SensReader export: color/N.jpg, depth/N.png (mm), pose/N.txt, intrinsic/."""
+    images = sorted(
+        (p for p in (root / "color").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
+    )
+    depth_paths = _matching(images, root / "depth", (".png",), "depth")
+    pose_paths = _matching(images, root / "pose", (".txt",), "pose")
+    poses = [_load_matrix(p, (4, 4), "pose") for p in pose_paths]
+    k_color = _load_intrinsics(root / "intrinsic" / "intrinsic_color.txt")
+    k_depth = _load_intrinsics(root / "intrinsic" / "intrinsic_depth.txt")
+    n = len(images)
+    return Sequence(
+        root, "scannet", [p.stem for p in images], images, np.asarray(poses),
+        np.repeat(k_color[None], n, 0), depth_paths,
+        functools.partial(read_depth, scale=1000.0), np.repeat(k_depth[None], n, 0),
+    )
+
+
+def read_7scenes(root: Path) -> Sequence:
+    """7-Scenes / tsdf-fusion: frame-N.color.(jpg|png), .depth.(png|pgm) (mm; 0 and 65535
+    invalid), .pose.txt; flat or in color/ depth/ pose/ subfolders; camera-intrinsics.txt."""
+    split = (root / "pose").is_dir()
+    color_dir = root / "color" if split else root
+    depth_dir = root / "depth" if split else root
+    pose_dir = root / "pose" if split else root
+    images = sorted(
+        (p for p in color_dir.glob("frame-*.color.*") if p.suffix.lower() in IMAGE_SUFFIXES),
+        key=_natural_key,
+    )
+    depth_paths = _matching(images, depth_dir, (".depth.png", ".depth.pgm"), "7scenes")
+    pose_paths = _matching(images, pose_dir, (".pose.txt",), "7scenes")
+    poses = [_load_matrix(p, (4, 4), "pose") for p in pose_paths]
+    k_path = root / "camera-intrinsics.txt"
+    if k_path.is_file():
+        K = _load_intrinsics(k_path)
+    else:
+        warnings.warn(f"{root}: no camera-intrinsics.txt, using 7-Scenes' fx=fy=585, cx=320, cy=240")
+        K = SEVEN_SCENES_K
+    names = [p.name.split(".")[0] for p in images]
+    return Sequence(
+        root, "7scenes", names, images, np.asarray(poses), np.repeat(K[None], len(images), 0),
+        depth_paths, functools.partial(read_depth, scale=1000.0, invalid_values=(0, 65535)),
+    )
+
+
+def read_dvmvs(root: Path) -> Sequence:
+    """DeepVideoMVS: images/*.png, depth/*.png (mm), K.txt, poses.txt (one flattened 4x4 per
+    line, camera-to-world, in sorted file-name order)."""
+    images = sorted(
+        (p for p in (root / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
+    )
+    poses_path = root / "poses.txt"
+    flat = np.loadtxt(poses_path, dtype=np.float64, ndmin=2)
+    if flat.shape[1] != 16:
+        raise ValueError(f"{poses_path}: each line must hold 16 numbers, found {flat.shape[1]}")
+    if len(flat) != len(images):
+        raise ValueError(f"{poses_path} has {len(flat)} poses but {root / 'images'} has "
+                         f"{len(images)} images")
+    depth_paths = None
+    if (root / "depth").is_dir():
+        depth_paths = _matching(images, root / "depth", (".png",), "depth")
+    K = _load_intrinsics(root / "K.txt")
+    return Sequence(
+        root, "dvmvs", [p.stem for p in images], images, flat.reshape(-1, 4, 4),
+        np.repeat(K[None], len(images), 0), depth_paths,
+        functools.partial(read_depth, scale=1000.0),
+    )
+
+
+def _read_tum_list(path: Path, columns: int) -> list[tuple[float, list[str]]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"TUM list not found: {path}")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != columns:
+            raise ValueError(f"{path}:{number}: expected {columns} columns, got {len(parts)}")
+        rows.append((float(parts[0]), parts[1:]))
+    return rows
+
+
+def quaternion_to_matrix(qx, qy, qz, qw) -> np.ndarray:
+    """Rotation matrix of a (x, y, z, w) quaternion, normalised first."""
+    q = np.array([qw, qx, qy, qz], dtype=np.float64)
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise ValueError(f"quaternion {q} has no direction")
+    w, x, y, z = q / norm
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02) -> Sequence:
+    """TUM RGB-D: rgb.txt, depth.txt, groundtruth.txt (t tx ty tz qx qy qz qw, camera-to-world).
+
+    Each colour frame takes the nearest depth and ground-truth pose within `max_dt` seconds;
+    colour frames without both are dropped. Depth is value / 5000. K comes from `intrinsics`,
+    else K.txt in the folder, else the Freiburg camera named in the folder name.
+    """
+    rgb = _read_tum_list(root / "rgb.txt", 2)
+    depth = _read_tum_list(root / "depth.txt", 2)
+    gt = _read_tum_list(root / "groundtruth.txt", 8)
+    if not rgb or not gt:
+        raise ValueError(f"{root}: rgb.txt or groundtruth.txt lists no entries")
+    depth_t = np.array([t for t, _ in depth]) if depth else np.zeros(0)
+    gt_t = np.array([t for t, _ in gt])
+    names, images, depths, poses = [], [], [], []
+    for t, (rel,) in rgb:
+        g = int(np.argmin(np.abs(gt_t - t)))
+        if abs(gt_t[g] - t) > max_dt:
+            continue
+        if depth:
+            d = int(np.argmin(np.abs(depth_t - t)))
+            if abs(depth_t[d] - t) > max_dt:
+                continue
+            depths.append(root / depth[d][1][0])
+        tx, ty, tz, qx, qy, qz, qw = map(float, gt[g][1])
+        pose = np.eye(4)
+        pose[:3, :3] = quaternion_to_matrix(qx, qy, qz, qw)
+        pose[:3, 3] = (tx, ty, tz)
+        names.append(f"{t:.6f}")
+        images.append(root / rel)
+        poses.append(pose)
+    if not names:
+        raise ValueError(f"{root}: no colour frame has a depth map and pose within {max_dt} s")
+    if intrinsics is not None:
+        K = np.asarray(intrinsics, np.float64)
+    elif (root / "K.txt").is_file():
+        K = _load_intrinsics(root / "K.txt")
+    else:
+        camera = next((c for c in TUM_INTRINSICS if c in root.resolve().name), None)
+        if camera is None:
+            raise ValueError(f"{root}: TUM intrinsics unknown: pass intrinsics=K, add K.txt, or "
+                             f"name the folder after the camera ({', '.join(TUM_INTRINSICS)})")
+        fx, fy, cx, cy = TUM_INTRINSICS[camera]
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    return Sequence(
+        root, "tum", names, images, np.asarray(poses), np.repeat(K[None], len(names), 0),
+        depths if depth else None, functools.partial(read_depth, scale=5000.0),
+    )
+
+
+def _colmap_dir(root: Path) -> Path | None:
+    for folder in (root, root / "sparse", root / "sparse" / "0"):
+        if (folder / "cameras.txt").is_file() and (folder / "images.txt").is_file():
+            return folder
+    return None
+
+
+def _colmap_camera(model: str, params: list[float], where: str) -> np.ndarray:
+    if model == "SIMPLE_PINHOLE" or (model in ("SIMPLE_RADIAL", "RADIAL") and not any(params[3:])):
+        f, cx, cy = params[:3]
+        fx = fy = f
+    elif model == "PINHOLE" or (model == "OPENCV" and not any(params[4:])):
+        fx, fy, cx, cy = params[:4]
+    else:
+        raise ValueError(f"{where}: camera model {model} has lens distortion; undistort the "
+                         f"images first (colmap image_undistorter gives PINHOLE cameras)")
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def read_colmap(root: Path) -> Sequence:
+    """COLMAP text model (cameras.txt, images.txt; world-to-camera quaternions) and images/.
+
+    No depth. COLMAP poses are up to an unknown scale unless the model was scaled to metres.
+    """
+    model = _colmap_dir(root)
+    cam_path, img_path = model / "cameras.txt", model / "images.txt"
+    cameras = {}
+    for number, line in enumerate(cam_path.read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        cameras[int(parts[0])] = _colmap_camera(
+            parts[1], [float(x) for x in parts[4:]], f"{cam_path}:{number}"
+        )
+    lines = [ln for ln in img_path.read_text().splitlines() if not ln.startswith("#")]
+    entries = []
+    # images.txt holds two lines per image; the second (2-D points) may be empty.
+    for i in range(0, len(lines), 2):
+        parts = lines[i].split()
+        if not parts:
+            continue
+        if len(parts) < 10:
+            raise ValueError(f"{img_path}: malformed image line {lines[i]!r}")
+        qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:8])
+        camera_id, name = int(parts[8]), " ".join(parts[9:])
+        if camera_id not in cameras:
+            raise ValueError(f"{img_path}: image {name} uses camera {camera_id}, not in {cam_path}")
+        world_to_cam = np.eye(4)
+        world_to_cam[:3, :3] = quaternion_to_matrix(qx, qy, qz, qw)
+        world_to_cam[:3, 3] = (tx, ty, tz)
+        entries.append((name, world_to_cam, cameras[camera_id]))
+    entries.sort(key=lambda e: _natural_key(Path(e[0])))
+    image_dir = root / "images"
+    images = [image_dir / name for name in (e[0] for e in entries)]
+    for path in images:
+        if not path.is_file():
+            raise FileNotFoundError(f"image listed in {img_path} not found: {path}")
+    poses = []
+    for name, world_to_cam, _ in entries:
+        rot, trans = world_to_cam[:3, :3], world_to_cam[:3, 3]
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rot.T, -rot.T @ trans
+        poses.append(pose)
+    return Sequence(
+        root, "colmap", [Path(e[0]).stem for e in entries], images,
+        np.asarray(poses).reshape(-1, 4, 4), np.asarray([e[2] for e in entries]).reshape(-1, 3, 3),
+    )
+
+
+def detect_format(root: Path) -> str:
+    """The layout of a sequence folder (one of FORMATS)."""
+    if all((root / d).is_dir() for d in ("color", "pose", "intrinsic")):
+        return "scannet"
+    if (root / "K.txt").is_file() and (root / "poses.txt").is_file() and (root / "images").is_dir():
+        return "dvmvs"
+    if (root / "rgb.txt").is_file() and (root / "groundtruth.txt").is_file():
+        return "tum"
+    if _colmap_dir(root) is not None:
+        return "colmap"
+    if any(root.glob("frame-*.pose.txt")) or any((root / "pose").glob("frame-*.pose.txt")):
+        return "7scenes"
+    raise ValueError(
+        f"{root}: unknown sequence layout. Expected one of: ScanNet (color/ depth/ pose/ "
+        f"intrinsic/), 7-Scenes (frame-NNNNNN.pose.txt ...), DeepVideoMVS (images/ K.txt "
+        f"poses.txt), TUM (rgb.txt groundtruth.txt), COLMAP (cameras.txt images.txt)"
+    )
+
+
+def open_sequence(path, format: str = "auto", **kwargs) -> Sequence:  # noqa: A002 (public API name)
+    """Open a posed sequence folder; `format` is "auto" or one of FORMATS.
+
+    Extra keyword arguments go to the reader (TUM: `intrinsics`, `max_dt`).
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise FileNotFoundError(f"sequence folder not found: {root}")
+    fmt = detect_format(root) if format == "auto" else format
+    readers = {
+        "scannet": read_scannet, "7scenes": read_7scenes, "dvmvs": read_dvmvs,
+        "tum": read_tum, "colmap": read_colmap,
+    }
+    if fmt not in readers:
+        raise ValueError(f"unknown format {fmt!r}; use 'auto' or one of {FORMATS}")
+    return readers[fmt](root, **kwargs)

@@ -1,0 +1,198 @@
+"""Procedural posed RGB-D scenes with exact depth, poses and flow (tests, flow pre-training).
+
+A room (an axis-aligned box seen from inside) holds random spheres and boxes; every surface
+carries a multi-octave 3-D value-noise colour texture, so flow and photometric checks have
+texture everywhere. Cameras follow smooth random trajectories inside the room, looking at a
+slowly moving target. Images are ray-cast (NumPy), so depth is exact z-depth.
+World axes: y points down (as the OpenCV camera's y when the camera is upright).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from jaxmvd.data.sequence import Frame, check_pose
+
+ROOM_HALF_EXTENT = np.array([2.5, 1.4, 2.5])
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, down=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """Camera-to-world pose (OpenCV axes) at `centre` looking at `target`, y towards `down`."""
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    x = np.cross(np.asarray(down, np.float64), z)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, y, z], axis=1)
+    pose[:3, 3] = centre
+    return pose
+
+
+def _hash(ix, iy, iz, seed):
+    h = (ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791) ^ (seed * 2654435761)
+    h = (h ^ (h >> 13)) * 1274126177
+    return ((h ^ (h >> 16)) & 0xFFFF) / 65535.0
+
+
+def value_noise(points: np.ndarray, frequency: float, seed: int) -> np.ndarray:
+    """Smooth 3-D value noise in [0, 1] (trilinear over a hashed integer lattice)."""
+    p = points * frequency
+    base = np.floor(p).astype(np.int64)
+    frac = p - base
+    frac = frac * frac * (3 - 2 * frac)  # smoothstep: C1-continuous texture
+    out = np.zeros(points.shape[:-1])
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (
+                    (frac[..., 0] if dx else 1 - frac[..., 0])
+                    * (frac[..., 1] if dy else 1 - frac[..., 1])
+                    * (frac[..., 2] if dz else 1 - frac[..., 2])
+                )
+                out += w * _hash(base[..., 0] + dx, base[..., 1] + dy, base[..., 2] + dz, seed)
+    return out
+
+
+@dataclass
+class SyntheticScene:
+    """A random textured room with objects. Build with `SyntheticScene.random(seed)`."""
+
+    spheres: list[tuple[np.ndarray, float]] = field(default_factory=list)
+    boxes: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    seed: int = 0
+
+    @classmethod
+    def random(cls, seed: int = 0, num_spheres: int = 3, num_boxes: int = 3) -> SyntheticScene:
+        rng = np.random.default_rng(seed)
+        spheres = [
+            (rng.uniform(-1, 1, 3) * (ROOM_HALF_EXTENT - 0.7), float(rng.uniform(0.2, 0.5)))
+            for _ in range(num_spheres)
+        ]
+        boxes = []
+        for _ in range(num_boxes):
+            centre = rng.uniform(-1, 1, 3) * (ROOM_HALF_EXTENT - 0.7)
+            half = rng.uniform(0.15, 0.45, 3)
+            boxes.append((centre - half, centre + half))
+        return cls(spheres, boxes, seed)
+
+    def intersect(self, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ray parameter t of the first hit and its surface id, for rays origin + t * d."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / directions
+            exits = np.where(directions > 0, ROOM_HALF_EXTENT, -ROOM_HALF_EXTENT)
+            t_room = (exits - origin) * inv
+            t_room = np.where(np.isfinite(t_room), t_room, np.inf)
+        rows, axis = np.arange(len(directions)), np.argmin(t_room, axis=-1)
+        best = t_room[rows, axis]
+        surface = axis + 3 * (directions[rows, axis] > 0)  # one id per wall
+        for i, (centre, radius) in enumerate(self.spheres):
+            oc = origin - centre
+            b = directions @ oc
+            a = np.sum(directions * directions, axis=-1)
+            disc = b * b - a * (oc @ oc - radius * radius)
+            hit_t = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+            closer = (hit_t > 1e-4) & (hit_t < best)
+            best = np.where(closer, hit_t, best)
+            surface = np.where(closer, 10 + i, surface)
+        for i, (lo, hi) in enumerate(self.boxes):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = (lo - origin) * inv, (hi - origin) * inv
+            t_near = np.nanmax(np.minimum(t1, t2), axis=-1)
+            t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
+            closer = (t_near <= t_far) & (t_near > 1e-4) & (t_near < best)
+            best = np.where(closer, t_near, best)
+            surface = np.where(closer, 100 + i, surface)
+        return best, surface
+
+    def render(self, cam_to_world: np.ndarray, K: np.ndarray, size: tuple[int, int]):
+        """(uint8 RGB [H, W, 3], float32 z-depth [H, W]) seen by a camera inside the room."""
+        height, width = size
+        v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64),
+                           indexing="ij")
+        rays_cam = np.linalg.solve(K, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
+        directions = (cam_to_world[:3, :3] @ rays_cam).T  # camera z = 1, so t is z-depth
+        origin = cam_to_world[:3, 3]
+        t, surface = self.intersect(origin, directions)
+        points = origin + t[:, None] * directions
+        colour = np.zeros((len(t), 3))
+        for c in range(3):
+            colour[:, c] = (
+                0.5 * value_noise(points, 4.0, self.seed * 7 + c)
+                + 0.3 * value_noise(points, 11.0, self.seed * 7 + c + 3)
+                + 0.2 * value_noise(points, 27.0, self.seed * 7 + c + 5)
+            )
+        tint = 0.55 + 0.45 * np.stack(
+            [np.sin(surface * 1.7 + k) * 0.5 + 0.5 for k in (0.0, 2.1, 4.2)], axis=-1
+        )
+        image = np.clip(255.0 * colour * tint * 1.3, 0, 255).astype(np.uint8)
+        return image.reshape(height, width, 3), t.reshape(height, width).astype(np.float32)
+
+
+def random_trajectory(num_frames: int, seed: int = 0, step: float = 0.04) -> np.ndarray:
+    """[N, 4, 4] smooth camera-to-world poses: a sum of sinusoids for the centre, a slowly
+    moving look-at target; about `step` metres between consecutive frames."""
+    rng = np.random.default_rng(seed + 1000)
+    t = np.arange(num_frames) * step
+    freqs = rng.uniform(0.5, 1.5, (3, 3))
+    phases = rng.uniform(0, 2 * np.pi, (3, 3))
+    amps = rng.uniform(0.3, 0.6, (3, 3)) * np.array([[1.0], [0.4], [1.0]])
+    centre = np.sum(amps[None] * np.sin(freqs[None] * t[:, None, None] + phases[None]), axis=-1)
+    centre = np.clip(centre, -(ROOM_HALF_EXTENT - 0.9), ROOM_HALF_EXTENT - 0.9)
+    heading = rng.uniform(0, 2 * np.pi) + 0.8 * np.sin(0.7 * t)
+    target = np.stack([2.0 * np.cos(heading), 0.3 * np.sin(1.3 * t), 2.0 * np.sin(heading)], axis=-1)
+    return np.stack([look_at(c, c + g) for c, g in zip(centre, target)])
+
+
+class SyntheticSequence:
+    """A rendered sequence with the `Sequence` interface (len, seq[i] -> Frame, cam_to_world)."""
+
+    format = "synthetic"
+
+    def __init__(self, num_frames: int = 20, size=(240, 320), seed: int = 0, fov_deg: float = 60.0,
+                 step: float = 0.04):
+        height, width = size
+        focal = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
+        self.K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
+        self.size, self.seed = tuple(size), seed
+        self.scene = SyntheticScene.random(seed)
+        self.cam_to_world = random_trajectory(num_frames, seed, step)
+        for i, pose in enumerate(self.cam_to_world):
+            check_pose(pose, f"synthetic frame {i}")
+        self.intrinsics = np.repeat(self.K[None], num_frames, 0)
+        self.names = [f"{i:05d}" for i in range(num_frames)]
+        self.root = Path(f"<synthetic seed={seed}>")
+        self.has_depth = True
+        self._cache: dict[int, Frame] = {}
+
+    def __len__(self) -> int:
+        return len(self.cam_to_world)
+
+    def __getitem__(self, index: int) -> Frame:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"frame {index} outside a sequence of {len(self)} frames")
+        index %= len(self)
+        if index not in self._cache:
+            image, depth = self.scene.render(self.cam_to_world[index], self.K, self.size)
+            self._cache[index] = Frame(image, depth, self.cam_to_world[index].copy(),
+                                       self.K.copy(), self.names[index], self.K.copy())
+        return self._cache[index]
+
+    def write_dvmvs(self, folder) -> Path:
+        """Write the sequence in the DeepVideoMVS layout (PNG images, mm depth, K, poses)."""
+        import cv2
+
+        folder = Path(folder)
+        (folder / "images").mkdir(parents=True, exist_ok=True)
+        (folder / "depth").mkdir(exist_ok=True)
+        for i in range(len(self)):
+            frame = self[i]
+            cv2.imwrite(str(folder / "images" / f"{frame.name}.png"), frame.image[:, :, ::-1])
+            depth_mm = np.round(frame.depth * 1000).astype(np.uint16)
+            cv2.imwrite(str(folder / "depth" / f"{frame.name}.png"), depth_mm)
+        np.savetxt(folder / "K.txt", self.K)
+        np.savetxt(folder / "poses.txt", self.cam_to_world.reshape(len(self), 16))
+        return folder

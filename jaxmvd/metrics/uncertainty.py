@@ -1,0 +1,60 @@
+"""Sparsification curves and AUSE: does the predicted uncertainty rank the errors?"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_ERRORS = {
+    "rmse": lambda e2, ae, rel: np.sqrt(np.mean(e2)),
+    "mad": lambda e2, ae, rel: np.mean(ae),
+    "abs_rel": lambda e2, ae, rel: np.mean(rel),
+}
+
+
+def _curve(order, e2, ae, rel, fractions, metric):
+    """Error of the pixels that remain after removing the first `fraction` of `order`."""
+    n = len(order)
+    values = []
+    for fraction in fractions:
+        keep = order[int(round(fraction * n)):]
+        values.append(_ERRORS[metric](e2[keep], ae[keep], rel[keep]))
+    return np.asarray(values)
+
+
+def sparsification(pred, gt, sigma, mask=None, fractions=None, metric: str = "rmse") -> dict:
+    """Sparsification curve of `metric` when removing the most uncertain pixels first.
+
+    pred, gt, sigma: same shape (any), metres; sigma is any monotone uncertainty (e.g. e^u).
+    Pixels with gt > 0 (and `mask`) are pooled. Returns fractions removed, the curve, the oracle
+    curve (removing the largest true errors first), both normalised by the error at 0 removal,
+    and AUSE: the area between them (trapezoid rule over the fractions). Ties in sigma are
+    broken by pixel order (stable sort), so the result is deterministic.
+    """
+    if metric not in _ERRORS:
+        raise ValueError(f"metric must be one of {sorted(_ERRORS)}, got {metric!r}")
+    pred, gt, sigma = (np.asarray(x, np.float64).ravel() for x in (pred, gt, sigma))
+    if not pred.shape == gt.shape == sigma.shape:
+        raise ValueError(f"pred {pred.shape}, gt {gt.shape} and sigma {sigma.shape} differ")
+    valid = gt > 0
+    if mask is not None:
+        valid &= np.asarray(mask, bool).ravel()
+    if not valid.any():
+        raise ValueError("no pixel has valid ground truth under the mask")
+    pred, gt, sigma = pred[valid], gt[valid], sigma[valid]
+    if fractions is None:
+        fractions = np.linspace(0.0, 0.99, 100)
+    fractions = np.asarray(fractions, np.float64)
+    ae = np.abs(pred - gt)
+    e2, rel = ae**2, ae / gt
+    curve = _curve(np.argsort(-sigma, kind="stable"), e2, ae, rel, fractions, metric)
+    oracle = _curve(np.argsort(-ae, kind="stable"), e2, ae, rel, fractions, metric)
+    scale = _ERRORS[metric](e2, ae, rel)
+    # Guard: a perfect prediction (zero error) has nothing to normalise by.
+    scale = scale if scale > 0 else 1.0
+    curve, oracle = curve / scale, oracle / scale
+    return {
+        "fractions": fractions,
+        "curve": curve,
+        "oracle": oracle,
+        "ause": float(np.trapezoid(curve - oracle, fractions)),
+    }
