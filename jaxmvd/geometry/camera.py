@@ -80,7 +80,8 @@ def backproject(
 ) -> Float[Array, "... h w 3"]:
     """Camera-frame 3-D points z * K^-1 [u, v, 1] of every pixel of a z-depth map."""
     height, width = depth.shape[-2:]
-    rays = pixel_to_ray(pixel_grid(height, width, depth.dtype), intrinsics[..., None, None, :, :])
+    grid = jnp.broadcast_to(pixel_grid(height, width, depth.dtype), depth.shape + (2,))
+    rays = pixel_to_ray(grid, intrinsics[..., None, None, :, :])
     return depth[..., None] * rays
 
 
@@ -110,7 +111,8 @@ def flow_from_depth(
     points_view = transform_points(rel_pose[..., None, None, :, :], points_ref)
     uv_view, in_front = project(points_view, intrinsics[..., None, None, :, :])
     valid = in_front & (depth > 0)
-    flow = jnp.where(valid[..., None], uv_view - pixel_grid(height, width, depth.dtype), 0.0)
+    grid = jnp.broadcast_to(pixel_grid(height, width, depth.dtype), uv_view.shape)
+    flow = jnp.where(valid[..., None], uv_view - grid, 0.0)
     return (flow, valid) if return_valid else flow
 
 

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from jaxmvd.geometry.camera import pixel_grid, pixel_to_ray
 
 # A view whose Hessian s.s is below this carries no depth information (|s| < 1e-10: zero
 # parallax or a ray through the view's centre). It is treated as invalid, and the division by
@@ -46,9 +46,51 @@ def _safe_sqrt(x):
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
-def _unit(x):
-    # The bearing has z = 1, so its norm is >= 1: no guard is needed.
-    return x / jnp.linalg.norm(x, axis=-1, keepdims=True)
+def _cross(a, b):
+    ax, ay, az = a
+    bx, by, bz = b
+    return (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)
+
+
+def _sum_views(x):
+    """Sum over the view axis (-3) as an unrolled chain of adds: XLA:CPU's reduction over a
+    short major axis is ~10x slower than the elementwise adds it fuses into."""
+    out = x[..., 0, :, :]
+    for k in range(1, x.shape[-3]):
+        out = out + x[..., k, :, :]
+    return out
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _terms(flows, intrinsics, rel_poses):
+    """(s_k, r_k) as component tuples of [..., V, H, W] arrays.
+
+    Component-wise ("structure of arrays") rather than [..., 3] vectors: a trailing axis of 3
+    vectorises badly on CPU and this function is the triangulation's whole cost.
+    """
+    height, width = flows.shape[-3:-1]
+    v, u = jnp.meshgrid(jnp.arange(height, dtype=flows.dtype), jnp.arange(width, dtype=flows.dtype),
+                        indexing="ij")
+    u, v = jnp.broadcast_to(u, flows.shape[:-1]), jnp.broadcast_to(v, flows.shape[:-1])
+    k = intrinsics[..., None, None, None, :, :]  # broadcast over (v, h, w)
+    fx, fy, skew, cx, cy = k[..., 0, 0], k[..., 1, 1], k[..., 0, 1], k[..., 0, 2], k[..., 1, 2]
+    # Reference ray beta = K^-1 [u, v, 1] (not unit), then a_k = R_k beta.
+    beta_y = (v - cy) / fy
+    beta_x = (u - cx - skew * beta_y) / fx
+    rot = rel_poses[..., None, None, :3, :3]
+    a = tuple(rot[..., i, 0] * beta_x + rot[..., i, 1] * beta_y + rot[..., i, 2] for i in range(3))
+    # Unit bearing of the matched pixel in view k; its z is 1 before normalising, so the norm
+    # is >= 1 and needs no guard.
+    b_y = (v + flows[..., 1] - cy) / fy
+    b_x = (u + flows[..., 0] - cx - skew * b_y) / fx
+    inv_norm = jax.lax.rsqrt(b_x * b_x + b_y * b_y + 1.0)
+    b = (b_x * inv_norm, b_y * inv_norm, inv_norm)
+    trans = rel_poses[..., None, None, :3, 3]
+    t = (trans[..., 0], trans[..., 1], trans[..., 2])
+    return _cross(b, a), _cross(b, t)
 
 
 def collinearity_terms(
@@ -57,17 +99,8 @@ def collinearity_terms(
     rel_poses: Float[Array, "... v 4 4"],
 ) -> tuple[Float[Array, "... v h w 3"], Float[Array, "... v h w 3"]]:
     """(s_k, r_k) per view and pixel: the residual of depth z in view k is z * s_k + r_k."""
-    height, width = flows.shape[-3:-1]
-    grid = pixel_grid(height, width, flows.dtype)
-    k = intrinsics[..., None, None, None, :, :]  # over (v, h, w)
-    beta = pixel_to_ray(grid, intrinsics[..., None, None, :, :])  # [..., H, W, 3]
-    bearing = _unit(pixel_to_ray(grid + flows, k))  # [..., V, H, W, 3]
-    rot = rel_poses[..., :3, :3][..., None, None, :, :]
-    trans = rel_poses[..., :3, 3][..., None, None, :]
-    a = jnp.einsum("...ij,...j->...i", rot, beta[..., None, :, :, :])
-    s = jnp.cross(bearing, a)
-    r = jnp.cross(bearing, jnp.broadcast_to(trans, bearing.shape))
-    return s, r
+    s, r = _terms(flows, intrinsics, rel_poses)
+    return jnp.stack(s, axis=-1), jnp.stack(r, axis=-1)
 
 
 def triangulate(
@@ -85,21 +118,23 @@ def triangulate(
     every view is invalid.
     """
     lo, hi = depth_range
-    s, r = collinearity_terms(flows, intrinsics, rel_poses)
-    hess_k = jnp.sum(s * s, axis=-1)
+    s, r = _terms(flows, intrinsics, rel_poses)
+    hess_k = _dot(s, s)
     informative = hess_k > MIN_VIEW_HESSIAN
-    z_k = -jnp.sum(s * r, axis=-1) / jnp.where(informative, hess_k, 1.0)
+    z_k = -_dot(s, r) / jnp.where(informative, hess_k, 1.0)
     valid = informative & (z_k > lo) & (z_k < hi)
     hess_k = jnp.where(valid, hess_k, 0.0)
     z_k = jnp.where(valid, z_k, 0.0)
 
-    hess = jnp.sum(hess_k, axis=-3)
-    depth = jnp.sum(hess_k * z_k, axis=-3) / (hess + FUSED_HESSIAN_EPS)
-    depth = jnp.where(jnp.any(valid, axis=-3), depth, 0.0)
+    hess = _sum_views(hess_k)
+    depth = _sum_views(hess_k * z_k) / (hess + FUSED_HESSIAN_EPS)
+    # Every valid view has H_k > MIN_VIEW_HESSIAN, so H > 0 exactly when some view is valid.
+    depth = jnp.where(hess > 0, depth, 0.0)
     # sum_valid ||z* s_k + r_k||^2 equals the reference's sum_k H_k (z* - z_k)^2 + e_k, but is
     # evaluated directly: r.r - H z^2 cancels catastrophically in float32.
-    res_k = jnp.sum(jnp.square(depth[..., None, :, :, None] * s + r), axis=-1)
-    residual = _safe_sqrt(jnp.sum(jnp.where(valid, res_k, 0.0), axis=-3))
+    z = depth[..., None, :, :]
+    res_k = sum(jnp.square(z * s_i + r_i) for s_i, r_i in zip(s, r))
+    residual = _safe_sqrt(_sum_views(jnp.where(valid, res_k, 0.0)))
     return Triangulation(depth, residual, _safe_sqrt(hess))
 
 
@@ -110,6 +145,6 @@ def residual_at_depth(
     rel_poses: Float[Array, "... v 4 4"],
 ) -> Float[Array, "... h w"]:
     """sum_k ||d s_k + r_k||^2 at a given depth (no validity gate): the flow loss's residual."""
-    s, r = collinearity_terms(flows, intrinsics, rel_poses)
-    per_view = jnp.sum(jnp.square(depth[..., None, :, :, None] * s + r), axis=-1)
-    return jnp.sum(per_view, axis=-3)
+    s, r = _terms(flows, intrinsics, rel_poses)
+    z = depth[..., None, :, :]
+    return _sum_views(sum(jnp.square(z * s_i + r_i) for s_i, r_i in zip(s, r)))

@@ -1,0 +1,71 @@
+"""Tables and figures of evaluation results."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+TABLE_COLUMNS = ("abs_rel", "sq_rel", "rmse", "log_rmse", "irmse", "sc_inv", "mad",
+                 "delta_1.05", "delta_1.10", "delta_1.25", "delta_1.25^2", "delta_1.25^3")
+
+PROTOCOL = (
+    "Protocol (REFERENCE §6): {h}x{w}; metrics per image over pixels with GT > 0 and a valid "
+    "triangulated depth (0.1 < z < 10 m in at least one view), then averaged over keyframes; no "
+    "median scaling; no depth cap. Coverage = % of GT-valid pixels with a triangulated depth. "
+    "rho_S = Spearman correlation with |error| of the residual norm (res) and of -sqrt(Hessian) "
+    "(hess); positive = the score ranks errors. Views: fixed offsets (mirrored at the ends) or "
+    "the adaptive policy (t_r = 0.1 rad, t_d = 0.08 m, 4 views)."
+)
+
+
+def triangulation_table(rows, size) -> str:
+    """Markdown table of (sequence, policy, flow source, offsets, summary dict) rows."""
+    head = ["sequence", "views", "flow", *TABLE_COLUMNS, "coverage %", "rho_S res", "rho_S hess", "n"]
+    lines = [PROTOCOL.format(h=size[0], w=size[1]), "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, policy, source, offsets, s in rows:
+        views = f"fixed {tuple(offsets)}" if policy == "fixed" else "adaptive"
+        cells = [name, views, source] + [f"{s[k]:.3f}" if not k.startswith("delta") else f"{s[k]:.1f}"
+                                         for k in TABLE_COLUMNS]
+        cells += [f"{s['coverage']:.1f}", f"{s['spearman_residual']:.3f}",
+                  f"{s['spearman_neg_sqrt_hessian']:.3f}", str(s["keyframes"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def triangulation_figure(results: dict, path: Path, index: int | None = None) -> Path:
+    """Panel: GT depth, triangulated depth and |error| per flow source, residual, sqrt(H)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sources = list(results)
+    first = results[sources[0]]
+    index = len(first.keyframes) // 2 if index is None else index
+    gt = first.gt[index]
+    vmax = float(np.percentile(gt[gt > 0], 99)) if (gt > 0).any() else 5.0
+    fig, axes = plt.subplots(len(sources), 5, figsize=(17, 3.0 * len(sources)), squeeze=False)
+    for row, source in zip(axes, sources):
+        r = results[source]
+        depth = r.depth[index]
+        err = np.where((depth > 0) & (gt > 0), np.abs(depth - gt), np.nan)
+        panels = [
+            (gt, "GT depth (m)", "viridis", 0, vmax),
+            (np.where(depth > 0, depth, np.nan), f"triangulated, {source} flow (m)", "viridis", 0, vmax),
+            (err, "|error| (m)", "magma", 0, 0.5),
+            (r.residual[index], "residual norm (m)", "magma", 0, float(np.nanpercentile(r.residual[index], 95)) or 1),
+            (r.sqrt_hessian[index], "sqrt Hessian", "cividis", 0, float(np.nanpercentile(r.sqrt_hessian[index], 95)) or 1),
+        ]
+        for ax, (img, title, cmap, lo, hi) in zip(row, panels):
+            im = ax.imshow(img, cmap=cmap, vmin=lo, vmax=hi)
+            ax.set_title(title, fontsize=9)
+            ax.axis("off")
+            fig.colorbar(im, ax=ax, fraction=0.035)
+    fig.suptitle(f"{first.gt.shape[1]}x{first.gt.shape[2]}, keyframe {first.keyframes[index]}, "
+                 f"views {first.views[index]}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path

@@ -1,0 +1,240 @@
+"""Readers on the real samples and on written fixtures, the sample builder, bad input."""
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from conftest import shared_sequence
+
+from jaxmvd.data import (
+    EMBEDDED_SAMPLE,
+    SAMPLE_KEYS,
+    SyntheticSequence,
+    build_sample,
+    open_sequence,
+    photometric_error,
+)
+from jaxmvd.geometry import select_frames
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return SyntheticSequence(num_frames=8, size=(96, 128), seed=3)
+
+
+def _check_frame(frame, has_depth=True):
+    assert frame.image.dtype == np.uint8 and frame.image.ndim == 3 and frame.image.shape[2] == 3
+    assert frame.cam_to_world.shape == (4, 4) and frame.cam_to_world.dtype == np.float64
+    assert frame.K.shape == (3, 3) and frame.K.dtype == np.float64
+    if has_depth:
+        assert frame.depth.dtype == np.float32 and frame.depth.min() >= 0 and (frame.depth > 0).any()
+
+
+def _photometric_margin(seq, ref, view):
+    sample = build_sample(seq, ref, [view], (240, 320))
+    right, inverted = photometric_error(sample), photometric_error(sample, invert_pose=True)
+    assert right < 0.7 * inverted, (right, inverted)
+    return right, inverted
+
+
+@pytest.mark.parametrize(
+    "name, fmt, n, image_hw, depth_hw, pairs",
+    [
+        ("hololens_dvmvs", "dvmvs", 200, (360, 540), (360, 540), [(10, 11), (100, 102)]),
+        ("7scenes_redkitchen", "7scenes", 500, (480, 640), (480, 640), [(10, 14), (300, 305)]),
+        ("scannet_scene0707_00", "scannet", 3, (968, 1296), (480, 640), [(0, 2)]),
+    ],
+)
+def test_real_samples_open_with_auto(name, fmt, n, image_hw, depth_hw, pairs):
+    seq = open_sequence(shared_sequence(name), format="auto")
+    assert seq.format == fmt and len(seq) == n
+    frame = seq[0]
+    _check_frame(frame)
+    assert frame.image.shape[:2] == image_hw and frame.depth.shape == depth_hw
+    for ref, view in pairs:
+        _photometric_margin(seq, ref, view)
+
+
+def test_7scenes_masks_65535():
+    seq = open_sequence(shared_sequence("7scenes_redkitchen"))
+    index = next(i for i, path in enumerate(seq.depth_paths)
+                 if (cv2.imread(str(path), cv2.IMREAD_UNCHANGED) == 65535).any())
+    depth = seq[index].depth
+    assert 0 < depth.max() < 10.0  # 65535 mm would read as 65.5 m
+
+
+def test_7scenes_split_subfolders(tmp_path):
+    src = shared_sequence("7scenes_redkitchen")
+    for sub in ("color", "depth", "pose"):
+        (tmp_path / sub).mkdir()
+    for i in range(0, 10, 2):
+        stem = f"frame-{i:06d}"
+        shutil.copy(src / f"{stem}.color.jpg", tmp_path / "color")
+        raw = cv2.imread(str(src / f"{stem}.depth.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(tmp_path / "depth" / f"{stem}.depth.pgm"), raw)
+        shutil.copy(src / f"{stem}.pose.txt", tmp_path / "pose")
+    shutil.copy(src / "camera-intrinsics.txt", tmp_path)
+    seq = open_sequence(tmp_path)
+    flat = open_sequence(src)
+    assert seq.format == "7scenes" and len(seq) == 5
+    np.testing.assert_array_equal(seq[2].depth, flat[2].depth)
+
+
+def test_embedded_sample():
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    assert seq.format == "dvmvs" and len(seq) == 30
+    assert (EMBEDDED_SAMPLE / "LICENSE").is_file()
+    _check_frame(seq[29])
+
+
+def test_sample_builder_keys_and_shapes(synthetic):
+    neighbours = select_frames(synthetic.cam_to_world, 4, offsets=(-2, -1, 1, 2))
+    sample = build_sample(synthetic, 4, neighbours, (48, 64))
+    assert set(sample) == set(SAMPLE_KEYS)
+    assert sample["images"].shape == (5, 48, 64, 3) and sample["images"].dtype == np.float32
+    assert sample["rel_poses"].shape == (4, 4, 4) and sample["depth"].shape == (48, 64)
+    assert sample["K"][0, 0] == pytest.approx(synthetic.K[0, 0] / 2)
+    np.testing.assert_array_equal(sample["frame_indices"], [4, 2, 3, 5, 6])
+    np.testing.assert_allclose(
+        sample["rel_poses"][0],
+        np.linalg.inv(synthetic.cam_to_world[2]) @ synthetic.cam_to_world[4], atol=1e-6)
+
+
+def test_synthetic_photometric_check(synthetic):
+    sample = build_sample(synthetic, 3, [5], (96, 128))
+    assert photometric_error(sample) < 3.0 < photometric_error(sample, invert_pose=True)
+
+
+def _write_tum(folder, seq):
+    (folder / "rgb").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    rgb, depth, gt = ["# rgb"], ["# depth"], ["# timestamp tx ty tz qx qy qz qw"]
+    from scipy.spatial.transform import Rotation
+
+    for i in range(len(seq)):
+        frame = seq[i]
+        t = 100.0 + i / 30
+        cv2.imwrite(str(folder / "rgb" / f"{t:.6f}.png"), frame.image[:, :, ::-1])
+        cv2.imwrite(str(folder / "depth" / f"{t + 0.004:.6f}.png"),
+                    np.round(frame.depth * 5000).astype(np.uint16))
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        depth.append(f"{t + 0.004:.6f} depth/{t + 0.004:.6f}.png")
+        q = Rotation.from_matrix(frame.cam_to_world[:3, :3]).as_quat()
+        gt.append(f"{t - 0.003:.4f} " + " ".join(f"{x:.9f}" for x in (*frame.cam_to_world[:3, 3], *q)))
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
+        (folder / name).write_text("\n".join(lines) + "\n")
+    np.savetxt(folder / "K.txt", seq.K)
+
+
+def test_tum_fixture(tmp_path, synthetic):
+    _write_tum(tmp_path, synthetic)
+    seq = open_sequence(tmp_path)
+    assert seq.format == "tum" and len(seq) == len(synthetic)
+    np.testing.assert_allclose(seq.cam_to_world, synthetic.cam_to_world, atol=1e-6)
+    np.testing.assert_allclose(seq[2].depth, synthetic[2].depth, atol=2e-4)
+    _check_frame(seq[1])
+
+
+def _write_colmap(folder, seq, model="PINHOLE"):
+    from scipy.spatial.transform import Rotation
+
+    (folder / "images").mkdir(parents=True)
+    (folder / "sparse" / "0").mkdir(parents=True)
+    k = seq.K
+    params = f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}" if model == "PINHOLE" else f"{k[0, 0]} {k[0, 2]} {k[1, 2]} 0.1"
+    h, w = seq.size
+    (folder / "sparse" / "0" / "cameras.txt").write_text(f"# cameras\n1 {model} {w} {h} {params}\n")
+    lines = ["# images"]
+    for i in reversed(range(len(seq))):  # COLMAP does not sort: the reader must
+        frame = seq[i]
+        name = f"img{i:03d}.png"
+        cv2.imwrite(str(folder / "images" / name), frame.image[:, :, ::-1])
+        w2c = np.linalg.inv(frame.cam_to_world)
+        qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
+        lines += [f"{i + 1} {qw} {qx} {qy} {qz} {w2c[0, 3]} {w2c[1, 3]} {w2c[2, 3]} 1 {name}", ""]
+    (folder / "sparse" / "0" / "images.txt").write_text("\n".join(lines) + "\n")
+
+
+def test_colmap_fixture(tmp_path, synthetic):
+    _write_colmap(tmp_path, synthetic)
+    seq = open_sequence(tmp_path)
+    assert seq.format == "colmap" and len(seq) == len(synthetic) and not seq.has_depth
+    np.testing.assert_allclose(seq.cam_to_world, synthetic.cam_to_world, atol=1e-6)
+    np.testing.assert_allclose(seq[0].K, synthetic.K)
+    _check_frame(seq[3], has_depth=False)
+
+
+def test_colmap_distorted_camera_is_refused(tmp_path, synthetic):
+    _write_colmap(tmp_path, synthetic, model="SIMPLE_RADIAL")
+    with pytest.raises(ValueError, match="distortion"):
+        open_sequence(tmp_path)
+
+
+# --- bad input --------------------------------------------------------------------------------
+
+@pytest.fixture
+def dvmvs_copy(tmp_path, synthetic):
+    return synthetic.write_dvmvs(tmp_path / "seq")
+
+
+def test_missing_folder():
+    with pytest.raises(FileNotFoundError, match="no/such"):
+        open_sequence("/no/such/folder")
+
+
+def test_unknown_layout(tmp_path):
+    with pytest.raises(ValueError, match="unknown sequence layout"):
+        open_sequence(tmp_path)
+
+
+def test_missing_depth_file_is_named(dvmvs_copy):
+    (dvmvs_copy / "depth" / "00003.png").unlink()
+    with pytest.raises(FileNotFoundError, match="00003"):
+        open_sequence(dvmvs_copy)
+
+
+def test_pose_count_mismatch(dvmvs_copy):
+    poses = np.loadtxt(dvmvs_copy / "poses.txt")
+    np.savetxt(dvmvs_copy / "poses.txt", poses[:-1])
+    with pytest.raises(ValueError, match="7 poses but .* 8 images"):
+        open_sequence(dvmvs_copy)
+
+
+@pytest.mark.parametrize("corrupt, message", [
+    (lambda p: p.__setitem__((2, 0, 3), np.nan), "non-finite"),
+    (lambda p: p.__setitem__((2, slice(0, 3), slice(0, 3)), 2 * p[2, :3, :3]), "not rigid"),
+    (lambda p: p.__setitem__((2, 3, 0), 0.5), "last row"),
+])
+def test_bad_poses_name_the_frame(dvmvs_copy, corrupt, message):
+    poses = np.loadtxt(dvmvs_copy / "poses.txt").reshape(-1, 4, 4)
+    corrupt(poses)
+    np.savetxt(dvmvs_copy / "poses.txt", poses.reshape(-1, 16))
+    with pytest.raises(ValueError, match=f"frame 00002.*{message}"):
+        open_sequence(dvmvs_copy)
+
+
+def test_bad_intrinsics_shape(dvmvs_copy):
+    np.savetxt(dvmvs_copy / "K.txt", np.eye(2))
+    with pytest.raises(ValueError, match="K.txt.*3x3"):
+        open_sequence(dvmvs_copy)
+
+
+def test_wrong_image_size_is_named(dvmvs_copy):
+    cv2.imwrite(str(dvmvs_copy / "images" / "00005.png"), np.zeros((50, 60, 3), np.uint8))
+    seq = open_sequence(dvmvs_copy)
+    seq[0]
+    with pytest.raises(ValueError, match="00005.png is 60x50"):
+        seq[5]
+
+
+def test_unreadable_image_is_named(dvmvs_copy):
+    (dvmvs_copy / "images" / "00001.png").write_bytes(b"not a png")
+    seq = open_sequence(dvmvs_copy)
+    with pytest.raises(ValueError, match="cannot decode image file .*00001.png"):
+        seq[1]
+
+
+def test_sample_without_neighbours(synthetic):
+    with pytest.raises(ValueError, match="no neighbour"):
+        build_sample(synthetic, 2, [])

@@ -1,0 +1,70 @@
+"""Metrics on hand-computed cases."""
+
+import numpy as np
+import pytest
+
+from jaxmvd.metrics import depth_metrics, sparsification, uncertainty_table
+
+
+def test_depth_metrics_hand_computed():
+    gt = np.array([[1.0, 2.0], [4.0, 0.0]])
+    pred = np.array([[1.0, 2.5], [3.0, 9.0]])  # last pixel has no GT
+    m = depth_metrics(pred, gt)
+    # Errors on the 3 valid pixels: 0, 0.5, 1.0
+    assert m["mad"] == pytest.approx(0.5)
+    assert m["rmse"] == pytest.approx(np.sqrt((0 + 0.25 + 1.0) / 3))
+    assert m["abs_rel"] == pytest.approx((0 + 0.25 + 0.25) / 3)
+    assert m["sq_rel"] == pytest.approx((0 + 0.125 + 0.25) / 3)
+    g = np.log([1.0, 2.0, 4.0]) - np.log([1.0, 2.5, 3.0])
+    assert m["log_rmse"] == pytest.approx(np.sqrt(np.mean(g**2)))
+    assert m["sc_inv"] == pytest.approx(np.sqrt(np.mean(g**2) - np.mean(g) ** 2))
+    inv = 1 / np.array([1.0, 2.0, 4.0]) - 1 / (np.array([1.0, 2.5, 3.0]) + 1e-4)
+    assert m["irmse"] == pytest.approx(np.sqrt(np.mean(inv**2)))
+    # ratios 1, 1.25, 1.333: strict < thresholds
+    assert m["delta_1.05"] == pytest.approx(100 / 3)
+    assert m["delta_1.25"] == pytest.approx(100 / 3)  # 1.25 is not < 1.25
+    assert m["delta_1.25^2"] == pytest.approx(100.0)
+
+
+def test_image_vs_pixel_averaging():
+    gt = np.ones((2, 1, 4))
+    pred = gt.copy()
+    pred[0, 0, 0] = 2.0  # one wrong pixel in image 0
+    gt[1, 0, 1:] = 0.0  # image 1 has a single valid pixel
+    img = depth_metrics(pred, gt, average="image")
+    pix = depth_metrics(pred, gt, average="pixel")
+    assert img["mad"] == pytest.approx((0.25 + 0.0) / 2)
+    assert pix["mad"] == pytest.approx(1.0 / 5)
+
+
+def test_empty_images_are_skipped_and_empty_mask_raises():
+    gt = np.stack([np.ones((2, 2)), np.zeros((2, 2))])
+    assert depth_metrics(gt * 1.5, gt)["mad"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="no pixel"):
+        depth_metrics(gt, np.zeros_like(gt))
+
+
+def test_uncertainty_table():
+    gt = np.full((1, 1, 4), 2.0)
+    pred = np.array([[[2.0, 2.0, 3.0, 4.0]]])
+    sigma = np.array([[[0.1, 0.2, 0.5, 1.0]]])
+    rows = uncertainty_table(pred, gt, sigma, thresholds=[0.15, 0.6, 2.0, 0.01])
+    assert [r["valid_percent"] for r in rows] == [25.0, 75.0, 100.0, 0.0]
+    assert rows[0]["rmse"] == 0.0
+    assert rows[1]["mad"] == pytest.approx(1 / 3)
+    assert np.isnan(rows[3]["rmse"])
+
+
+def test_sparsification_oracle_and_ause():
+    gt = np.full(100, 2.0)
+    err = np.linspace(0, 1, 100)
+    pred = gt + err
+    perfect = sparsification(pred, gt, sigma=err, fractions=[0.0, 0.5])
+    assert perfect["ause"] == pytest.approx(0.0)
+    np.testing.assert_allclose(perfect["curve"], perfect["oracle"])
+    assert perfect["curve"][0] == pytest.approx(1.0)
+    assert perfect["curve"][1] == pytest.approx(np.sqrt(np.mean(err[:50] ** 2)) / np.sqrt(np.mean(err**2)))
+    reverse = sparsification(pred, gt, sigma=-err, fractions=[0.0, 0.5])
+    # removing the best half: curve rises above 1 while the oracle falls
+    assert reverse["curve"][1] > 1.0 > reverse["oracle"][1]
+    assert reverse["ause"] == pytest.approx(0.5 * (reverse["curve"][1] - reverse["oracle"][1]) / 2 + 0.0)
