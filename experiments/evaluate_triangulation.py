@@ -31,7 +31,9 @@ SEQUENCES = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--shared", action="store_true", help="evaluate ../shared/data sequences")
     parser.add_argument("--keyframes", type=int, default=12, help="keyframes per sequence")
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))

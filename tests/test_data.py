@@ -142,7 +142,10 @@ def _write_colmap(folder, seq, model="PINHOLE"):
     (folder / "images").mkdir(parents=True)
     (folder / "sparse" / "0").mkdir(parents=True)
     k = seq.K
-    params = f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}" if model == "PINHOLE" else f"{k[0, 0]} {k[0, 2]} {k[1, 2]} 0.1"
+    if model == "PINHOLE":
+        params = f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}"
+    else:  # SIMPLE_RADIAL with k1 = 0.1
+        params = f"{k[0, 0]} {k[0, 2]} {k[1, 2]} 0.1"
     h, w = seq.size
     (folder / "sparse" / "0" / "cameras.txt").write_text(f"# cameras\n1 {model} {w} {h} {params}\n")
     lines = ["# images"]

@@ -109,7 +109,8 @@ def read_7scenes(root: Path) -> Sequence:
     if k_path.is_file():
         K = _load_intrinsics(k_path)
     else:
-        warnings.warn(f"{root}: no camera-intrinsics.txt, using 7-Scenes' fx=fy=585, cx=320, cy=240")
+        warnings.warn(f"{root}: no camera-intrinsics.txt, using 7-Scenes' fx=fy=585, cx=320, cy=240",
+                      stacklevel=2)
         K = SEVEN_SCENES_K
     names = [p.name.split(".")[0] for p in images]
     return Sequence(
@@ -279,7 +280,7 @@ def read_colmap(root: Path) -> Sequence:
         if not path.is_file():
             raise FileNotFoundError(f"image listed in {img_path} not found: {path}")
     poses = []
-    for name, world_to_cam, _ in entries:
+    for _, world_to_cam, _ in entries:
         rot, trans = world_to_cam[:3, :3], world_to_cam[:3, 3]
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rot.T, -rot.T @ trans

@@ -34,6 +34,11 @@ def triangulation_table(rows, size) -> str:
     return "\n".join(lines)
 
 
+def _robust_max(x: np.ndarray) -> float:
+    """95th percentile for a colour scale; 1 where that is 0 (an all-zero map)."""
+    return float(np.percentile(x, 95)) or 1.0
+
+
 def triangulation_figure(results: dict, path: Path, index: int | None = None) -> Path:
     """Panel: GT depth, triangulated depth and |error| per flow source, residual, sqrt(H)."""
     import matplotlib
@@ -55,8 +60,8 @@ def triangulation_figure(results: dict, path: Path, index: int | None = None) ->
             (gt, "GT depth (m)", "viridis", 0, vmax),
             (np.where(depth > 0, depth, np.nan), f"triangulated, {source} flow (m)", "viridis", 0, vmax),
             (err, "|error| (m)", "magma", 0, 0.5),
-            (r.residual[index], "residual norm (m)", "magma", 0, float(np.nanpercentile(r.residual[index], 95)) or 1),
-            (r.sqrt_hessian[index], "sqrt Hessian", "cividis", 0, float(np.nanpercentile(r.sqrt_hessian[index], 95)) or 1),
+            (r.residual[index], "residual norm (m)", "magma", 0, _robust_max(r.residual[index])),
+            (r.sqrt_hessian[index], "sqrt Hessian", "cividis", 0, _robust_max(r.sqrt_hessian[index])),
         ]
         for ax, (img, title, cmap, lo, hi) in zip(row, panels):
             im = ax.imshow(img, cmap=cmap, vmin=lo, vmax=hi)

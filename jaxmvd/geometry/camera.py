@@ -61,7 +61,7 @@ def pixel_to_ray(
 
 def project(
     points: Float[Array, "... 3"], intrinsics: Float[Array, "... 3 3"]
-) -> tuple[Float[Array, "... 2"], Float[Array, "..."]]:
+) -> tuple[Float[Array, "... 2"], Float[Array, ...]]:
     """Project camera-frame points to pixels. Returns (uv, in_front); uv is 0 where not in front."""
     z = points[..., 2]
     in_front = z > MIN_PROJECTION_DEPTH
@@ -131,7 +131,7 @@ def scale_intrinsics(intrinsics: np.ndarray, scale_x: float, scale_y: float) -> 
     return out
 
 
-def rotation_angle(rotation: Float[Array, "... 3 3"]) -> Float[Array, "..."]:
+def rotation_angle(rotation: Float[Array, "... 3 3"]) -> Float[Array, ...]:
     """Angle (radians) of a rotation matrix, from its trace, clipped for round-off."""
     trace = rotation[..., 0, 0] + rotation[..., 1, 1] + rotation[..., 2, 2]
     return jnp.arccos(jnp.clip((trace - 1.0) / 2.0, -1.0, 1.0))

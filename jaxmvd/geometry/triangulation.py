@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-
 # A view whose Hessian s.s is below this carries no depth information (|s| < 1e-10: zero
 # parallax or a ray through the view's centre). It is treated as invalid, and the division by
 # H_k is done against 1 there, so that neither z_k nor its gradient becomes inf/NaN. (The
