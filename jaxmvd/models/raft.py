@@ -1,0 +1,454 @@
+"""RAFT optical flow (Teed & Deng, ECCV 2020) in Flax, layer-exact with torchvision's
+`raft_large` / `raft_small` and princeton-vl/RAFT (REFERENCE §2.2).
+
+NHWC; images in [0, 255], mapped to [-1, 1] inside. The iterations are one `nn.scan` over
+`RAFTStep`; coordinates are detached at the start of every step, as the original.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
+from jaxmvd.models.layers import Conv, instance_norm
+
+
+@dataclass(frozen=True)
+class RAFTConfig:
+    block: str  # "residual" | "bottleneck"
+    feature_layers: tuple[int, ...]
+    context_layers: tuple[int, ...]
+    context_norm: str  # "batch" | "none"
+    radius: int
+    corr_layers: tuple[int, ...]
+    flow_layers: tuple[int, int]
+    motion_out: int
+    hidden: int
+    gru_kernels: tuple[tuple[int, int], ...]
+    head_hidden: int
+    convex_mask: bool
+
+
+CONFIGS = {
+    "large": RAFTConfig("residual", (64, 64, 96, 128, 256), (64, 64, 96, 128, 256), "batch", 4,
+                        (256, 192), (128, 64), 128, 128, ((1, 5), (5, 1)), 256, True),
+    "small": RAFTConfig("bottleneck", (32, 32, 64, 96, 128), (32, 32, 64, 96, 160), "none", 3,
+                        (96,), (64, 32), 82, 96, ((3, 3),), 128, False),
+}
+NUM_LEVELS = 4
+
+
+class Norm(nn.Module):
+    """'instance' (no affine, no statistics), 'batch' (PyTorch eps/momentum) or 'none'."""
+
+    kind: str
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        if self.kind == "instance":
+            return instance_norm(x)
+        if self.kind == "batch":
+            return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5)(x)
+        return x
+
+
+class ResidualBlock(nn.Module):
+    features: int
+    norm: str
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        y = nn.relu(Norm(self.norm, name="norm1")(Conv(self.features, 3, self.stride, name="conv1")(x), train))
+        y = nn.relu(Norm(self.norm, name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
+        if self.stride != 1:
+            x = Norm(self.norm, name="downsample_norm")(
+                Conv(self.features, 1, self.stride, name="downsample_conv")(x), train)
+        return nn.relu(x + y)
+
+
+class BottleneckBlock(nn.Module):
+    features: int
+    norm: str
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        mid = self.features // 4
+        y = nn.relu(Norm(self.norm, name="norm1")(Conv(mid, 1, name="conv1")(x), train))
+        y = nn.relu(Norm(self.norm, name="norm2")(Conv(mid, 3, self.stride, name="conv2")(y), train))
+        y = nn.relu(Norm(self.norm, name="norm3")(Conv(self.features, 1, name="conv3")(y), train))
+        if self.stride != 1:
+            x = Norm(self.norm, name="downsample_norm")(
+                Conv(self.features, 1, self.stride, name="downsample_conv")(x), train)
+        return nn.relu(x + y)
+
+
+class Encoder(nn.Module):
+    """7x7/2 stem, three stages of two blocks (strides 1, 2, 2), 1x1 output conv: H/8."""
+
+    layers: tuple[int, ...]
+    norm: str
+    block: str
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        block = ResidualBlock if self.block == "residual" else BottleneckBlock
+        x = nn.relu(Norm(self.norm, name="stem_norm")(Conv(self.layers[0], 7, 2, name="stem_conv")(x), train))
+        for stage, (features, stride) in enumerate(zip(self.layers[1:4], (1, 2, 2)), 1):
+            x = block(features, self.norm, stride, name=f"layer{stage}_0")(x, train)
+            x = block(features, self.norm, 1, name=f"layer{stage}_1")(x, train)
+        return Conv(self.layers[4], 1, name="out_conv")(x)
+
+
+class ConvGRU(nn.Module):
+    hidden: int
+    kernel: tuple[int, int]
+
+    @nn.compact
+    def __call__(self, h, x):
+        hx = jnp.concatenate([h, x], axis=-1)
+        z = nn.sigmoid(Conv(self.hidden, self.kernel, name="convz")(hx))
+        r = nn.sigmoid(Conv(self.hidden, self.kernel, name="convr")(hx))
+        q = jnp.tanh(Conv(self.hidden, self.kernel, name="convq")(jnp.concatenate([r * h, x], axis=-1)))
+        return (1 - z) * h + z * q
+
+
+class MotionEncoder(nn.Module):
+    corr_layers: tuple[int, ...]
+    flow_layers: tuple[int, int]
+    out: int
+
+    @nn.compact
+    def __call__(self, flow, corr):
+        c = nn.relu(Conv(self.corr_layers[0], 1, name="convcorr1")(corr))
+        if len(self.corr_layers) > 1:
+            c = nn.relu(Conv(self.corr_layers[1], 3, name="convcorr2")(c))
+        f = nn.relu(Conv(self.flow_layers[0], 7, name="convflow1")(flow))
+        f = nn.relu(Conv(self.flow_layers[1], 3, name="convflow2")(f))
+        out = nn.relu(Conv(self.out - 2, 3, name="conv")(jnp.concatenate([c, f], axis=-1)))
+        return jnp.concatenate([out, flow], axis=-1)
+
+
+def convex_upsample_flow(flow, mask, factor: int = 8):
+    """RAFT's convex upsampling: softmax over the 3x3 neighbours of factor * flow.
+
+    flow [B, h, w, 2], mask [B, h, w, 9 * factor^2] with channel k * factor^2 + a * factor + b
+    (k the row-major 3x3 neighbour, (a, b) the sub-pixel); returns [B, factor h, factor w, 2].
+    """
+    b, h, w, _ = flow.shape
+    weights = jax.nn.softmax(mask.reshape(b, h, w, 9, factor, factor), axis=3)
+    padded = jnp.pad(factor * flow, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    neighbours = jnp.stack(
+        [padded[:, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=3
+    )  # [B, h, w, 9, 2]
+    up = jnp.einsum("bhwkij,bhwkc->bhiwjc", weights, neighbours)
+    return up.reshape(b, h * factor, w * factor, 2)
+
+
+def bilinear_upsample_flow(flow, factor: int = 8):
+    """factor * bilinear upsampling with align_corners=True (raft_small's upsampling)."""
+    from jaxmvd.models.layers import resize_align_corners
+
+    b, h, w, _ = flow.shape
+    return factor * resize_align_corners(flow, (h * factor, w * factor))
+
+
+class RAFTStep(nn.Module):
+    """One refinement iteration; scanned over with the parameters shared."""
+
+    config: RAFTConfig
+
+    @nn.compact
+    def __call__(self, carry, _, context, pyramid, coords0):
+        cfg = self.config
+        hidden, coords1 = carry
+        # The original detaches the coordinates at the start of every iteration: each update
+        # is trained as a residual on a fixed estimate.
+        coords1 = jax.lax.stop_gradient(coords1)
+        corr = lookup(pyramid, coords1, cfg.radius)
+        flow = coords1 - coords0
+        motion = MotionEncoder(cfg.corr_layers, cfg.flow_layers, cfg.motion_out, name="motion_encoder")(flow, corr)
+        x = jnp.concatenate([context, motion], axis=-1)
+        for i, kernel in enumerate(cfg.gru_kernels, 1):
+            hidden = ConvGRU(cfg.hidden, kernel, name=f"gru{i}")(hidden, x)
+        delta = Conv(2, 3, name="flow_head_conv2")(nn.relu(Conv(cfg.head_hidden, 3, name="flow_head_conv1")(hidden)))
+        coords1 = coords1 + delta
+        if cfg.convex_mask:
+            mask = 0.25 * Conv(576, 1, name="mask_conv2")(nn.relu(Conv(256, 3, name="mask_conv1")(hidden)))
+            up = convex_upsample_flow(coords1 - coords0, mask)
+        else:
+            up = bilinear_upsample_flow(coords1 - coords0)
+        return (hidden, coords1), up
+
+
+class RAFT(nn.Module):
+    """RAFT flow from image1 to image2 ([B, H, W, 3] in [0, 255], H and W divisible by 8).
+
+    `train=False` returns the final flow [B, H, W, 2]; `train=True` returns every iteration's
+    upsampled flow [iters, B, H, W, 2] (and batch statistics update: mutable=["batch_stats"]).
+    """
+
+    variant: str = "large"
+
+    @nn.compact
+    def __call__(self, image1, image2, iters: int = 12, train: bool = False, flow_init=None):
+        cfg = CONFIGS[self.variant]
+        b, height, width, _ = image1.shape
+        if height % 8 or width % 8:
+            raise ValueError(f"RAFT needs H and W divisible by 8, got {height}x{width}")
+        image1 = 2 * (image1 / 255.0) - 1.0
+        image2 = 2 * (image2 / 255.0) - 1.0
+        fmaps = Encoder(cfg.feature_layers, "instance", cfg.block, name="feature_encoder")(
+            jnp.concatenate([image1, image2], axis=0), train)
+        fmap1, fmap2 = jnp.split(fmaps, 2, axis=0)
+        pyramid = pad_pyramid(correlation_pyramid(fmap1, fmap2, NUM_LEVELS), cfg.radius)
+        ctx = Encoder(cfg.context_layers, cfg.context_norm, cfg.block, name="context_encoder")(image1, train)
+        hidden = jnp.tanh(ctx[..., : cfg.hidden])
+        context = nn.relu(ctx[..., cfg.hidden:])
+        h8, w8 = height // 8, width // 8
+        grid = jnp.stack(jnp.meshgrid(jnp.arange(w8, dtype=jnp.float32),
+                                      jnp.arange(h8, dtype=jnp.float32), indexing="xy"), axis=-1)
+        coords0 = jnp.broadcast_to(grid, (b, h8, w8, 2))
+        coords1 = coords0 if flow_init is None else coords0 + flow_init
+        scan = nn.scan(
+            RAFTStep, variable_broadcast="params", split_rngs={"params": False},
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=iters,
+        )
+        _, flows = scan(cfg, name="update")((hidden, coords1), None, context, pyramid, coords0)
+        return flows if train else flows[-1]
+
+
+def raft_large() -> RAFT:
+    return RAFT("large")
+
+
+def raft_small() -> RAFT:
+    return RAFT("small")
+
+
+def flip_tta_flow(model: RAFT, variables, image1, image2, iters: int = 12):
+    """Flip test-time augmentation (REFERENCE §2.2): the mean of the plain flow, the flow of the
+    vertically flipped pair (flipped back, dy negated) and of the horizontally flipped pair
+    (flipped back, dx negated)."""
+    plain = model.apply(variables, image1, image2, iters=iters)
+    vflip = model.apply(variables, image1[:, ::-1], image2[:, ::-1], iters=iters)[:, ::-1]
+    hflip = model.apply(variables, image1[:, :, ::-1], image2[:, :, ::-1], iters=iters)[:, :, ::-1]
+    vflip = vflip * jnp.array([1.0, -1.0]).reshape(1, 1, 1, 2)
+    hflip = hflip * jnp.array([-1.0, 1.0]).reshape(1, 1, 1, 2)
+    return (plain + vflip + hflip) / 3.0
+
+
+# --- weight import --------------------------------------------------------------------------------
+
+def _princeton_to_torchvision_key(key: str) -> str:
+    """torchvision name of a princeton-vl/RAFT key; block norms come back as "__norm__." keys
+    that `princeton_to_torchvision` resolves (their index depends on the block type)."""
+    key = key.removeprefix("module.")
+    parts = key.split(".")
+    net = {"fnet": "feature_encoder", "cnet": "context_encoder"}.get(parts[0])
+    if net is not None:
+        rest = parts[1:]
+        if rest[0] == "conv1":
+            return ".".join([net, "convnormrelu", "0", *rest[1:]])
+        if rest[0] == "norm1":
+            return ".".join([net, "convnormrelu", "1", *rest[1:]])
+        if rest[0] == "conv2":
+            return ".".join([net, "conv", *rest[1:]])
+        if re.fullmatch(r"layer\d", rest[0]):
+            layer, block, name = rest[0], rest[1], rest[2]
+            tail = rest[3:]
+            m = re.fullmatch(r"(conv|norm)(\d)", name)
+            if name == "downsample":
+                return ".".join([net, layer, block, "downsample", *tail])
+            if m:
+                kind, idx = m.group(1), m.group(2)
+                if kind == "conv":
+                    return ".".join([net, layer, block, f"convnormrelu{idx}", "0", *tail])
+                return f"__norm__.{net}.{layer}.{block}.{idx}." + ".".join(tail)
+        raise KeyError(f"unexpected princeton-vl RAFT key {key!r}")
+    if parts[0] == "update_block":
+        rest = parts[1:]
+        enc = {"convc1": "convcorr1", "convc2": "convcorr2", "convf1": "convflow1",
+               "convf2": "convflow2", "conv": "conv"}
+        if rest[0] == "encoder":
+            return ".".join(["update_block", "motion_encoder", enc[rest[1]], "0", *rest[2:]])
+        if rest[0] == "gru":
+            m = re.fullmatch(r"conv([zrq])(\d?)", rest[1])
+            gru = f"convgru{m.group(2) or 1}"
+            return ".".join(["update_block", "recurrent_block", gru, f"conv{m.group(1)}", *rest[2:]])
+        if rest[0] == "flow_head":
+            return ".".join(["update_block", "flow_head", *rest[1:]])
+        if rest[0] == "mask":
+            target = {"0": "convrelu.0", "2": "conv"}[rest[1]]
+            return ".".join(["mask_predictor", target, *rest[2:]])
+    raise KeyError(f"unexpected princeton-vl RAFT key {key!r}")
+
+
+def princeton_to_torchvision(state_dict: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Rename a princeton-vl/RAFT state dict (with or without `module.`) to torchvision names.
+
+    princeton blocks name their norms norm1..norm3 (residual) or norm1..norm4 (bottleneck); the
+    last one of a strided block is the shortcut's norm and appears twice (also as
+    downsample.1), so it is dropped there.
+    """
+    out, norms = {}, {}
+    for key, value in state_dict.items():
+        if key.endswith("num_batches_tracked"):
+            continue
+        new = _princeton_to_torchvision_key(key)
+        if new.startswith("__norm__."):
+            _, net, layer, block, idx, tail = new.split(".", 5)
+            norms[(net, layer, block, int(idx), tail)] = value
+        else:
+            out[new] = value
+    blocks = {(n, la, bl) for (n, la, bl, _, _) in norms}
+    for net, layer, block in blocks:
+        has_down = any(k.startswith(f"{net}.{layer}.{block}.downsample.1.") for k in out)
+        idxs = sorted({i for (n, la, bl, i, _) in norms if (n, la, bl) == (net, layer, block)})
+        for (n, la, bl, i, tail), value in norms.items():
+            if (n, la, bl) != (net, layer, block):
+                continue
+            if has_down and i == idxs[-1]:
+                continue  # alias of downsample.1
+            out[f"{net}.{layer}.{block}.convnormrelu{i}.1.{tail}"] = value
+    return out
+
+
+def _torchvision_target(key: str) -> tuple[str, tuple[str, ...], str] | None:
+    """(collection, flax path, leaf kind) of a torchvision RAFT key; None to skip."""
+    parts = key.split(".")
+    leaf = parts[-1]
+    if leaf == "num_batches_tracked":
+        return None
+    if parts[0] in ("feature_encoder", "context_encoder"):
+        net, rest = parts[0], parts[1:-1]
+        if rest[0] == "convnormrelu":
+            path = (net, "stem_conv" if rest[1] == "0" else "stem_norm")
+        elif rest[0] == "conv":
+            path = (net, "out_conv")
+        else:
+            block = f"{rest[0]}_{rest[1]}"
+            name, idx = rest[2], rest[3]
+            if name == "downsample":
+                sub = "downsample_conv" if idx == "0" else "downsample_norm"
+            else:
+                n = name.removeprefix("convnormrelu")
+                sub = f"conv{n}" if idx == "0" else f"norm{n}"
+            path = (net, block, sub)
+    elif parts[0] == "update_block":
+        rest = parts[1:-1]
+        if rest[0] == "motion_encoder":
+            path = ("update", "motion_encoder", rest[1])
+        elif rest[0] == "recurrent_block":
+            path = ("update", "gru" + rest[1].removeprefix("convgru"), rest[2])
+        elif rest[0] == "flow_head":
+            path = ("update", f"flow_head_{rest[1]}")
+        else:
+            raise KeyError(key)
+    elif parts[0] == "mask_predictor":
+        path = ("update", "mask_conv1" if parts[1] == "convrelu" else "mask_conv2")
+    else:
+        raise KeyError(key)
+    if "norm" in path[-1]:
+        path = path + ("BatchNorm_0",)
+        kind = {"weight": ("params", "scale"), "bias": ("params", "bias"),
+                "running_mean": ("batch_stats", "mean"), "running_var": ("batch_stats", "var")}[leaf]
+        return kind[0], path, kind[1]
+    return "params", path + ("Conv_0",), {"weight": "kernel", "bias": "bias"}[leaf]
+
+
+def from_torch_state_dict(state_dict: Mapping, variant: str = "large") -> dict:
+    """Flax variables of `RAFT(variant)` from a torchvision or princeton-vl state dict.
+
+    Accepts torch tensors or NumPy arrays; princeton-vl names (with or without `module.`) are
+    detected and renamed. Strict: a missing or unexpected key raises, naming it.
+    """
+    sd = {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v, dtype=np.float32)
+          if not k.endswith("num_batches_tracked") else v for k, v in state_dict.items()}
+    if any(k.removeprefix("module.").startswith(("fnet.", "cnet.")) for k in sd):
+        sd = princeton_to_torchvision(sd)
+    template = jax.eval_shape(
+        functools.partial(RAFT(variant).init, iters=1),
+        jax.random.key(0), jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 64, 64, 3)),
+    )
+    flat_expected = {
+        (col,) + tuple(k.key for k in path): leaf
+        for col in template
+        for path, leaf in jax.tree_util.tree_flatten_with_path(template[col])[0]
+    }
+    out: dict = {}
+    seen = set()
+    for key, value in sd.items():
+        target = _torchvision_target(key)
+        if target is None:
+            continue
+        col, path, leaf = target
+        full = (col,) + path + (leaf,)
+        if full not in flat_expected:
+            raise KeyError(f"state-dict key {key!r} has no place in RAFT({variant!r}) (-> {'/'.join(full)})")
+        if leaf == "kernel":
+            value = np.transpose(value, (2, 3, 1, 0))  # OIHW -> HWIO
+        expected = flat_expected[full].shape
+        if value.shape != expected:
+            raise ValueError(f"{key}: shape {value.shape} does not fit {'/'.join(full)} {expected}")
+        node = out
+        for p in full[:-1]:
+            node = node.setdefault(p, {})
+        node[full[-1]] = jnp.asarray(value)
+        seen.add(full)
+    missing = sorted("/".join(k) for k in set(flat_expected) - seen)
+    if missing:
+        raise KeyError(f"state dict lacks {len(missing)} RAFT({variant!r}) entries, e.g. {missing[:5]}")
+    return out
+
+
+def load_pth_state_dict(path) -> dict[str, np.ndarray]:
+    """A `.pth` / `.ckpt` RAFT state dict as NumPy arrays (needs torch, the `torch` extra)."""
+    try:
+        import torch
+    except ImportError as err:
+        raise ImportError("reading .pth files needs torch: pip install 'jaxmvd[torch]'") from err
+    obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    for wrapper in ("state_dict", "model"):
+        if isinstance(obj, dict) and wrapper in obj and isinstance(obj[wrapper], dict):
+            obj = obj[wrapper]
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a state dict, got {type(obj).__name__}")
+    return {k: v.detach().cpu().numpy() for k, v in obj.items() if hasattr(v, "detach")}
+
+
+def convert_pth_to_orbax(pth_path, out_dir, variant: str = "large"):
+    """Convert an official RAFT checkpoint (princeton-vl, torchvision or the reference's
+    raft.ckpt) into an orbax checkpoint of Flax variables at `out_dir` (absolute path made)."""
+    from pathlib import Path
+
+    import orbax.checkpoint as ocp
+
+    variables = from_torch_state_dict(load_pth_state_dict(pth_path), variant)
+    out = Path(out_dir).resolve()
+    with ocp.StandardCheckpointer() as checkpointer:
+        checkpointer.save(out, variables)
+    return out
+
+
+def load_orbax_variables(ckpt_dir, variant: str = "large"):
+    """Flax variables of RAFT(variant) restored from `convert_pth_to_orbax`'s output."""
+    from pathlib import Path
+
+    import orbax.checkpoint as ocp
+
+    template = jax.eval_shape(
+        functools.partial(RAFT(variant).init, iters=1),
+        jax.random.key(0), jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 64, 64, 3)),
+    )
+    with ocp.StandardCheckpointer() as checkpointer:
+        return checkpointer.restore(Path(ckpt_dir).resolve(), dict(template))
