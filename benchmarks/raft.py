@@ -5,21 +5,27 @@
 Same random weights for both (torchvision weights=None, converted with from_torch_state_dict),
 12 iterations, batch 1, the same thread count for XLA and torch. Prints a table with medians
 and the ratio jaxmvd / torchvision; compile time is reported apart. --memory adds the peak
-resident memory of one jaxmvd inference at 480x640 (in a fresh subprocess per variant).
+XLA memory (temporaries, arguments) of one jaxmvd inference at 480x640.
 Targets (issue 3): ratio <= 1.0 for both variants, goal <= 0.75.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _run_jax(compiled, variables, im1, im2):
+    import jax
+
+    return jax.block_until_ready(compiled(variables, im1, im2))
 
 
 def _median(fn, repeats):
@@ -61,10 +67,10 @@ def bench(size, repeats, iters):
         compiled = fn.lower(variables, im1, im2).compile()
         compile_s = time.perf_counter() - start
         jax.block_until_ready(compiled(variables, im1, im2))
-        ours = _median(lambda: jax.block_until_ready(compiled(variables, im1, im2)), repeats)
+        ours = _median(functools.partial(_run_jax, compiled, variables, im1, im2), repeats)
         with torch.inference_mode():
             tm(t1, t2, num_flow_updates=iters)
-            theirs = _median(lambda: tm(t1, t2, num_flow_updates=iters), repeats)
+            theirs = _median(functools.partial(tm, t1, t2, num_flow_updates=iters), repeats)
         rows.append((name, compile_s, ours, theirs))
     g1 = cv2.cvtColor(im1[0].astype(np.uint8), cv2.COLOR_RGB2GRAY)
     g2 = cv2.cvtColor(im2[0].astype(np.uint8), cv2.COLOR_RGB2GRAY)
@@ -74,20 +80,23 @@ def bench(size, repeats, iters):
 
 
 def peak_memory(variant, size, iters):
-    """Peak RSS (MiB) of a fresh process that runs one jitted inference."""
-    code = f"""
-import resource, sys, jax, numpy as np
-sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
-from jaxmvd.models import RAFT
-m = RAFT({variant!r}); x = np.zeros((1, {size[0]}, {size[1]}, 3), np.float32)
-v = m.init(jax.random.key(0), x[:, :64, :64], x[:, :64, :64], iters=1)
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-jax.block_until_ready(jax.jit(lambda v, a, b: m.apply(v, a, b, iters={iters}))(v, x, x))
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, base / 1024)
-"""
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    peak, base = map(float, out.stdout.split())
-    return peak, base
+    """XLA's buffer assignment for one jitted inference: (temporaries, arguments + outputs), MiB.
+
+    The compiled executable's memory analysis is exact for what XLA allocates (peak
+    temporaries live at once), unlike process RSS, which the allocator's caching blurs.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmvd.models import RAFT
+
+    model = RAFT(variant)
+    x = jnp.zeros((1, *size, 3))
+    variables = model.init(jax.random.key(0), x[:, :64, :64], x[:, :64, :64], iters=1)
+    fn = jax.jit(lambda v, a, b: model.apply(v, a, b, iters=iters))
+    stats = fn.lower(variables, x, x).compile().memory_analysis()
+    mib = 1024.0**2
+    return stats.temp_size_in_bytes / mib, (stats.argument_size_in_bytes + stats.output_size_in_bytes) / mib
 
 
 def main() -> None:
@@ -108,9 +117,9 @@ def main() -> None:
     print(f"| OpenCV DIS (medium) | - | {dis_s * 1e3:.1f} | - | - |")
     if args.memory:
         for variant in ("large", "small"):
-            peak, base = peak_memory(variant, (480, 640), args.iters)
-            print(f"peak RSS, jaxmvd RAFT-{variant} at 480x640: {peak:.0f} MiB "
-                  f"({peak - base:.0f} MiB above the process before the jitted call)")
+            temp, io = peak_memory(variant, (480, 640), args.iters)
+            print(f"jaxmvd RAFT-{variant} at 480x640, {args.iters} iterations: peak XLA temporaries "
+                  f"{temp:.0f} MiB + arguments/outputs {io:.0f} MiB")
     print(json.dumps({n: {"ours_ms": o * 1e3, "torchvision_ms": t * 1e3} for n, _, o, t in rows}))
 
 

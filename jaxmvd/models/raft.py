@@ -67,7 +67,8 @@ class ResidualBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
-        y = nn.relu(Norm(self.norm, name="norm1")(Conv(self.features, 3, self.stride, name="conv1")(x), train))
+        y = Conv(self.features, 3, self.stride, name="conv1")(x)
+        y = nn.relu(Norm(self.norm, name="norm1")(y, train))
         y = nn.relu(Norm(self.norm, name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
         if self.stride != 1:
             x = Norm(self.norm, name="downsample_norm")(
@@ -163,9 +164,11 @@ def bilinear_upsample_flow(flow, factor: int = 8):
 
 
 class RAFTStep(nn.Module):
-    """One refinement iteration; scanned over with the parameters shared."""
+    """One refinement iteration; scanned over with the parameters shared. With `collect`, it
+    emits (hidden, flow) of every iteration for upsampling; inference upsamples only the last."""
 
     config: RAFTConfig
+    collect: bool = False
 
     @nn.compact
     def __call__(self, carry, _, context, pyramid, coords0):
@@ -176,18 +179,30 @@ class RAFTStep(nn.Module):
         coords1 = jax.lax.stop_gradient(coords1)
         corr = lookup(pyramid, coords1, cfg.radius)
         flow = coords1 - coords0
-        motion = MotionEncoder(cfg.corr_layers, cfg.flow_layers, cfg.motion_out, name="motion_encoder")(flow, corr)
+        motion = MotionEncoder(cfg.corr_layers, cfg.flow_layers, cfg.motion_out,
+                               name="motion_encoder")(flow, corr)
         x = jnp.concatenate([context, motion], axis=-1)
         for i, kernel in enumerate(cfg.gru_kernels, 1):
             hidden = ConvGRU(cfg.hidden, kernel, name=f"gru{i}")(hidden, x)
-        delta = Conv(2, 3, name="flow_head_conv2")(nn.relu(Conv(cfg.head_hidden, 3, name="flow_head_conv1")(hidden)))
+        head = nn.relu(Conv(cfg.head_hidden, 3, name="flow_head_conv1")(hidden))
+        delta = Conv(2, 3, name="flow_head_conv2")(head)
         coords1 = coords1 + delta
-        if cfg.convex_mask:
-            mask = 0.25 * Conv(576, 1, name="mask_conv2")(nn.relu(Conv(256, 3, name="mask_conv1")(hidden)))
-            up = convex_upsample_flow(coords1 - coords0, mask)
-        else:
-            up = bilinear_upsample_flow(coords1 - coords0)
-        return (hidden, coords1), up
+        return (hidden, coords1), ((hidden, coords1 - coords0) if self.collect else None)
+
+
+class Upsampler(nn.Module):
+    """x8 upsampling of low-resolution flow: convex with a mask predicted from the hidden state
+    (large; mask x 0.25 as the original) or bilinear with align_corners=True (small)."""
+
+    convex: bool
+
+    @nn.compact
+    def __call__(self, hidden, flow):
+        if not self.convex:
+            return bilinear_upsample_flow(flow)
+        mask = nn.relu(Conv(256, 3, name="mask_conv1")(hidden))
+        mask = 0.25 * Conv(576, 1, name="mask_conv2")(mask)
+        return convex_upsample_flow(flow, mask)
 
 
 class RAFT(nn.Module):
@@ -223,8 +238,17 @@ class RAFT(nn.Module):
             RAFTStep, variable_broadcast="params", split_rngs={"params": False},
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=iters,
         )
-        _, flows = scan(cfg, name="update")((hidden, coords1), None, context, pyramid, coords0)
-        return flows if train else flows[-1]
+        (hidden, coords1), collected = scan(cfg, collect=train, name="update")(
+            (hidden, coords1), None, context, pyramid, coords0)
+        upsample = Upsampler(cfg.convex_mask, name="upsampler")
+        if not train:
+            # The original upsamples after every iteration; only the last one is returned, so
+            # inference upsamples once (same output, no mask head per iteration).
+            return upsample(hidden, coords1 - coords0)
+        hiddens, flows = collected  # [iters, B, h, w, .]
+        merge = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+        up = upsample(merge(hiddens), merge(flows))
+        return up.reshape((iters, b) + up.shape[1:])
 
 
 def raft_large() -> RAFT:
@@ -355,7 +379,7 @@ def _torchvision_target(key: str) -> tuple[str, tuple[str, ...], str] | None:
         else:
             raise KeyError(key)
     elif parts[0] == "mask_predictor":
-        path = ("update", "mask_conv1" if parts[1] == "convrelu" else "mask_conv2")
+        path = ("upsampler", "mask_conv1" if parts[1] == "convrelu" else "mask_conv2")
     else:
         raise KeyError(key)
     if "norm" in path[-1]:
