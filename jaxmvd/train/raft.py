@@ -82,7 +82,7 @@ def make_raft_train_step(model: RAFT, optimizer: optax.GradientTransformation, l
             state.params, state.batch_stats, batch)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": value, "grad_norm": optax.global_norm(grads)}
+        metrics = {"loss": value, "grad_norm": optax.tree.norm(grads)}
         return RAFTTrainState(state.step + 1, params, new_stats, opt_state), metrics
 
     return step
