@@ -67,10 +67,14 @@ def bench(size, repeats, iters):
         compiled = fn.lower(variables, im1, im2).compile()
         compile_s = time.perf_counter() - start
         jax.block_until_ready(compiled(variables, im1, im2))
-        ours = _median(functools.partial(_run_jax, compiled, variables, im1, im2), repeats)
         with torch.inference_mode():
             tm(t1, t2, num_flow_updates=iters)
-            theirs = _median(functools.partial(tm, t1, t2, num_flow_updates=iters), repeats)
+            # Interleaved, so that drift in machine load hits both sides alike.
+            ours, theirs = [], []
+            for _ in range(repeats):
+                ours.append(_median(functools.partial(_run_jax, compiled, variables, im1, im2), 1))
+                theirs.append(_median(functools.partial(tm, t1, t2, num_flow_updates=iters), 1))
+            ours, theirs = float(np.median(ours)), float(np.median(theirs))
         rows.append((name, compile_s, ours, theirs))
     g1 = cv2.cvtColor(im1[0].astype(np.uint8), cv2.COLOR_RGB2GRAY)
     g2 = cv2.cvtColor(im2[0].astype(np.uint8), cv2.COLOR_RGB2GRAY)
