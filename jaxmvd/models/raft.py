@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
-from jaxmvd.models.layers import Conv, instance_norm
+from jaxmvd.models.layers import Conv, instance_norm, resize_align_corners
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,14 @@ class Norm(nn.Module):
         return x
 
 
+def _shortcut(block: nn.Module, x, train: bool):
+    """Identity, or (for a strided block) 1x1 strided conv + norm, named as the original."""
+    if block.stride == 1:
+        return x
+    x = Conv(block.features, 1, block.stride, name="downsample_conv")(x)
+    return Norm(block.norm, name="downsample_norm")(x, train)
+
+
 class ResidualBlock(nn.Module):
     features: int
     norm: str
@@ -70,10 +78,7 @@ class ResidualBlock(nn.Module):
         y = Conv(self.features, 3, self.stride, name="conv1")(x)
         y = nn.relu(Norm(self.norm, name="norm1")(y, train))
         y = nn.relu(Norm(self.norm, name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
-        if self.stride != 1:
-            x = Norm(self.norm, name="downsample_norm")(
-                Conv(self.features, 1, self.stride, name="downsample_conv")(x), train)
-        return nn.relu(x + y)
+        return nn.relu(_shortcut(self, x, train) + y)
 
 
 class BottleneckBlock(nn.Module):
@@ -87,10 +92,7 @@ class BottleneckBlock(nn.Module):
         y = nn.relu(Norm(self.norm, name="norm1")(Conv(mid, 1, name="conv1")(x), train))
         y = nn.relu(Norm(self.norm, name="norm2")(Conv(mid, 3, self.stride, name="conv2")(y), train))
         y = nn.relu(Norm(self.norm, name="norm3")(Conv(self.features, 1, name="conv3")(y), train))
-        if self.stride != 1:
-            x = Norm(self.norm, name="downsample_norm")(
-                Conv(self.features, 1, self.stride, name="downsample_conv")(x), train)
-        return nn.relu(x + y)
+        return nn.relu(_shortcut(self, x, train) + y)
 
 
 class Encoder(nn.Module):
@@ -157,8 +159,6 @@ def convex_upsample_flow(flow, mask, factor: int = 8):
 
 def bilinear_upsample_flow(flow, factor: int = 8):
     """factor * bilinear upsampling with align_corners=True (raft_small's upsampling)."""
-    from jaxmvd.models.layers import resize_align_corners
-
     b, h, w, _ = flow.shape
     return factor * resize_align_corners(flow, (h * factor, w * factor))
 
@@ -390,6 +390,14 @@ def _torchvision_target(key: str) -> tuple[str, tuple[str, ...], str] | None:
     return "params", path + ("Conv_0",), {"weight": "kernel", "bias": "bias"}[leaf]
 
 
+def variable_shapes(variant: str) -> dict:
+    """Shapes and dtypes of RAFT(variant)'s variables, without allocating them."""
+    return dict(jax.eval_shape(
+        functools.partial(RAFT(variant).init, iters=1),
+        jax.random.key(0), jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 64, 64, 3)),
+    ))
+
+
 def from_torch_state_dict(state_dict: Mapping, variant: str = "large") -> dict:
     """Flax variables of `RAFT(variant)` from a torchvision or princeton-vl state dict.
 
@@ -400,10 +408,7 @@ def from_torch_state_dict(state_dict: Mapping, variant: str = "large") -> dict:
           if not k.endswith("num_batches_tracked") else v for k, v in state_dict.items()}
     if any(k.removeprefix("module.").startswith(("fnet.", "cnet.")) for k in sd):
         sd = princeton_to_torchvision(sd)
-    template = jax.eval_shape(
-        functools.partial(RAFT(variant).init, iters=1),
-        jax.random.key(0), jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 64, 64, 3)),
-    )
+    template = variable_shapes(variant)
     flat_expected = {
         (col,) + tuple(k.key for k in path): leaf
         for col in template
@@ -470,9 +475,6 @@ def load_orbax_variables(ckpt_dir, variant: str = "large"):
 
     import orbax.checkpoint as ocp
 
-    template = jax.eval_shape(
-        functools.partial(RAFT(variant).init, iters=1),
-        jax.random.key(0), jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 64, 64, 3)),
-    )
+    template = variable_shapes(variant)
     with ocp.StandardCheckpointer() as checkpointer:
-        return checkpointer.restore(Path(ckpt_dir).resolve(), dict(template))
+        return checkpointer.restore(Path(ckpt_dir).resolve(), template)
