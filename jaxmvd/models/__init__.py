@@ -1,5 +1,6 @@
-"""Learned networks: RAFT optical flow (and the depth-refinement network)."""
+"""Learned networks: RAFT optical flow, the depth-refinement network and a small normal net."""
 
+from jaxmvd.models.drn import DRN
 from jaxmvd.models.raft import RAFT, flip_tta_flow, raft_large, raft_small
 
-__all__ = ["RAFT", "flip_tta_flow", "raft_large", "raft_small"]
+__all__ = ["DRN", "RAFT", "flip_tta_flow", "raft_large", "raft_small"]

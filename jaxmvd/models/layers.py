@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 # PyTorch's default conv init (kaiming_uniform with a = sqrt(5)) is uniform(+-1/sqrt(fan_in))
@@ -66,3 +67,51 @@ def resize_align_corners(x, size: tuple[int, int]):
     my = _align_corners_matrix(x.shape[1], size[0])
     mx = _align_corners_matrix(x.shape[2], size[1])
     return jnp.einsum("oh,bhwc,pw->bopc", my, x, mx)
+
+
+def _half_pixel_matrix(n_in: int, n_out: int):
+    """[n_out, n_in] weights of PyTorch's bilinear resize with align_corners=False and no
+    anti-aliasing: source = (dst + 0.5) * in / out - 0.5, clamped at 0, edge-replicated."""
+    src = (jnp.arange(n_out, dtype=jnp.float32) + 0.5) * (n_in / n_out) - 0.5
+    src = jnp.maximum(src, 0.0)
+    lo = jnp.minimum(jnp.floor(src), n_in - 1).astype(jnp.int32)
+    frac = src - lo
+    hi = jnp.minimum(lo + 1, n_in - 1)
+    eye = jnp.eye(n_in, dtype=jnp.float32)
+    return (1 - frac)[:, None] * eye[lo] + frac[:, None] * eye[hi]
+
+
+def resize_bilinear(x, size: tuple[int, int], align_corners: bool = False):
+    """Bilinear resize of [B, H, W, C] exactly as PyTorch's `F.interpolate(mode="bilinear")`.
+
+    Also for downsampling: no anti-aliasing (jax.image.resize would anti-alias, pitfall 8).
+    """
+    if align_corners:
+        return resize_align_corners(x, size)
+    my = _half_pixel_matrix(x.shape[1], size[0])
+    mx = _half_pixel_matrix(x.shape[2], size[1])
+    return jnp.einsum("oh,bhwc,pw->bopc", my, x, mx)
+
+
+def batch_norm(axis_name: str | None = None, name: str | None = None) -> nn.BatchNorm:
+    """BatchNorm2d with PyTorch's eps 1e-5 and momentum 0.1 (Flax momentum 0.9); call it with
+    `use_running_average=not train`. `axis_name` averages batch statistics over devices under
+    `pmap` (synchronised BN)."""
+    return nn.BatchNorm(momentum=0.9, epsilon=1e-5, axis_name=axis_name, name=name)
+
+
+def convex_upsample(x, mask, factor: int):
+    """Learned convex upsampling (RAFT): each output pixel is a softmax-weighted mean of the
+    3x3 zero-padded neighbourhood of its low-resolution pixel.
+
+    x [B, h, w, C], mask [B, h, w, 9 * factor^2] with channel k * factor^2 + a * factor + b (k the
+    row-major 3x3 neighbour, (a, b) the sub-pixel); returns [B, factor h, factor w, C].
+    """
+    b, h, w, c = x.shape
+    weights = jax.nn.softmax(mask.reshape(b, h, w, 9, factor, factor), axis=3)
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    neighbours = jnp.stack(
+        [padded[:, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=3
+    )  # [B, h, w, 9, C]
+    up = jnp.einsum("bhwkij,bhwkc->bhiwjc", weights, neighbours)
+    return up.reshape(b, h * factor, w * factor, c)

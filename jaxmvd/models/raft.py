@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
-from jaxmvd.models.layers import Conv, instance_norm, resize_align_corners
+from jaxmvd.models.layers import Conv, convex_upsample, instance_norm, resize_align_corners
 
 
 @dataclass(frozen=True)
@@ -142,19 +142,8 @@ class MotionEncoder(nn.Module):
 
 
 def convex_upsample_flow(flow, mask, factor: int = 8):
-    """RAFT's convex upsampling: softmax over the 3x3 neighbours of factor * flow.
-
-    flow [B, h, w, 2], mask [B, h, w, 9 * factor^2] with channel k * factor^2 + a * factor + b
-    (k the row-major 3x3 neighbour, (a, b) the sub-pixel); returns [B, factor h, factor w, 2].
-    """
-    b, h, w, _ = flow.shape
-    weights = jax.nn.softmax(mask.reshape(b, h, w, 9, factor, factor), axis=3)
-    padded = jnp.pad(factor * flow, ((0, 0), (1, 1), (1, 1), (0, 0)))
-    neighbours = jnp.stack(
-        [padded[:, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], axis=3
-    )  # [B, h, w, 9, 2]
-    up = jnp.einsum("bhwkij,bhwkc->bhiwjc", weights, neighbours)
-    return up.reshape(b, h * factor, w * factor, 2)
+    """RAFT's convex upsampling of factor * flow ([B, h, w, 2] -> [B, 8h, 8w, 2])."""
+    return convex_upsample(factor * flow, mask, factor)
 
 
 def bilinear_upsample_flow(flow, factor: int = 8):

@@ -1,0 +1,40 @@
+"""Depth-refinement losses (REFERENCE §5.2), pure and jit-able."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def iteration_weights(num_outputs: int, gamma: float = 1.2):
+    """1.2^-(K-k) for k = 0..K (K + 1 = num_outputs): the last output weighs 1."""
+    k = jnp.arange(num_outputs, dtype=jnp.float32)
+    return gamma ** -(num_outputs - 1 - k)
+
+
+def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float = 1.2):
+    """The DRN loss sum_k 1.2^-(K-k) L_k over the K + 1 outputs, as the reference.
+
+    depths, log_scales: [K+1, B, H, W, 1]; gt: [B, H, W] or [B, H, W, 1], 0 where unknown.
+    kind="laplace": L_k = (1 / (H W)) sum_{p, gt > 0} |d_k - gt| e^(-u_k) + u_k, the Laplace negative
+    log-likelihood with u the log scale; kind="l1": the same without u. The sum runs over the
+    whole batch and is normalised by H*W only (not by B, not by the valid count), as the reference.
+    Returns (total, per-iteration L_k [K+1]).
+    """
+    if kind not in ("laplace", "l1"):
+        raise ValueError(f"kind must be 'laplace' or 'l1', got {kind!r}")
+    if gt.ndim == depths.ndim - 2:
+        gt = gt[..., None]
+    if gt.shape != depths.shape[1:]:
+        raise ValueError(f"GT depth {gt.shape} does not match predictions {depths.shape[1:]}")
+    height, width = gt.shape[1:3]
+    mask = (gt > 0)[None]
+    err = jnp.abs(depths - gt[None])
+    if kind == "laplace":
+        # Guard: u of pixels without GT is replaced before exp, so that an extreme u there can
+        # not turn into inf * 0 in the gradient.
+        u = jnp.where(mask, log_scales, 0.0)
+        per_pixel = err * jnp.exp(-u) + u
+    else:
+        per_pixel = err
+    per_iter = jnp.sum(jnp.where(mask, per_pixel, 0.0), axis=(1, 2, 3, 4)) / (height * width)
+    return jnp.sum(iteration_weights(depths.shape[0], gamma) * per_iter), per_iter

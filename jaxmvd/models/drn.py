@@ -1,0 +1,287 @@
+"""Depth-refinement network (DRN, REFERENCE §3) in Flax, NHWC.
+
+Three ResNet-18 pyramid encoders (RGB, normals, [depth, rho, sigma_H]) are fused FPN-style into
+one feature h_0 at H/4; initial heads give d_0 and the convex mask m_0; the IRM (`irm.py`)
+updates h for K steps; every state is decoded to full-resolution depth (convex x4) and a log
+Laplace scale (shared head, align_corners=True upsampling). H and W must be divisible by 16;
+at 240x320 this is the reference network, and its `drn.ckpt` loads with
+`from_reference_state_dict`.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmvd.models.irm import VARIANTS, Head, IRMStep
+from jaxmvd.models.layers import Conv, batch_norm, convex_upsample, resize_align_corners, resize_bilinear
+from jaxmvd.models.resnet import ResNetPyramid
+
+
+@dataclass(frozen=True)
+class DRNConfig:
+    widths: tuple[int, int, int, int] = (64, 128, 256, 512)  # encoder stage channels
+    hidden: int = 96  # channels of h
+    head: int = 64  # hidden width of the depth, W and uncertainty decoders
+    mask_head: int = 256  # hidden width of the convex-mask decoders
+
+
+CONFIGS = {
+    "reference": DRNConfig(),
+    # For tests and quick experiments: same structure, ~1/8 of the widths.
+    "tiny": DRNConfig((8, 16, 32, 64), 16, 16, 32),
+}
+UPSAMPLE = 4  # h lives at H/4
+MASK_CHANNELS = 9 * UPSAMPLE * UPSAMPLE
+
+
+def lowres_triangulation(depth, confidence):
+    """The IRM's fixed inputs at H/4 (REFERENCE pitfall 8), [B, H/4, W/4, 3].
+
+    Depth by PyTorch nearest at 1/4: pixel (4i, 4j). Confidences by PyTorch bilinear at 1/4
+    (align_corners=False, no anti-aliasing): the mean of the 2x2 centre of each 4x4 block.
+    """
+    b, height, width, _ = depth.shape
+    d = depth[:, ::UPSAMPLE, ::UPSAMPLE]
+    blocks = confidence.reshape(b, height // UPSAMPLE, UPSAMPLE, width // UPSAMPLE, UPSAMPLE, 2)
+    c = jnp.mean(blocks[:, :, 1:3, :, 1:3], axis=(2, 4))
+    return jax.lax.stop_gradient(jnp.concatenate([d, c], axis=-1))
+
+
+class ConvBNReLU(nn.Module):
+    features: int
+    kernel: int = 1
+    axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        x = Conv(self.features, self.kernel, name="conv")(x)
+        return nn.relu(batch_norm(self.axis_name, "bn")(x, use_running_average=not train))
+
+
+class ExtendedUpsample(nn.Module):
+    """EU(c): 1x1 c -> c/2, BN, ReLU, 3x3 c/2 -> c/2, BN, ReLU, bilinear (align_corners=False)."""
+
+    axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, x, size: tuple[int, int], train: bool):
+        half = x.shape[-1] // 2
+        x = ConvBNReLU(half, 1, self.axis_name, name="reduce")(x, train)
+        x = ConvBNReLU(half, 3, self.axis_name, name="conv")(x, train)
+        return resize_bilinear(x, size)
+
+
+class FusionBranch(nn.Module):
+    """z_i: channel reduction to hidden * 2^(i-1), then EU steps up to the x1 resolution."""
+
+    level: int  # 1..4
+    hidden: int
+    axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, features, sizes, train: bool):
+        x = ConvBNReLU(self.hidden * 2 ** (self.level - 1), 1, self.axis_name,
+                       name="channel_reduction")(features, train)
+        for step, size in enumerate(reversed(sizes[: self.level - 1]), 1):
+            x = ExtendedUpsample(self.axis_name, name=f"extended_upsample{step}")(x, size, train)
+        return x
+
+
+class DRN(nn.Module):
+    """The depth-refinement network with the IRM variant `irm` run for `iterations` steps.
+
+    `apply(variables, image, normals, depth, confidence, train=False)`: image [B, H, W, 3] in [0, 1],
+    normals [B, H, W, 3], depth [B, H, W, 1] (triangulated, 0 invalid), confidence [B, H, W, 2]
+    (residual, sqrt Hessian, raw). Returns a dict with `depth` and `log_scale`, each
+    [K+1, B, H, W, 1] (entry 0 from the initial heads), and `irm_cost` [K, B, 2]: the weighted
+    LS cost per valid pixel before and after each step. K = 0 for irm="none".
+    With train=True pass mutable=["batch_stats"].
+    """
+
+    irm: str = "surrogate"
+    iterations: int = 5
+    config: str | DRNConfig = "reference"
+    remat: bool = False  # jax.checkpoint each IRM step: training memory O(1) in K
+    solver_steps: int = 4
+    axis_name: str | None = None  # pmap axis for synchronised batch statistics
+
+    @nn.compact
+    def __call__(self, image, normals, depth, confidence, train: bool = False):
+        cfg = CONFIGS[self.config] if isinstance(self.config, str) else self.config
+        if self.irm not in VARIANTS:
+            raise ValueError(f"unknown IRM variant {self.irm!r}; expected one of {VARIANTS}")
+        _check_inputs(image, normals, depth, confidence)
+        encoders = [
+            ResNetPyramid(cfg.widths, self.axis_name, name=f"resnet_{kind}")(x, train)
+            for kind, x in (("rgb", image), ("normal", normals),
+                            ("depth", jnp.concatenate([depth, confidence], axis=-1)))
+        ]
+        levels = [jnp.concatenate(feats, axis=-1) for feats in zip(*encoders)]  # (rgb, normal, depth)
+        sizes = [x.shape[1:3] for x in levels]
+        h0 = sum(FusionBranch(i, cfg.hidden, self.axis_name, name=f"feature{i}_upsampling")(x, sizes, train)
+                 for i, x in enumerate(levels, 1))
+        d0 = Head(cfg.head, 1, name="depth_feature_concat")(h0)
+        m0 = Head(cfg.mask_head, MASK_CHANNELS, name="depth_upsampling")(h0)
+
+        b = image.shape[0]
+        k = 0 if self.irm == "none" else self.iterations
+        hs, ds, ms = h0[None], d0[None], m0[None]
+        costs = jnp.zeros((0, b, 2), h0.dtype)
+        if k > 0:
+            step = nn.remat(IRMStep) if self.remat else IRMStep
+            scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
+                           in_axes=(0, nn.broadcast), length=k)
+            _, (h_k, d_k, m_k, costs) = scan(
+                self.irm, cfg.hidden, cfg.head, cfg.mask_head, self.solver_steps, name="update_block"
+            )((h0, d0, m0), None, lowres_triangulation(depth, confidence))
+            hs = jnp.concatenate([hs, h_k], axis=0)
+            ds = jnp.concatenate([ds, d_k], axis=0)
+            ms = jnp.concatenate([ms, m_k], axis=0)
+
+        merge = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  [K+1, B, ...] -> [(K+1) B, ...]
+        split = lambda x: x.reshape((k + 1, b) + x.shape[1:])  # noqa: E731
+        depths = convex_upsample(merge(ds), merge(ms), UPSAMPLE)
+        log_scales = UncertaintyHead(cfg.head, name="depth_output_uncertainty")(merge(hs), image.shape[1:3])
+        return {"depth": split(depths), "log_scale": split(log_scales), "irm_cost": costs}
+
+
+class UncertaintyHead(nn.Module):
+    """conv3x3 -> ReLU -> bilinear x4 (align_corners=True) -> conv1x1, shared by all iterations.
+
+    The 1x1 conv runs before the upsampling: the two commute (bilinear weights sum to 1) and
+    the conv then sees 16x fewer pixels."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, h, size):
+        x = Conv(1, 1, name="conv2")(nn.relu(Conv(self.hidden, 3, name="conv1")(h)))
+        return resize_align_corners(x, size)
+
+
+def _check_inputs(image, normals, depth, confidence):
+    b, height, width = image.shape[:3]
+    expected = {"image": 3, "normals": 3, "depth": 1, "confidence": 2}
+    for name, x in zip(expected, (image, normals, depth, confidence)):
+        if x.ndim != 4 or x.shape != (b, height, width, expected[name]):
+            want = (b, height, width, expected[name])
+            raise ValueError(f"DRN input {name} has shape {x.shape}; expected {want}")
+    if height % 16 or width % 16:
+        raise ValueError(f"DRN needs H and W divisible by 16, got {height}x{width}")
+
+
+def variable_shapes(irm: str = "surrogate", config: str | DRNConfig = "reference", size=(240, 320)) -> dict:
+    """Shapes and dtypes of DRN variables, without allocating them."""
+    zeros = lambda c: jnp.zeros((1, *size, c))  # noqa: E731
+    model = DRN(irm=irm, iterations=1, config=config)
+    return dict(jax.eval_shape(functools.partial(model.init, train=False), jax.random.key(0),
+                               zeros(3), zeros(3), zeros(1), zeros(2)))
+
+
+def parameter_count(irm: str = "surrogate", config: str | DRNConfig = "reference") -> int:
+    params = variable_shapes(irm, config)["params"]
+    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(params))
+
+
+# --- weight import ---------------------------------------------------------------------------------
+
+_BN_LEAVES = {"weight": ("params", "scale"), "bias": ("params", "bias"),
+              "running_mean": ("batch_stats", "mean"), "running_var": ("batch_stats", "var")}
+
+
+def _reference_target(key: str) -> tuple[str, tuple[str, ...], str] | None:
+    """(collection, Flax module path, leaf) of a reference drn.ckpt key; None to skip."""
+    *mods, leaf = key.split(".")
+    if leaf == "num_batches_tracked":
+        return None
+    path: tuple[str, ...]
+    kind = "conv"
+    name = ".".join(mods)
+    if m := re.fullmatch(r"resnet_(rgb|normal|depth)\.(conv1|bn1)", name):
+        path, kind = (f"resnet_{m[1]}", m[2]), ("bn" if m[2] == "bn1" else "conv")
+    elif m := re.fullmatch(r"resnet_(rgb|normal|depth)\.layer(\d)\.(\d)\."
+                           r"(conv[12]|bn[12]|downsample\.[01])", name):
+        sub = {"downsample.0": "downsample_conv", "downsample.1": "downsample_bn"}.get(m[4], m[4])
+        path, kind = (f"resnet_{m[1]}", f"layer{m[2]}_{m[3]}", sub), ("bn" if "bn" in sub else "conv")
+    elif m := re.fullmatch(r"feature(\d)_upsampling\.0\.channel_reduction\.([01])", name):
+        path, kind = (f"feature{m[1]}_upsampling", "channel_reduction", ("conv", "bn")[int(m[2])]), \
+            ("conv", "bn")[int(m[2])]
+    elif m := re.fullmatch(r"feature(\d)_upsampling\.(\d)\.extended_upsample\.([0134])", name):
+        sub = {"0": ("reduce", "conv"), "1": ("reduce", "bn"),
+               "3": ("conv", "conv"), "4": ("conv", "bn")}[m[3]]
+        path, kind = (f"feature{m[1]}_upsampling", f"extended_upsample{m[2]}", *sub), sub[1]
+    elif m := re.fullmatch(r"(depth_feature_concat|depth_upsampling)\.([02])", name):
+        path = (m[1], {"0": "conv1", "2": "conv2"}[m[2]])
+    elif m := re.fullmatch(r"depth_output_uncertainty\.([03])", name):
+        path = ("depth_output_uncertainty", {"0": "conv1", "3": "conv2"}[m[1]])
+    elif m := re.fullmatch(r"update_block\.(convz|convr|convq)", name):
+        path = ("update_block", m[1])
+    elif m := re.fullmatch(r"update_block\.(depth_decoder|cvx_mask_decoder|weighted_ls_decoder)\.([02])",
+                           name):
+        path = ("update_block", m[1], {"0": "conv1", "2": "conv2"}[m[2]])
+    else:
+        raise KeyError(f"reference DRN key {key!r} has no counterpart in DRN(irm='surrogate')")
+    if kind == "bn":
+        if leaf not in _BN_LEAVES:
+            raise KeyError(f"reference DRN key {key!r}: unknown BatchNorm entry {leaf!r}")
+        col, flax_leaf = _BN_LEAVES[leaf]
+        return col, path, flax_leaf
+    if leaf not in ("weight", "bias"):
+        raise KeyError(f"reference DRN key {key!r}: unknown conv entry {leaf!r}")
+    return "params", path + ("Conv_0",), {"weight": "kernel", "bias": "bias"}[leaf]
+
+
+def from_reference_state_dict(state_dict: Mapping) -> dict:
+    """Flax variables of `DRN(irm="surrogate")` from the reference `drn.ckpt` state dict
+    (REFERENCE §3.12; a `module.` prefix is stripped). Conv kernels OIHW -> HWIO; BN running
+    statistics go to `batch_stats`. Strict: an unknown, missing or misshapen entry raises,
+    naming it."""
+    template = variable_shapes("surrogate")
+    expected = {
+        (col,) + tuple(k.key for k in path): leaf
+        for col in template
+        for path, leaf in jax.tree_util.tree_flatten_with_path(template[col])[0]
+    }
+    out: dict = {}
+    seen: dict[tuple, str] = {}
+    for key, value in state_dict.items():
+        key = key.removeprefix("module.")
+        target = _reference_target(key)
+        if target is None:
+            continue
+        col, path, leaf = target
+        full = (col,) + path + (leaf,)
+        if full not in expected:
+            raise KeyError(f"reference DRN key {key!r} maps to {'/'.join(full)}, which DRN does not have")
+        if full in seen:
+            raise KeyError(f"reference DRN keys {seen[full]!r} and {key!r} map to the same variable")
+        value = np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value, np.float32)
+        if leaf == "kernel":
+            value = np.transpose(value, (2, 3, 1, 0))  # OIHW -> HWIO
+        if value.shape != expected[full].shape:
+            raise ValueError(f"reference DRN key {key!r}: shape {value.shape} (as HWIO) does not fit "
+                             f"{'/'.join(full)} {expected[full].shape}")
+        node = out
+        for p in full[:-1]:
+            node = node.setdefault(p, {})
+        node[full[-1]] = jnp.asarray(value)
+        seen[full] = key
+    missing = sorted("/".join(k) for k in set(expected) - set(seen))
+    if missing:
+        raise KeyError(f"reference state dict lacks {len(missing)} DRN entries, e.g. {missing[:5]}")
+    return out
+
+
+def load_reference_checkpoint(path) -> dict:
+    """Flax variables from the reference `drn.ckpt` file (needs torch, the `torch` extra)."""
+    from jaxmvd.models.raft import load_pth_state_dict
+
+    return from_reference_state_dict(load_pth_state_dict(path))

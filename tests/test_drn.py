@@ -1,0 +1,294 @@
+"""DRN: architecture, parity with a PyTorch build of the reference, weight import, IRM variants,
+gradients, loss."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmvd.losses import iteration_weights, refinement_loss
+from jaxmvd.models import DRN
+from jaxmvd.models import drn as drn_lib
+from jaxmvd.models.irm import VARIANTS, IRMStep, decoder_cost
+from jaxmvd.models.layers import convex_upsample
+
+
+def _inputs(batch=1, size=(64, 64), seed=0, depth=None):
+    rng = np.random.default_rng(seed)
+    h, w = size
+    image = rng.uniform(0, 1, (batch, h, w, 3)).astype(np.float32)
+    normals = rng.normal(size=(batch, h, w, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    if depth is None:
+        depth = rng.uniform(0.5, 4.0, (batch, h, w, 1)).astype(np.float32)
+        depth[rng.uniform(size=depth.shape) < 0.2] = 0.0  # some pixels without triangulation
+    conf = np.abs(rng.normal(size=(batch, h, w, 2))).astype(np.float32)
+    return tuple(jnp.asarray(x) for x in (image, normals, depth, conf))
+
+
+# --- architecture ---------------------------------------------------------------------------------
+
+def test_parameter_count_is_the_reference():
+    assert drn_lib.parameter_count("surrogate") == 39_189_764
+    # "none" is the same network without the update block (999,442 parameters, REFERENCE §3.10).
+    assert drn_lib.parameter_count("none") == 39_189_764 - 999_442
+
+
+@pytest.mark.parametrize("size", [(240, 320), (192, 256)])
+@pytest.mark.parametrize("irm", VARIANTS)
+def test_output_shapes(irm, size):
+    k = 3
+    model = DRN(irm=irm, iterations=k)
+    args = _inputs(2, size)
+    variables = drn_lib.variable_shapes(irm, size=size)
+    out = jax.eval_shape(model.apply, variables, *args)
+    n = 1 if irm == "none" else k + 1
+    assert out["depth"].shape == (n, 2, *size, 1)
+    assert out["log_scale"].shape == (n, 2, *size, 1)
+    assert out["irm_cost"].shape == (n - 1, 2, 2)
+    assert out["depth"].dtype == jnp.float32
+
+
+def test_bad_inputs_raise():
+    image, normals, depth, conf = _inputs(1, (64, 64))
+    model = DRN(iterations=1, config="tiny")
+    with pytest.raises(ValueError, match="divisible by 16"):
+        jax.eval_shape(model.init, jax.random.key(0), image[:, :56], normals[:, :56], depth[:, :56],
+                       conf[:, :56])
+    with pytest.raises(ValueError, match="confidence"):
+        jax.eval_shape(model.init, jax.random.key(0), image, normals, depth, conf[..., :1])
+    with pytest.raises(ValueError, match="unknown IRM variant"):
+        jax.eval_shape(DRN(irm="newton").init, jax.random.key(0), image, normals, depth, conf)
+
+
+def test_convex_upsampling_with_zero_mask_is_box_mean():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 5, 7, 1)).astype(np.float32)
+    up = np.asarray(convex_upsample(jnp.asarray(x), jnp.zeros((2, 5, 7, 144)), 4))
+    padded = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    box = sum(padded[:, dy:dy + 5, dx:dx + 7] for dy in range(3) for dx in range(3)) / 9.0
+    expected = np.repeat(np.repeat(box, 4, axis=1), 4, axis=2)
+    np.testing.assert_allclose(up, expected, atol=1e-6)
+
+
+def test_convex_upsampling_channel_layout():
+    # A mask that puts all weight on neighbour k for sub-pixel (a, b): channel k*16 + a*4 + b.
+    x = jnp.arange(12.0).reshape(1, 3, 4, 1)
+    mask = np.full((1, 3, 4, 144), -1e4, np.float32)
+    for a in range(4):
+        for b in range(4):
+            k = (a % 3) * 3 + (b % 3)
+            mask[..., k * 16 + a * 4 + b] = 0.0
+    up = np.asarray(convex_upsample(x, jnp.asarray(mask), 4))[0, ..., 0]
+    padded = np.pad(np.arange(12.0).reshape(3, 4), 1)
+    for a in range(4):
+        for b in range(4):
+            dy, dx = a % 3 - 1, b % 3 - 1
+            np.testing.assert_allclose(up[1 * 4 + a, 2 * 4 + b], padded[1 + 1 + dy, 2 + 1 + dx])
+
+
+def test_lowres_inputs_follow_pitfall_8():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(size=(1, 32, 48, 1)).astype(np.float32)
+    conf = rng.uniform(size=(1, 32, 48, 2)).astype(np.float32)
+    c = np.asarray(drn_lib.lowres_triangulation(jnp.asarray(depth), jnp.asarray(conf)))
+    np.testing.assert_array_equal(c[..., 0], depth[0, ::4, ::4, 0][None])
+    centre = conf.reshape(1, 8, 4, 12, 4, 2)[:, :, 1:3, :, 1:3].mean(axis=(2, 4))
+    np.testing.assert_allclose(c[..., 1:], centre, rtol=1e-6)
+    torch = pytest.importorskip("torch")
+    tf = torch.nn.functional
+    t = lambda x: torch.from_numpy(x).permute(0, 3, 1, 2)  # noqa: E731
+    ref_d = tf.interpolate(t(depth), scale_factor=0.25, mode="nearest").permute(0, 2, 3, 1).numpy()
+    ref_c = tf.interpolate(t(conf), scale_factor=0.25, mode="bilinear",
+                           align_corners=False).permute(0, 2, 3, 1).numpy()
+    np.testing.assert_array_equal(c[..., :1], ref_d)
+    np.testing.assert_allclose(c[..., 1:], ref_c, rtol=1e-6)
+
+
+# --- parity with a PyTorch build of the reference --------------------------------------------------
+
+@pytest.fixture(scope="module")
+def reference():
+    pytest.importorskip("torch", reason="parity tests need the torch extra")
+    from torch_drn_reference import ReferenceDRN, randomised
+
+    model = randomised(ReferenceDRN())
+    return model, drn_lib.from_reference_state_dict(model.state_dict())
+
+
+def test_encoder_stages_equal_torchvision_resnet18(reference):
+    import torch
+    from torch_drn_reference import _encode
+
+    from jaxmvd.models.resnet import ResNetPyramid
+
+    model, variables = reference
+    image = _inputs(1, (240, 320))[0]
+    enc = {c: variables[c]["resnet_rgb"] for c in ("params", "batch_stats")}
+    ours = ResNetPyramid().apply(enc, image)
+    with torch.no_grad():
+        theirs = _encode(model.resnet_rgb, torch.from_numpy(np.array(image)).permute(0, 3, 1, 2))
+    assert [o.shape[1:3] for o in ours] == [(60, 80), (30, 40), (15, 20), (8, 10)]
+    for o, t in zip(ours, theirs):
+        t = t.permute(0, 2, 3, 1).numpy()
+        np.testing.assert_allclose(o, t, atol=1e-4 * (1 + np.abs(t).max()))
+
+
+def test_surrogate_equals_reference_at_240x320(reference):
+    import torch
+
+    model, variables = reference
+    args = _inputs(1, (240, 320), seed=3)
+    k = 3
+    out = jax.jit(functools.partial(DRN(irm="surrogate", iterations=k).apply))(variables, *args)
+    tt = [torch.from_numpy(np.array(x)).permute(0, 3, 1, 2) for x in args]
+    with torch.no_grad():
+        depths, log_scales = model(*tt, iterations=k)
+    assert len(depths) == out["depth"].shape[0] == k + 1
+    for i in range(k + 1):
+        for ours, theirs in ((out["depth"][i], depths[i]), (out["log_scale"][i], log_scales[i])):
+            theirs = theirs.permute(0, 2, 3, 1).numpy()
+            np.testing.assert_allclose(ours, theirs, atol=2e-4 * (1 + np.abs(theirs).max()))
+
+
+def test_reference_state_dict_import_is_strict(reference):
+    model, variables = reference
+    sd = {k: v.numpy() for k, v in model.state_dict().items()}
+    kernel = variables["params"]["update_block"]["convq"]["Conv_0"]["kernel"]
+    assert kernel.shape == (3, 3, 241, 96)
+    np.testing.assert_array_equal(kernel, sd["update_block.convq.weight"].transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(variables["batch_stats"]["resnet_depth"]["layer2_0"]["downsample_bn"]["var"],
+                                  sd["resnet_depth.layer2.0.downsample.1.running_var"])
+    # A "module." prefix (DataParallel) is accepted.
+    drn_lib.from_reference_state_dict({"module." + k: v for k, v in sd.items()})
+    missing = dict(sd)
+    del missing["feature3_upsampling.2.extended_upsample.4.running_mean"]
+    with pytest.raises(KeyError, match="lacks 1 DRN entries"):
+        drn_lib.from_reference_state_dict(missing)
+    extra = dict(sd, **{"feature_concat.0.weight": np.zeros((1, 1, 1, 1))})
+    with pytest.raises(KeyError, match="feature_concat.0.weight"):
+        drn_lib.from_reference_state_dict(extra)
+    wrong = dict(sd, **{"update_block.convz.weight": np.zeros((96, 243, 3, 3))})
+    with pytest.raises(ValueError, match="update_block.convz.weight"):
+        drn_lib.from_reference_state_dict(wrong)
+
+
+# --- IRM variants ---------------------------------------------------------------------------------
+
+def test_grad_inner_gradient_equals_finite_differences():
+    rng = np.random.default_rng(0)
+    h = rng.normal(size=(1, 6, 7, 8))
+    step = IRMStep("grad", hidden=8, head=8, mask_head=16)
+    lowres = jnp.asarray(rng.uniform(0.5, 2.0, (1, 6, 7, 3)), jnp.float32)
+    variables = step.init(jax.random.key(1), (jnp.asarray(h, jnp.float32), lowres[..., :1],
+                                              jnp.zeros((1, 6, 7, 144))), None, lowres)
+    with jax.enable_x64(True):
+        params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64),
+                              variables["params"]["depth_decoder"])
+        weight = jnp.asarray(rng.uniform(0.1, 1.0, (1, 6, 7, 1)))
+        target = jnp.asarray(rng.uniform(0.5, 2.0, (1, 6, 7, 1)))
+        valid = jnp.asarray(rng.uniform(size=(1, 6, 7, 1)) > 0.2, jnp.float64)
+        cost = lambda y: decoder_cost(params, y, weight, target, valid, head=8)  # noqa: E731
+        g = np.asarray(jax.grad(cost)(jnp.asarray(h)))
+        eps = 1e-6
+        for _ in range(5):
+            v = rng.normal(size=h.shape)
+            fd = (cost(jnp.asarray(h + eps * v)) - cost(jnp.asarray(h - eps * v))) / (2 * eps)
+            np.testing.assert_allclose(np.sum(g * v), fd, rtol=1e-6)
+
+
+def test_solver_lowers_the_cost():
+    model = DRN(irm="solver", iterations=3, config="tiny")
+    args = _inputs(2, (64, 64))
+    variables = model.init(jax.random.key(0), *args)
+    costs = np.asarray(jax.jit(model.apply)(variables, *args)["irm_cost"])  # [K, B, (before, after)]
+    assert np.all(np.isfinite(costs))
+    assert np.all(costs[..., 1] < 0.9 * costs[..., 0]), costs
+
+
+def _loss_fn(model, variables):
+    def loss(params, args, gt):
+        out, _ = model.apply({"params": params, "batch_stats": variables["batch_stats"]}, *args,
+                             train=True, mutable=["batch_stats"])
+        return refinement_loss(out["depth"], out["log_scale"], gt)[0]
+    return loss
+
+
+@pytest.mark.parametrize("irm", VARIANTS)
+def test_finite_gradients_through_five_steps_at_degenerate_depth(irm):
+    model = DRN(irm=irm, iterations=5, config="tiny")
+    zero = _inputs(1, (64, 64), depth=np.zeros((1, 64, 64, 1), np.float32))
+    # Mixed: no triangulation, out-of-range depths clamped to the pickles' 0.1, huge residuals.
+    rng = np.random.default_rng(1)
+    mixed_depth = np.where(rng.uniform(size=(1, 64, 64, 1)) < 0.5, 0.0, 0.1).astype(np.float32)
+    mixed = _inputs(1, (64, 64), seed=1, depth=mixed_depth)
+    mixed = mixed[:3] + (mixed[3] * 1e4,)
+    args = tuple(jnp.concatenate([a, b]) for a, b in zip(zero, mixed))
+    gt = jnp.asarray(rng.uniform(0.5, 3.0, (2, 64, 64)), jnp.float32)
+    variables = model.init(jax.random.key(0), *args)
+    loss, grads = jax.jit(jax.value_and_grad(_loss_fn(model, variables)))(variables["params"], args, gt)
+    assert np.isfinite(loss)
+    leaves = jax.tree_util.tree_leaves_with_path(grads)
+    bad = [jax.tree_util.keystr(p) for p, g in leaves if not np.all(np.isfinite(g))]
+    assert not bad, bad
+    if irm != "none":
+        kernel = grads["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
+        assert np.abs(np.asarray(kernel)).max() > 0
+
+
+@pytest.mark.parametrize("irm", ["surrogate", "grad", "solver"])
+def test_jit_equals_no_jit(irm):
+    model = DRN(irm=irm, iterations=2, config="tiny")
+    args = _inputs(1, (32, 48))
+    variables = model.init(jax.random.key(0), *args)
+    eager = model.apply(variables, *args)
+    jitted = jax.jit(model.apply)(variables, *args)
+    for key in ("depth", "log_scale", "irm_cost"):
+        np.testing.assert_allclose(eager[key], jitted[key], rtol=1e-4, atol=1e-5)
+
+
+def test_grad_fo_stops_the_second_order_term():
+    # Same forward pass as "grad"; the gradients differ only through the inner gradient's
+    # dependence on the parameters.
+    args = _inputs(1, (32, 32))
+    gt = jnp.asarray(np.random.default_rng(0).uniform(0.5, 3.0, (1, 32, 32)), jnp.float32)
+    grads = {}
+    for irm in ("grad", "grad_fo"):
+        model = DRN(irm=irm, iterations=2, config="tiny")
+        variables = model.init(jax.random.key(0), *args)
+        grads[irm] = jax.grad(_loss_fn(model, variables))(variables["params"], args, gt)
+    g2 = grads["grad"]["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
+    g1 = grads["grad_fo"]["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
+    assert not np.allclose(g1, g2)
+
+
+def test_remat_gives_the_same_gradients():
+    args = _inputs(1, (32, 32))
+    gt = jnp.asarray(np.random.default_rng(0).uniform(0.5, 3.0, (1, 32, 32)), jnp.float32)
+    grads = []
+    for remat in (False, True):
+        model = DRN(irm="grad", iterations=3, config="tiny", remat=remat)
+        variables = model.init(jax.random.key(0), *args)
+        grads.append(jax.jit(jax.grad(_loss_fn(model, variables)))(variables["params"], args, gt))
+    for a, b in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+# --- loss -----------------------------------------------------------------------------------------
+
+def test_refinement_loss_hand_computed():
+    np.testing.assert_allclose(iteration_weights(6), [1.2 ** -(5 - k) for k in range(6)], rtol=1e-6)
+    gt = np.zeros((2, 4, 4), np.float32)
+    gt[0, 0, 0], gt[1, 2, 3] = 2.0, 1.0
+    depths = np.ones((2, 2, 4, 4, 1), np.float32)
+    log_scales = np.zeros((2, 2, 4, 4, 1), np.float32)
+    log_scales[1] = np.log(2.0)
+    total, per_iter = refinement_loss(jnp.asarray(depths), jnp.asarray(log_scales), jnp.asarray(gt))
+    # Valid pixels: |1-2| e^0 + 0 = 1 and |1-1| = 0 -> L_0 = 1/16; with u = log 2: (0.5 + 2 log 2)/16.
+    l1 = (0.5 + 2 * np.log(2.0)) / 16
+    np.testing.assert_allclose(per_iter, [1 / 16, l1], rtol=1e-6)
+    np.testing.assert_allclose(total, 1 / 16 / 1.2 + l1, rtol=1e-6)
+    total_l1, _ = refinement_loss(jnp.asarray(depths), jnp.asarray(log_scales), jnp.asarray(gt), kind="l1")
+    np.testing.assert_allclose(total_l1, 1 / 16 / 1.2 + 1 / 16, rtol=1e-6)
