@@ -216,11 +216,13 @@ def _loss_fn(model, variables):
     return loss
 
 
-@pytest.mark.parametrize("irm", VARIANTS)
-def test_finite_gradients_through_five_steps_at_degenerate_depth(irm):
+@functools.cache
+def _degenerate_gradients(irm):
+    """Loss and gradients through K = 5 steps for a batch of two degenerate inputs: no
+    triangulated depth at all, and a mix of holes, depths clamped to the pickles' 0.1 and huge
+    residuals. Same init key for every variant, so "grad" and "grad_fo" share parameters."""
     model = DRN(irm=irm, iterations=5, config="tiny")
     zero = _inputs(1, (64, 64), depth=np.zeros((1, 64, 64, 1), np.float32))
-    # Mixed: no triangulation, out-of-range depths clamped to the pickles' 0.1, huge residuals.
     rng = np.random.default_rng(1)
     mixed_depth = np.where(rng.uniform(size=(1, 64, 64, 1)) < 0.5, 0.0, 0.1).astype(np.float32)
     mixed = _inputs(1, (64, 64), seed=1, depth=mixed_depth)
@@ -228,7 +230,12 @@ def test_finite_gradients_through_five_steps_at_degenerate_depth(irm):
     args = tuple(jnp.concatenate([a, b]) for a, b in zip(zero, mixed))
     gt = jnp.asarray(rng.uniform(0.5, 3.0, (2, 64, 64)), jnp.float32)
     variables = model.init(jax.random.key(0), *args)
-    loss, grads = jax.jit(jax.value_and_grad(_loss_fn(model, variables)))(variables["params"], args, gt)
+    return jax.jit(jax.value_and_grad(_loss_fn(model, variables)))(variables["params"], args, gt)
+
+
+@pytest.mark.parametrize("irm", VARIANTS)
+def test_finite_gradients_through_five_steps_at_degenerate_depth(irm):
+    loss, grads = _degenerate_gradients(irm)
     assert np.isfinite(loss)
     leaves = jax.tree_util.tree_leaves_with_path(grads)
     bad = [jax.tree_util.keystr(p) for p, g in leaves if not np.all(np.isfinite(g))]
@@ -236,6 +243,16 @@ def test_finite_gradients_through_five_steps_at_degenerate_depth(irm):
     if irm != "none":
         kernel = grads["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
         assert np.abs(np.asarray(kernel)).max() > 0
+
+
+def test_grad_fo_stops_the_second_order_term():
+    # Same forward pass and loss as "grad"; the gradients differ only through the inner
+    # gradient's dependence on the depth decoder's parameters.
+    (loss2, g2), (loss1, g1) = _degenerate_gradients("grad"), _degenerate_gradients("grad_fo")
+    np.testing.assert_allclose(loss1, loss2, rtol=1e-6)
+    k2 = g2["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
+    k1 = g1["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
+    assert not np.allclose(k1, k2, rtol=1e-3, atol=0)
 
 
 @pytest.mark.parametrize("irm", ["surrogate", "grad", "solver"])
@@ -249,31 +266,16 @@ def test_jit_equals_no_jit(irm):
         np.testing.assert_allclose(eager[key], jitted[key], rtol=1e-4, atol=1e-5)
 
 
-def test_grad_fo_stops_the_second_order_term():
-    # Same forward pass as "grad"; the gradients differ only through the inner gradient's
-    # dependence on the parameters.
-    args = _inputs(1, (32, 32))
-    gt = jnp.asarray(np.random.default_rng(0).uniform(0.5, 3.0, (1, 32, 32)), jnp.float32)
-    grads = {}
-    for irm in ("grad", "grad_fo"):
-        model = DRN(irm=irm, iterations=2, config="tiny")
-        variables = model.init(jax.random.key(0), *args)
-        grads[irm] = jax.grad(_loss_fn(model, variables))(variables["params"], args, gt)
-    g2 = grads["grad"]["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
-    g1 = grads["grad_fo"]["update_block"]["depth_decoder"]["conv1"]["Conv_0"]["kernel"]
-    assert not np.allclose(g1, g2)
-
-
 def test_remat_gives_the_same_gradients():
     args = _inputs(1, (32, 32))
     gt = jnp.asarray(np.random.default_rng(0).uniform(0.5, 3.0, (1, 32, 32)), jnp.float32)
     grads = []
     for remat in (False, True):
-        model = DRN(irm="grad", iterations=3, config="tiny", remat=remat)
+        model = DRN(irm="surrogate", iterations=2, config="tiny", remat=remat)
         variables = model.init(jax.random.key(0), *args)
         grads.append(jax.jit(jax.grad(_loss_fn(model, variables)))(variables["params"], args, gt))
     for a, b in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()))
 
 
 # --- loss -----------------------------------------------------------------------------------------

@@ -1,0 +1,134 @@
+"""DRN speed and memory per IRM variant at 240x320 (batch 1, jitted, CPU by default).
+
+    python benchmarks/drn.py [--repeats 5] [--variants surrogate grad grad_fo solver none]
+                             [--train-k 1 3 5 7] [--train-variants surrogate grad]
+
+1. Inference with K = 7: compile time apart, median run time.
+2. One training step (forward + backward of the Laplace refinement loss, Adam update) for
+   K in --train-k, with and without `jax.checkpoint` of the IRM step: median time and the peak
+   memory XLA plans for it (temporaries; arguments and outputs apart), from its buffer analysis.
+Prints markdown tables; --json writes the numbers. The whole default run takes ~15 min on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+from jaxmvd.losses import refinement_loss  # noqa: E402
+from jaxmvd.models import DRN  # noqa: E402
+from jaxmvd.models.irm import VARIANTS  # noqa: E402
+
+MIB = 2.0 ** 20
+
+
+def inputs(size, batch=1, seed=0):
+    rng = np.random.default_rng(seed)
+    h, w = size
+    depth = rng.uniform(0.5, 4.0, (batch, h, w, 1)).astype(np.float32)
+    depth[rng.uniform(size=depth.shape) < 0.2] = 0.0
+    return (jnp.asarray(rng.uniform(size=(batch, h, w, 3)), jnp.float32),
+            jnp.asarray(rng.normal(size=(batch, h, w, 3)), jnp.float32),
+            jnp.asarray(depth), jnp.asarray(np.abs(rng.normal(size=(batch, h, w, 2))), jnp.float32))
+
+
+def timed(fn, *args, repeats):
+    jax.block_until_ready(fn(*args))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def bench_inference(irm, size, k, repeats):
+    model = DRN(irm=irm, iterations=k)
+    args = inputs(size)
+    variables = jax.jit(model.init)(jax.random.key(0), *args)
+    t = time.perf_counter()
+    compiled = jax.jit(model.apply).lower(variables, *args).compile()
+    compile_s = time.perf_counter() - t
+    return compile_s, timed(compiled, variables, *args, repeats=repeats)
+
+
+def bench_train(irm, size, k, remat, repeats):
+    model = DRN(irm=irm, iterations=k, remat=remat)
+    args = inputs(size)
+    gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (1, *size)), jnp.float32)
+    variables = jax.jit(model.init)(jax.random.key(0), *args)
+    optimizer = optax.adam(1e-4)
+    state = (variables["params"], variables["batch_stats"], optimizer.init(variables["params"]))
+
+    def step(state, args, gt):
+        params, batch_stats, opt_state = state
+
+        def loss_fn(p):
+            out, upd = model.apply({"params": p, "batch_stats": batch_stats}, *args, train=True,
+                                   mutable=["batch_stats"])
+            return refinement_loss(out["depth"], out["log_scale"], gt)[0], upd["batch_stats"]
+
+        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), batch_stats, opt_state), loss
+
+    t = time.perf_counter()
+    compiled = jax.jit(step).lower(state, args, gt).compile()
+    compile_s = time.perf_counter() - t
+    mem = compiled.memory_analysis()
+    run = lambda: compiled(state, args, gt)[1]  # noqa: E731  (state not donated: reused)
+    seconds = timed(run, repeats=repeats)
+    return compile_s, seconds, mem.temp_size_in_bytes / MIB, (mem.argument_size_in_bytes
+                                                               + mem.output_size_in_bytes) / MIB
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--size", type=int, nargs=2, default=(240, 320))
+    parser.add_argument("--k", type=int, default=7, help="IRM steps at inference")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--train-k", type=int, nargs="*", default=[1, 3, 5, 7])
+    parser.add_argument("--train-variants", nargs="*", default=["surrogate", "grad"])
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    size = tuple(args.size)
+    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()}, {size[0]}x{size[1]}, batch 1, "
+          f"median of {args.repeats}")
+    results = {"inference": {}, "train": []}
+    print("\n| IRM variant | K | compile s | inference ms |\n|---|---|---|---|")
+    for irm in args.variants:
+        k = 0 if irm == "none" else args.k
+        compile_s, seconds = bench_inference(irm, size, args.k, args.repeats)
+        results["inference"][irm] = {"k": k, "compile_s": compile_s, "ms": 1e3 * seconds}
+        print(f"| {irm} | {k} | {compile_s:.1f} | {1e3 * seconds:.0f} |", flush=True)
+    if args.train_k:
+        print("\n| IRM variant | K | checkpointed | compile s | train step s | peak temp MiB "
+              "| args+out MiB |")
+        print("|---|---|---|---|---|---|---|")
+    for irm in args.train_variants:
+        for k in args.train_k:
+            for remat in (False, True):
+                compile_s, seconds, temp, io = bench_train(irm, size, k, remat, max(2, args.repeats // 2))
+                results["train"].append({"irm": irm, "k": k, "remat": remat, "compile_s": compile_s,
+                                         "s": seconds, "temp_mib": temp, "io_mib": io})
+                print(f"| {irm} | {k} | {'yes' if remat else 'no'} | {compile_s:.1f} | {seconds:.2f} | "
+                      f"{temp:.0f} | {io:.0f} |", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
