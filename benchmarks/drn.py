@@ -24,11 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 
-from jaxmvd.losses import refinement_loss  # noqa: E402
 from jaxmvd.models import DRN  # noqa: E402
 from jaxmvd.models.irm import VARIANTS  # noqa: E402
+from jaxmvd.train.drn import drn_optimizer, init_drn_state, make_drn_train_step  # noqa: E402
 
 MIB = 2.0 ** 20
 
@@ -65,30 +64,18 @@ def bench_inference(irm, size, k, repeats):
 
 def bench_train(irm, size, k, remat, repeats):
     model = DRN(irm=irm, iterations=k, remat=remat)
-    args = inputs(size)
+    image, normals, depth, confidence = inputs(size)
     gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (1, *size)), jnp.float32)
-    variables = jax.jit(model.init)(jax.random.key(0), *args)
-    optimizer = optax.adam(1e-4)
-    state = (variables["params"], variables["batch_stats"], optimizer.init(variables["params"]))
-
-    def step(state, args, gt):
-        params, batch_stats, opt_state = state
-
-        def loss_fn(p):
-            out, upd = model.apply({"params": p, "batch_stats": batch_stats}, *args, train=True,
-                                   mutable=["batch_stats"])
-            return refinement_loss(out["depth"], out["log_scale"], gt)[0], upd["batch_stats"]
-
-        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), batch_stats, opt_state), loss
-
+    batch = {"image": image, "normals": normals, "depth": depth, "confidence": confidence, "gt": gt}
+    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, confidence)
+    optimizer = drn_optimizer()
+    state = init_drn_state(variables, optimizer)
+    step = make_drn_train_step(model, optimizer, donate=False)  # state reused across repeats
     t = time.perf_counter()
-    compiled = jax.jit(step).lower(state, args, gt).compile()
+    compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t
     mem = compiled.memory_analysis()
-    run = lambda: compiled(state, args, gt)[1]  # noqa: E731  (state not donated: reused)
-    seconds = timed(run, repeats=repeats)
+    seconds = timed(lambda: compiled(state, batch)[1]["loss"], repeats=repeats)
     return compile_s, seconds, mem.temp_size_in_bytes / MIB, (mem.argument_size_in_bytes
                                                                + mem.output_size_in_bytes) / MIB
 

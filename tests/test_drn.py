@@ -36,7 +36,7 @@ def test_parameter_count_is_the_reference():
     assert drn_lib.parameter_count("none") == 39_189_764 - 999_442
 
 
-@pytest.mark.parametrize("size", [(240, 320), (192, 256)])
+@pytest.mark.parametrize("size", [(240, 320), (208, 272)])
 @pytest.mark.parametrize("irm", VARIANTS)
 def test_output_shapes(irm, size):
     k = 3
@@ -294,3 +294,22 @@ def test_refinement_loss_hand_computed():
     np.testing.assert_allclose(total, 1 / 16 / 1.2 + l1, rtol=1e-6)
     total_l1, _ = refinement_loss(jnp.asarray(depths), jnp.asarray(log_scales), jnp.asarray(gt), kind="l1")
     np.testing.assert_allclose(total_l1, 1 / 16 / 1.2 + 1 / 16, rtol=1e-6)
+
+
+def test_train_step_lowers_the_loss():
+    from jaxmvd.train import drn_optimizer, init_drn_state, make_drn_train_step
+
+    model = DRN(irm="surrogate", iterations=2, config="tiny")
+    image, normals, depth, conf = _inputs(2, (32, 32))
+    gt = jnp.where(depth[..., 0] > 0, depth[..., 0] * 1.1, 1.5)
+    batch = {"image": image, "normals": normals, "depth": depth, "confidence": conf, "gt": gt}
+    optimizer = drn_optimizer(1e-3)
+    state = init_drn_state(model.init(jax.random.key(0), image, normals, depth, conf), optimizer)
+    step = make_drn_train_step(model, optimizer)
+    losses = []
+    for _ in range(8):
+        state, metrics = step(state, batch)
+        losses.append(float(metrics["loss"]))
+    assert metrics["loss_per_iteration"].shape == (3,)
+    assert int(state.step) == 8 and np.all(np.isfinite(losses))
+    assert losses[-1] < 0.8 * losses[0], losses

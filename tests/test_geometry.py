@@ -226,3 +226,19 @@ def test_select_frames_adaptive_thresholds():
     assert G.select_frames(poses, 20, policy="adaptive", num_views=3) == [17, 23, 26]
     # A static camera has no qualifying frame.
     assert G.select_frames(_walk_poses([(0.0, 0.0)] * 10), 5, policy="adaptive") == []
+
+
+def test_normals_wider_stencil_and_holes():
+    n = np.array([0.2, -0.3, -1.0]) / np.linalg.norm([0.2, -0.3, -1.0])
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    depth = (-2.0 / (rays @ n)).astype(np.float32)
+    depth[10, 10] = 0.0  # a hole: every pixel whose stencil touches it is undefined
+    normals = np.asarray(G.normals_from_depth(jnp.asarray(depth), jnp.asarray(K, jnp.float32), step=3))
+    assert np.all(normals[:3] == 0) and np.all(normals[:, -3:] == 0)
+    assert np.all(normals[10, 7] == 0) and np.all(normals[13, 10] == 0) and np.all(normals[10, 10] == 0)
+    ok = np.abs(normals).sum(-1) > 0
+    assert ok[10, 6] and ok[11, 11]
+    np.testing.assert_allclose(normals[ok], np.broadcast_to(n, (ok.sum(), 3)), atol=1e-3)
+    with pytest.raises(ValueError, match="step"):
+        G.normals_from_depth(jnp.asarray(depth), jnp.asarray(K, jnp.float32), step=0)

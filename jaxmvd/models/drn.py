@@ -112,6 +112,9 @@ class DRN(nn.Module):
     remat: bool = False  # jax.checkpoint each IRM step: training memory O(1) in K
     solver_steps: int = 4
     axis_name: str | None = None  # pmap axis for synchronised batch statistics
+    # Unrolled scan by default: XLA:CPU runs the backward pass of a rolled scan ~10x slower
+    # here (K = 3 train step: 30 s rolled, 1.8 s unrolled); compile time grows with K instead.
+    unroll: bool | int = True
 
     @nn.compact
     def __call__(self, image, normals, depth, confidence, train: bool = False):
@@ -138,7 +141,8 @@ class DRN(nn.Module):
         if k > 0:
             step = nn.remat(IRMStep) if self.remat else IRMStep
             scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
-                           in_axes=(0, nn.broadcast), length=k)
+                           in_axes=(0, nn.broadcast), length=k,
+                           unroll=k if self.unroll is True else max(int(self.unroll), 1))
             _, (h_k, d_k, m_k, costs) = scan(
                 self.irm, cfg.hidden, cfg.head, cfg.mask_head, self.solver_steps, name="update_block"
             )((h0, d0, m0), None, lowres_triangulation(depth, confidence))

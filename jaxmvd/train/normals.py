@@ -50,9 +50,11 @@ def make_normal_train_step(model: NormalNet, optimizer):
     return step
 
 
-def normal_targets(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Training targets: normals of GT depth (zero where undefined)."""
-    return np.asarray(normals_from_depth(jnp.asarray(depth, jnp.float32), jnp.asarray(K, jnp.float32)))
+def normal_targets(depth: np.ndarray, K: np.ndarray, step: int = 3) -> np.ndarray:
+    """Training targets: normals of GT depth over a +-3 px stencil (zero where undefined); 1-px
+    differences of quantised sensor depth give striped normals."""
+    return np.asarray(normals_from_depth(jnp.asarray(depth, jnp.float32), jnp.asarray(K, jnp.float32),
+                                         step))
 
 
 def train_normal_net(images: np.ndarray, targets: np.ndarray, steps: int = 300, batch_size: int = 4,
