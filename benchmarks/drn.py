@@ -80,15 +80,59 @@ def bench_train(irm, size, k, remat, repeats):
                                                                + mem.output_size_in_bytes) / MIB
 
 
+def bench_torch_reference(size, k, repeats, threads):
+    """The PyTorch build of the reference DRN (tests/torch_drn_reference.py): inference with K
+    and one Adam training step with K, for scale."""
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from torch_drn_reference import ReferenceDRN
+
+    torch.set_num_threads(threads)
+    model = ReferenceDRN().eval()
+    image, normals, depth, confidence = (torch.from_numpy(np.array(x)).permute(0, 3, 1, 2)
+                                         for x in inputs(size))
+    gt = torch.from_numpy(np.random.default_rng(1).uniform(0.5, 4.0, (1, 1, *size)).astype(np.float32))
+
+    def infer():
+        with torch.no_grad():
+            model(image, normals, depth, confidence, k)
+
+    optimizer = torch.optim.Adam(model.parameters(), 1e-4)
+
+    def train_step():
+        depths, log_scales = model(image, normals, depth, confidence, k)
+        loss = sum(1.2 ** -(k - i) * ((d - gt).abs() * torch.exp(-u) + u).sum() / (size[0] * size[1])
+                   for i, (d, u) in enumerate(zip(depths, log_scales)))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    def median(fn, n):
+        fn()
+        times = []
+        for _ in range(n):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return statistics.median(times)
+
+    inference = median(infer, repeats)
+    model.train()
+    return inference, median(train_step, max(2, repeats // 2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320))
     parser.add_argument("--k", type=int, default=7, help="IRM steps at inference")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS))
     parser.add_argument("--train-k", type=int, nargs="*", default=[1, 3, 5, 7])
     parser.add_argument("--train-variants", nargs="*", default=["surrogate", "grad"])
+    parser.add_argument("--torch", action="store_true",
+                        help="also time the PyTorch build of the reference (surrogate), same threads")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     size = tuple(args.size)
@@ -101,6 +145,15 @@ def main() -> None:
         compile_s, seconds = bench_inference(irm, size, args.k, args.repeats)
         results["inference"][irm] = {"k": k, "compile_s": compile_s, "ms": 1e3 * seconds}
         print(f"| {irm} | {k} | {compile_s:.1f} | {1e3 * seconds:.0f} |", flush=True)
+    if args.torch:
+        import os
+
+        threads = int(os.environ.get("TORCH_THREADS", os.cpu_count() or 1))
+        inf_s, train_s = bench_torch_reference(size, args.k, args.repeats, threads)
+        results["torch_reference"] = {"k": args.k, "inference_ms": 1e3 * inf_s, "train_step_s": train_s,
+                                      "threads": threads}
+        print(f"| PyTorch reference (surrogate, {threads} threads) | {args.k} | - | {1e3 * inf_s:.0f} |")
+        print(f"PyTorch reference train step (K = {args.k}): {train_s:.2f} s", flush=True)
     if args.train_k:
         print("\n| IRM variant | K | checkpointed | compile s | train step s | peak temp MiB "
               "| args+out MiB |")

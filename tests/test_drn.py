@@ -266,12 +266,12 @@ def test_jit_equals_no_jit(irm):
         np.testing.assert_allclose(eager[key], jitted[key], rtol=1e-4, atol=1e-5)
 
 
-def test_remat_gives_the_same_gradients():
+def test_remat_and_rolled_scan_give_the_same_gradients():
     args = _inputs(1, (32, 32))
     gt = jnp.asarray(np.random.default_rng(0).uniform(0.5, 3.0, (1, 32, 32)), jnp.float32)
     grads = []
-    for remat in (False, True):
-        model = DRN(irm="surrogate", iterations=2, config="tiny", remat=remat)
+    for remat, unroll in ((False, None), (True, None)):  # unrolled without, rolled with remat
+        model = DRN(irm="surrogate", iterations=2, config="tiny", remat=remat, unroll=unroll)
         variables = model.init(jax.random.key(0), *args)
         grads.append(jax.jit(jax.grad(_loss_fn(model, variables)))(variables["params"], args, gt))
     for a, b in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):

@@ -112,9 +112,11 @@ class DRN(nn.Module):
     remat: bool = False  # jax.checkpoint each IRM step: training memory O(1) in K
     solver_steps: int = 4
     axis_name: str | None = None  # pmap axis for synchronised batch statistics
-    # Unrolled scan by default: XLA:CPU runs the backward pass of a rolled scan ~10x slower
-    # here (K = 3 train step: 30 s rolled, 1.8 s unrolled); compile time grows with K instead.
-    unroll: bool | int = True
+    # None: unrolled scan, unless remat. XLA:CPU runs the backward pass of a rolled scan ~10x
+    # slower (K = 3 train step: 30 s rolled, 1.8 s unrolled), but in an unrolled scan XLA undoes
+    # the checkpointing (K = 5 peak temporaries: 294 MiB unrolled with or without remat, 236 MiB
+    # rolled with remat). True = unrolled, an int n = n steps per rolled iteration.
+    unroll: bool | int | None = None
 
     @nn.compact
     def __call__(self, image, normals, depth, confidence, train: bool = False):
@@ -142,7 +144,7 @@ class DRN(nn.Module):
             step = nn.remat(IRMStep) if self.remat else IRMStep
             scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
                            in_axes=(0, nn.broadcast), length=k,
-                           unroll=k if self.unroll is True else max(int(self.unroll), 1))
+                           unroll=_scan_unroll(self.unroll, self.remat))
             _, (h_k, d_k, m_k, costs) = scan(
                 self.irm, cfg.hidden, cfg.head, cfg.mask_head, self.solver_steps, name="update_block"
             )((h0, d0, m0), None, lowres_triangulation(depth, confidence))
@@ -155,6 +157,15 @@ class DRN(nn.Module):
         depths = convex_upsample(merge(ds), merge(ms), UPSAMPLE)
         log_scales = UncertaintyHead(cfg.head, name="depth_output_uncertainty")(merge(hs), image.shape[1:3])
         return {"depth": split(depths), "log_scale": split(log_scales), "irm_cost": costs}
+
+
+def _scan_unroll(unroll: bool | int | None, remat: bool) -> int:
+    """lax.scan's unroll: 0 unrolls fully (True would give 1, i.e. rolled, when K = 1)."""
+    if unroll is None:
+        unroll = not remat
+    if unroll is True:
+        return 0
+    return 1 if unroll is False else max(int(unroll), 1)
 
 
 class UncertaintyHead(nn.Module):
