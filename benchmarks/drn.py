@@ -131,6 +131,8 @@ def main() -> None:
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS))
     parser.add_argument("--train-k", type=int, nargs="*", default=[1, 3, 5, 7])
     parser.add_argument("--train-variants", nargs="*", default=["surrogate", "grad"])
+    parser.add_argument("--checkpointing", nargs="+", default=["no", "yes"], choices=["no", "yes"],
+                        help="train rows without / with jax.checkpoint of the IRM step")
     parser.add_argument("--torch", action="store_true",
                         help="also time the PyTorch build of the reference (surrogate), same threads")
     parser.add_argument("--json", type=Path)
@@ -160,7 +162,7 @@ def main() -> None:
         print("|---|---|---|---|---|---|---|")
     for irm in args.train_variants:
         for k in args.train_k:
-            for remat in (False, True):
+            for remat in [c == "yes" for c in args.checkpointing]:
                 compile_s, seconds, temp, io = bench_train(irm, size, k, remat, max(2, args.repeats // 2))
                 results["train"].append({"irm": irm, "k": k, "remat": remat, "compile_s": compile_s,
                                          "s": seconds, "temp_mib": temp, "io_mib": io})

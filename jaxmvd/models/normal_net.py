@@ -1,4 +1,4 @@
-"""A small learned RGB -> surface-normal network (a U-Net, ~0.5 M parameters).
+"""A small learned RGB -> surface-normal network (a U-Net, 0.7 M parameters).
 
 The reference takes normals from a 99.5 M-parameter DORN whose weights are not released
 (REFERENCE §4); this one is trained here on normals of ground-truth depth
