@@ -274,8 +274,11 @@ def test_remat_and_rolled_scan_give_the_same_gradients():
         model = DRN(irm="surrogate", iterations=2, config="tiny", remat=remat, unroll=unroll)
         variables = model.init(jax.random.key(0), *args)
         grads.append(jax.jit(jax.grad(_loss_fn(model, variables)))(variables["params"], args, gt))
+    # Conv biases in front of BN have a zero true gradient (float noise ~1e-9): the tolerance
+    # is relative to the largest gradient of all, not per leaf.
+    scale = max(float(np.abs(a).max()) for a in jax.tree_util.tree_leaves(grads[0]))
     for a, b in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(grads[1])):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale)
 
 
 # --- loss -----------------------------------------------------------------------------------------
