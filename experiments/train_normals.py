@@ -33,7 +33,7 @@ SEQUENCES = {
     "embedded": (EMBEDDED_SAMPLE, (-2, -1, 1, 2)),
     "hololens_dvmvs": (SHARED / "hololens_dvmvs", (-2, -1, 1, 2)),
     "7scenes_redkitchen": (SHARED / "7scenes_redkitchen", (-6, -3, 3, 6)),
-    "scannet_scene0000": (SHARED / "scannet_scene0000", (-4, -2, 2, 4)),
+    "scannet_scene0707_00": (SHARED / "scannet_scene0707_00", (-4, -2, 2, 4)),
 }
 
 
@@ -68,7 +68,7 @@ def main() -> None:
     args = parser.parse_args()
     size = tuple(args.size)
 
-    names = ["hololens_dvmvs", "7scenes_redkitchen", "scannet_scene0000"] if args.shared else ["embedded"]
+    names = ["hololens_dvmvs", "7scenes_redkitchen", "scannet_scene0707_00"] if args.shared else ["embedded"]
     data = {name: load(name, size, args.stride) for name in names if SEQUENCES[name][0].exists()}
     images = np.stack([x[0] for d in data.values() for x in d[2]]).astype(np.float32)
     targets = np.stack([x[1] for d in data.values() for x in d[2]])
