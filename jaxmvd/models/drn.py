@@ -23,6 +23,7 @@ import numpy as np
 from jaxmvd.models.irm import VARIANTS, Head, IRMStep
 from jaxmvd.models.layers import Conv, batch_norm, convex_upsample, resize_align_corners, resize_bilinear
 from jaxmvd.models.resnet import ResNetPyramid
+from jaxmvd.models.weights import import_state_dict
 
 
 @dataclass(frozen=True)
@@ -259,40 +260,10 @@ def from_reference_state_dict(state_dict: Mapping) -> dict:
     (REFERENCE §3.12; a `module.` prefix is stripped). Conv kernels OIHW -> HWIO; BN running
     statistics go to `batch_stats`. Strict: an unknown, missing or misshapen entry raises,
     naming it."""
-    template = variable_shapes("surrogate")
-    expected = {
-        (col,) + tuple(k.key for k in path): leaf
-        for col in template
-        for path, leaf in jax.tree_util.tree_flatten_with_path(template[col])[0]
-    }
-    out: dict = {}
-    seen: dict[tuple, str] = {}
-    for key, value in state_dict.items():
-        key = key.removeprefix("module.")
-        target = _reference_target(key)
-        if target is None:
-            continue
-        col, path, leaf = target
-        full = (col,) + path + (leaf,)
-        if full not in expected:
-            raise KeyError(f"reference DRN key {key!r} maps to {'/'.join(full)}, which DRN does not have")
-        if full in seen:
-            raise KeyError(f"reference DRN keys {seen[full]!r} and {key!r} map to the same variable")
-        value = np.asarray(value.detach().cpu().numpy() if hasattr(value, "detach") else value, np.float32)
-        if leaf == "kernel":
-            value = np.transpose(value, (2, 3, 1, 0))  # OIHW -> HWIO
-        if value.shape != expected[full].shape:
-            raise ValueError(f"reference DRN key {key!r}: shape {value.shape} (as HWIO) does not fit "
-                             f"{'/'.join(full)} {expected[full].shape}")
-        node = out
-        for p in full[:-1]:
-            node = node.setdefault(p, {})
-        node[full[-1]] = jnp.asarray(value)
-        seen[full] = key
-    missing = sorted("/".join(k) for k in set(expected) - set(seen))
-    if missing:
-        raise KeyError(f"reference state dict lacks {len(missing)} DRN entries, e.g. {missing[:5]}")
-    return out
+    def target(key):
+        return _reference_target(key.removeprefix("module."))
+
+    return import_state_dict(state_dict, target, variable_shapes("surrogate"), "DRN")
 
 
 def load_reference_checkpoint(path) -> dict:

@@ -19,6 +19,7 @@ import numpy as np
 
 from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
 from jaxmvd.models.layers import Conv, convex_upsample, instance_norm, resize_align_corners
+from jaxmvd.models.weights import import_state_dict
 
 
 @dataclass(frozen=True)
@@ -397,36 +398,7 @@ def from_torch_state_dict(state_dict: Mapping, variant: str = "large") -> dict:
           if not k.endswith("num_batches_tracked") else v for k, v in state_dict.items()}
     if any(k.removeprefix("module.").startswith(("fnet.", "cnet.")) for k in sd):
         sd = princeton_to_torchvision(sd)
-    template = variable_shapes(variant)
-    flat_expected = {
-        (col,) + tuple(k.key for k in path): leaf
-        for col in template
-        for path, leaf in jax.tree_util.tree_flatten_with_path(template[col])[0]
-    }
-    out: dict = {}
-    seen = set()
-    for key, value in sd.items():
-        target = _torchvision_target(key)
-        if target is None:
-            continue
-        col, path, leaf = target
-        full = (col,) + path + (leaf,)
-        if full not in flat_expected:
-            raise KeyError(f"state-dict key {key!r} has no place in RAFT({variant!r}) (-> {'/'.join(full)})")
-        if leaf == "kernel":
-            value = np.transpose(value, (2, 3, 1, 0))  # OIHW -> HWIO
-        expected = flat_expected[full].shape
-        if value.shape != expected:
-            raise ValueError(f"{key}: shape {value.shape} does not fit {'/'.join(full)} {expected}")
-        node = out
-        for p in full[:-1]:
-            node = node.setdefault(p, {})
-        node[full[-1]] = jnp.asarray(value)
-        seen.add(full)
-    missing = sorted("/".join(k) for k in set(flat_expected) - seen)
-    if missing:
-        raise KeyError(f"state dict lacks {len(missing)} RAFT({variant!r}) entries, e.g. {missing[:5]}")
-    return out
+    return import_state_dict(sd, _torchvision_target, variable_shapes(variant), f"RAFT({variant!r})")
 
 
 def load_pth_state_dict(path) -> dict[str, np.ndarray]:
