@@ -114,9 +114,9 @@ class DRN(nn.Module):
     solver_steps: int = 4
     axis_name: str | None = None  # pmap axis for synchronised batch statistics
     # None: unrolled scan, unless remat. XLA:CPU runs the backward pass of a rolled scan ~10x
-    # slower (K = 3 train step: 30 s rolled, 1.8 s unrolled), but in an unrolled scan XLA undoes
-    # the checkpointing (K = 5 peak temporaries: 294 MiB unrolled with or without remat, 236 MiB
-    # rolled with remat). True = unrolled, an int n = n steps per rolled iteration.
+    # slower (K = 3 loss gradient: 30 s rolled, 1.8 s unrolled), but in an unrolled scan XLA undoes
+    # the checkpointing (K = 5 peak temporaries: 294 / 302 MiB unrolled without / with remat,
+    # 236 MiB rolled with remat). True = unrolled, an int n = n steps per rolled iteration.
     unroll: bool | int | None = None
 
     @nn.compact
