@@ -16,18 +16,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxmvd.data import EMBEDDED_SAMPLE, open_sequence  # noqa: E402
+from experiments.sequences import SEQUENCES  # noqa: E402
+from jaxmvd.data import open_sequence  # noqa: E402
 from jaxmvd.evaluation import evaluate_triangulation, spread_keyframes  # noqa: E402
 from jaxmvd.evaluation.report import triangulation_figure, triangulation_table  # noqa: E402
-
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-# Fixed offsets per sequence, in file indices: the HoloLens files are already ~8 cm apart, the
-# 7-Scenes files are every 2nd Kinect frame (so -6 here is -12 original frames, ~0.4 s).
-SEQUENCES = {
-    "embedded": (EMBEDDED_SAMPLE, (-2, -1, 1, 2)),
-    "hololens_dvmvs": (SHARED / "hololens_dvmvs", (-2, -1, 1, 2)),
-    "7scenes_redkitchen": (SHARED / "7scenes_redkitchen", (-6, -3, 3, 6)),
-}
 
 
 def main() -> None:

@@ -20,21 +20,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxmvd.data import EMBEDDED_SAMPLE, build_sample, open_sequence  # noqa: E402
+from experiments.sequences import SEQUENCES  # noqa: E402
+from jaxmvd.data import build_sample, open_sequence  # noqa: E402
 from jaxmvd.data.sample import prepare_frame  # noqa: E402
 from jaxmvd.evaluation import flows_for  # noqa: E402
-from jaxmvd.geometry import normals_from_depth, triangulate  # noqa: E402
+from jaxmvd.geometry import normals_from_depth, select_frames, triangulate  # noqa: E402
 from jaxmvd.train.normals import evaluate_normals, normal_targets, train_normal_net  # noqa: E402
-
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-SEQUENCES = {
-    "embedded": (EMBEDDED_SAMPLE, (-2, -1, 1, 2)),
-    "hololens_dvmvs": (SHARED / "hololens_dvmvs", (-2, -1, 1, 2)),
-    "7scenes_redkitchen": (SHARED / "7scenes_redkitchen", (-6, -3, 3, 6)),
-    "scannet_scene0707_00": (SHARED / "scannet_scene0707_00", (-4, -2, 2, 4)),
-}
 
 
 def load(name: str, size, stride: int):
@@ -49,10 +43,12 @@ def load(name: str, size, stride: int):
     return seq, offsets, train, test
 
 
+_triangulate = jax.jit(triangulate)
+
+
 def triangulated_normals(seq, ref: int, offsets, size):
-    views = [ref + o if 0 <= ref + o < len(seq) else ref - o for o in offsets]
-    sample = build_sample(seq, ref, views, size)
-    tri = triangulate(jnp.asarray(flows_for(sample, "dis")), sample["K"], sample["rel_poses"])
+    sample = build_sample(seq, ref, select_frames(seq.cam_to_world, ref, "fixed", offsets), size)
+    tri = _triangulate(jnp.asarray(flows_for(sample, "dis")), sample["K"], sample["rel_poses"])
     return np.asarray(normals_from_depth(tri.depth, jnp.asarray(sample["K"])))
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence as SequenceT
 from typing import Any
 
 import flax.struct
@@ -95,5 +94,5 @@ def evaluate_normals(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
             **{f"<{t}": float(100 * np.mean(err < t)) for t in (11.25, 22.5, 30.0)}}
 
 
-__all__: SequenceT[str] = ["NormalTrainState", "evaluate_normals", "init_normal_state",
-                           "make_normal_train_step", "normal_targets", "train_normal_net"]
+__all__ = ["NormalTrainState", "evaluate_normals", "init_normal_state", "make_normal_train_step",
+           "normal_targets", "train_normal_net"]
