@@ -11,6 +11,64 @@ import jax.numpy as jnp
 _torch_default = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
 
+def _torch_bias_init(fan_in: int) -> nn.initializers.Initializer:
+    bound = 1.0 / jnp.sqrt(fan_in)
+
+    def init(key, shape, dtype=jnp.float32):
+        return nn.initializers.uniform(2 * bound)(key, shape, dtype) - bound
+
+    return init
+
+
+def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+              dimension_numbers=None, feature_group_count=1, precision=None):
+    """`lax.conv_general_dilated` for NHWC x HWIO, with two exact rewrites that XLA:CPU runs
+    faster (benchmarks/raft.py): a 1x1 convolution is a matrix product (on the strided
+    pixels), and an output count above 16 that is not a multiple of 16 is computed as the next
+    multiple with zero filters and sliced (256 -> 126 at 30x40: 7.1 -> 5.8 ms)."""
+    kh, kw, _, co = rhs.shape
+    plain = feature_group_count == 1 and all(
+        d is None or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
+    if plain and (kh, kw) == (1, 1) and tuple(map(tuple, padding)) == ((0, 0), (0, 0)):
+        sy, sx = window_strides
+        return jnp.einsum("bhwc,co->bhwo", lhs[:, ::sy, ::sx], rhs[0, 0], precision=precision)
+    extra = -co % 16 if co > 16 else 0
+    if extra:
+        rhs = jnp.pad(rhs, ((0, 0), (0, 0), (0, 0), (0, extra)))
+    y = jax.lax.conv_general_dilated(
+        lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+        dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
+        precision=precision)
+    return y[..., :co] if extra else y
+
+
+def conv2d(x, kernel, bias=None, stride: int = 1, padding: tuple[int, int] | None = None):
+    """Functional NHWC convolution with PyTorch's symmetric padding (k // 2 by default)."""
+    kh, kw = kernel.shape[:2]
+    ph, pw = (kh // 2, kw // 2) if padding is None else padding
+    y = fast_conv(x, kernel, (stride, stride), ((ph, ph), (pw, pw)),
+                  dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y if bias is None else y + bias.reshape(1, 1, 1, -1)
+
+
+class ConvWeights(nn.Module):
+    """A convolution's kernel (HWIO) and bias, initialised as PyTorch's, for layers that apply
+    slices of one kernel to parts of their input."""
+
+    features: int
+    kernel_size: tuple[int, int]
+    in_features: int
+
+    def setup(self):
+        fan_in = self.kernel_size[0] * self.kernel_size[1] * self.in_features
+        self.kernel = self.param("kernel", _torch_default,
+                                 (*self.kernel_size, self.in_features, self.features))
+        self.bias = self.param("bias", _torch_bias_init(fan_in), (self.features,))
+
+    def __call__(self):
+        return self.kernel, self.bias
+
+
 class Conv(nn.Module):
     """2-D convolution with PyTorch's symmetric padding (k // 2 by default) and bias.
 
@@ -32,13 +90,10 @@ class Conv(nn.Module):
             ph, pw = kh // 2, kw // 2
         else:
             ph, pw = (self.padding, self.padding) if isinstance(self.padding, int) else self.padding
-        fan_in = kh * kw * x.shape[-1]
-        bound = 1.0 / jnp.sqrt(fan_in)
         return nn.Conv(
             self.features, (kh, kw), strides=self.stride, padding=((ph, ph), (pw, pw)),
             use_bias=self.use_bias, kernel_init=self.kernel_init,
-            bias_init=lambda key, shape, dtype=jnp.float32: nn.initializers.uniform(2 * bound)(
-                key, shape, dtype) - bound,
+            bias_init=_torch_bias_init(kh * kw * x.shape[-1]), conv_general_dilated=fast_conv,
         )(x)
 
 

@@ -2,7 +2,7 @@
 `raft_large` / `raft_small` and princeton-vl/RAFT (REFERENCE §2.2).
 
 NHWC; images in [0, 255], mapped to [-1, 1] inside. The iterations are one `nn.scan` over
-`RAFTStep`; coordinates are detached at the start of every step, as the original.
+`UpdateBlock`; coordinates are detached at the start of every step, as the original.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
-from jaxmvd.models.layers import Conv, convex_upsample, instance_norm, resize_align_corners
+from jaxmvd.models.layers import (Conv, ConvWeights, conv2d, convex_upsample, instance_norm,
+                                  resize_align_corners)
 from jaxmvd.models.weights import import_state_dict
 
 
@@ -114,15 +115,40 @@ class Encoder(nn.Module):
 
 
 class ConvGRU(nn.Module):
+    """The original's ConvGRU on x = [context, motion], with the context's share of each gate
+    computed once per flow estimate (`context_terms`) instead of once per iteration.
+
+    A convolution is linear in its input channels, so conv([h, ctx, m]) = conv_h,m([h, m]) +
+    conv_ctx(ctx): the kernels are the original's [h, context, motion] ones, sliced.
+    """
+
     hidden: int
     kernel: tuple[int, int]
+    context: int
+    motion: int
 
-    @nn.compact
-    def __call__(self, h, x):
-        hx = jnp.concatenate([h, x], axis=-1)
-        z = nn.sigmoid(Conv(self.hidden, self.kernel, name="convz")(hx))
-        r = nn.sigmoid(Conv(self.hidden, self.kernel, name="convr")(hx))
-        q = jnp.tanh(Conv(self.hidden, self.kernel, name="convq")(jnp.concatenate([r * h, x], axis=-1)))
+    def setup(self):
+        fan = self.hidden + self.context + self.motion
+        self.convz = ConvWeights(self.hidden, self.kernel, fan)
+        self.convr = ConvWeights(self.hidden, self.kernel, fan)
+        self.convq = ConvWeights(self.hidden, self.kernel, fan)
+
+    def context_terms(self, context):
+        """Per gate: (kernel over [h, motion], bias + context term), loop-invariant."""
+        h, c = self.hidden, self.context
+        terms = []
+        for conv in (self.convz, self.convr, self.convq):
+            kernel, bias = conv()
+            own = jnp.concatenate([kernel[:, :, :h], kernel[:, :, h + c:]], axis=2)
+            terms.append((own, conv2d(context, kernel[:, :, h:h + c], bias)))
+        return tuple(terms)
+
+    def __call__(self, h, motion, terms):
+        (kz, cz), (kr, cr), (kq, cq) = terms
+        hm = jnp.concatenate([h, motion], axis=-1)
+        z = nn.sigmoid(conv2d(hm, kz) + cz)
+        r = nn.sigmoid(conv2d(hm, kr) + cr)
+        q = jnp.tanh(conv2d(jnp.concatenate([r * h, motion], axis=-1), kq) + cq)
         return (1 - z) * h + z * q
 
 
@@ -153,15 +179,27 @@ def bilinear_upsample_flow(flow, factor: int = 8):
     return factor * resize_align_corners(flow, (h * factor, w * factor))
 
 
-class RAFTStep(nn.Module):
-    """One refinement iteration; scanned over with the parameters shared. With `collect`, it
-    emits (hidden, flow) of every iteration for upsampling; inference upsamples only the last."""
+class UpdateBlock(nn.Module):
+    """Motion encoder, ConvGRU(s) and flow head. `context_terms` runs once per flow estimate;
+    `__call__` is one refinement iteration, scanned over with the parameters shared. With
+    `collect`, it emits (hidden, flow) of every iteration for upsampling; inference upsamples
+    only the last."""
 
     config: RAFTConfig
     collect: bool = False
 
-    @nn.compact
-    def __call__(self, carry, _, context, pyramid, coords0):
+    def setup(self):
+        cfg = self.config
+        self.motion_encoder = MotionEncoder(cfg.corr_layers, cfg.flow_layers, cfg.motion_out)
+        context = cfg.context_layers[-1] - cfg.hidden  # the context encoder's rest after h0
+        self.grus = tuple(ConvGRU(cfg.hidden, k, context, cfg.motion_out) for k in cfg.gru_kernels)
+        self.flow_head_conv1 = Conv(cfg.head_hidden, 3)
+        self.flow_head_conv2 = Conv(2, 3)
+
+    def context_terms(self, context):
+        return tuple(gru.context_terms(context) for gru in self.grus)
+
+    def __call__(self, carry, _, terms, pyramid, coords0):
         cfg = self.config
         hidden, coords1 = carry
         # The original detaches the coordinates at the start of every iteration: each update
@@ -169,13 +207,10 @@ class RAFTStep(nn.Module):
         coords1 = jax.lax.stop_gradient(coords1)
         corr = lookup(pyramid, coords1, cfg.radius)
         flow = coords1 - coords0
-        motion = MotionEncoder(cfg.corr_layers, cfg.flow_layers, cfg.motion_out,
-                               name="motion_encoder")(flow, corr)
-        x = jnp.concatenate([context, motion], axis=-1)
-        for i, kernel in enumerate(cfg.gru_kernels, 1):
-            hidden = ConvGRU(cfg.hidden, kernel, name=f"gru{i}")(hidden, x)
-        head = nn.relu(Conv(cfg.head_hidden, 3, name="flow_head_conv1")(hidden))
-        delta = Conv(2, 3, name="flow_head_conv2")(head)
+        motion = self.motion_encoder(flow, corr)
+        for gru, gru_terms in zip(self.grus, terms):
+            hidden = gru(hidden, motion, gru_terms)
+        delta = self.flow_head_conv2(nn.relu(self.flow_head_conv1(hidden)))
         coords1 = coords1 + delta
         return (hidden, coords1), ((hidden, coords1 - coords0) if self.collect else None)
 
@@ -224,12 +259,14 @@ class RAFT(nn.Module):
                                       jnp.arange(h8, dtype=jnp.float32), indexing="xy"), axis=-1)
         coords0 = jnp.broadcast_to(grid, (b, h8, w8, 2))
         coords1 = coords0 if flow_init is None else coords0 + flow_init
+        update = UpdateBlock(cfg, collect=train, name="update")
+        terms = update.context_terms(context)
         scan = nn.scan(
-            RAFTStep, variable_broadcast="params", split_rngs={"params": False},
+            lambda block, carry, x, *static: block(carry, x, *static),
+            variable_broadcast="params", split_rngs={"params": False},
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast), length=iters,
         )
-        (hidden, coords1), collected = scan(cfg, collect=train, name="update")(
-            (hidden, coords1), None, context, pyramid, coords0)
+        (hidden, coords1), collected = scan(update, (hidden, coords1), None, terms, pyramid, coords0)
         upsample = Upsampler(cfg.convex_mask, name="upsampler")
         if not train:
             # The original upsamples after every iteration; only the last one is returned, so
@@ -363,7 +400,9 @@ def _torchvision_target(key: str) -> tuple[str, tuple[str, ...], str] | None:
         if rest[0] == "motion_encoder":
             path = ("update", "motion_encoder", rest[1])
         elif rest[0] == "recurrent_block":
-            path = ("update", "gru" + rest[1].removeprefix("convgru"), rest[2])
+            # ConvGRU holds its kernels as ConvWeights (no Conv_0 level): grus_0, grus_1.
+            gru = int(rest[1].removeprefix("convgru")) - 1
+            return "params", ("update", f"grus_{gru}", rest[2]), {"weight": "kernel", "bias": "bias"}[leaf]
         elif rest[0] == "flow_head":
             path = ("update", f"flow_head_{rest[1]}")
         else:
