@@ -118,9 +118,9 @@ class ConvGRU(nn.Module):
     """The original's ConvGRU on x = [context, motion], with the context's share of each gate
     computed once per flow estimate (`context_terms`) instead of once per iteration.
 
-    A convolution is linear in its input channels, so conv([h, ctx, m]) = conv_h,m([h, m]) +
-    conv_ctx(ctx): the kernels are the original's [h, context, motion] ones, sliced.
-    """
+    A convolution is linear in its input channels, so conv([h, ctx, m]) = conv_h(h) +
+    conv_ctx(ctx) + conv_m(m): the kernels are the original's [h, context, motion] ones,
+    sliced (the state-dict layout is unchanged)."""
 
     hidden: int
     kernel: tuple[int, int]
@@ -134,21 +134,24 @@ class ConvGRU(nn.Module):
         self.convq = ConvWeights(self.hidden, self.kernel, fan)
 
     def context_terms(self, context):
-        """Per gate: (kernel over [h, motion], bias + context term), loop-invariant."""
+        """Loop-invariant parts: the context's share of each gate (with its bias), and the
+        kernels regrouped by input, [h -> z, r], [motion -> z, r, q] and [r * h -> q], so that
+        each iteration runs three convolutions on its own inputs and no concatenation."""
         h, c = self.hidden, self.context
-        terms = []
-        for conv in (self.convz, self.convr, self.convq):
-            kernel, bias = conv()
-            own = jnp.concatenate([kernel[:, :, :h], kernel[:, :, h + c:]], axis=2)
-            terms.append((own, conv2d(context, kernel[:, :, h:h + c], bias)))
-        return tuple(terms)
+        (kz, bz), (kr, br), (kq, bq) = self.convz(), self.convr(), self.convq()
+        hidden_zr = jnp.concatenate([kz[:, :, :h], kr[:, :, :h]], axis=3)
+        motion_zrq = jnp.concatenate([k[:, :, h + c:] for k in (kz, kr, kq)], axis=3)
+        context_zrq = conv2d(context, jnp.concatenate([k[:, :, h:h + c] for k in (kz, kr, kq)], axis=3),
+                             jnp.concatenate([bz, br, bq]))
+        return hidden_zr, motion_zrq, kq[:, :, :h], context_zrq
 
     def __call__(self, h, motion, terms):
-        (kz, cz), (kr, cr), (kq, cq) = terms
-        hm = jnp.concatenate([h, motion], axis=-1)
-        z = nn.sigmoid(conv2d(hm, kz) + cz)
-        r = nn.sigmoid(conv2d(hm, kr) + cr)
-        q = jnp.tanh(conv2d(jnp.concatenate([r * h, motion], axis=-1), kq) + cq)
+        hidden_zr, motion_zrq, hidden_q, context_zrq = terms
+        n = self.hidden
+        x = conv2d(motion, motion_zrq) + context_zrq
+        zr = conv2d(h, hidden_zr) + x[..., : 2 * n]
+        z, r = nn.sigmoid(zr[..., :n]), nn.sigmoid(zr[..., n:])
+        q = jnp.tanh(conv2d(r * h, hidden_q) + x[..., 2 * n:])
         return (1 - z) * h + z * q
 
 
