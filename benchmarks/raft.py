@@ -1,6 +1,6 @@
 """RAFT inference time per image pair: jaxmvd (jitted) vs torchvision, plus OpenCV DIS.
 
-    python benchmarks/raft.py [--repeats 5] [--size 240 320] [--memory]
+    python benchmarks/raft.py [--repeats 7] [--size 240 320] [--memory]
 
 Same random weights for both (torchvision weights=None, converted with from_torch_state_dict),
 12 iterations, batch 1, the same thread count for XLA and torch. Prints a table with medians
