@@ -1,0 +1,69 @@
+"""Exact rewrites that make the networks faster: they must give the plain formulas' numbers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmvd.models.layers import conv2d, fast_conv
+from jaxmvd.models.raft import ConvGRU
+
+
+def _lax_conv(x, k, stride, pad):
+    return jax.lax.conv_general_dilated(x, k, (stride, stride), pad,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@pytest.mark.parametrize("kernel,cout,stride,size", [
+    ((1, 1), 24, 1, (6, 8)),    # 1x1 -> matrix product
+    ((1, 1), 24, 2, (7, 9)),    # strided 1x1 on odd sizes -> product on the strided pixels
+    ((3, 3), 126, 1, (6, 8)),   # 126 outputs computed as 128 and sliced
+    ((3, 3), 2, 1, (6, 8)),     # few outputs: left as they are
+    ((1, 5), 32, 1, (6, 8)),
+    ((3, 3), 20, 2, (7, 9)),
+])
+def test_fast_conv_equals_lax_conv_with_gradients(kernel, cout, stride, size):
+    kx, kk, kg = jax.random.split(jax.random.key(0), 3)
+    x = jax.random.normal(kx, (2, *size, 5))
+    k = jax.random.normal(kk, (*kernel, 5, cout))
+    pad = ((kernel[0] // 2,) * 2, (kernel[1] // 2,) * 2)
+    ref = _lax_conv(x, k, stride, pad)
+    out = fast_conv(x, k, (stride, stride), pad, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+    probe = jax.random.normal(kg, ref.shape)
+
+    def loss(f):
+        return lambda x, k: jnp.sum(probe * f(x, k))
+
+    g_ref = jax.grad(loss(lambda x, k: _lax_conv(x, k, stride, pad)), argnums=(0, 1))(x, k)
+    g_out = jax.grad(loss(lambda x, k: fast_conv(x, k, (stride, stride), pad,
+                                                 dimension_numbers=("NHWC", "HWIO", "NHWC"))),
+                     argnums=(0, 1))(x, k)
+    for a, b in zip(g_out, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel", [(1, 5), (5, 1), (3, 3)])
+def test_gru_with_precomputed_context_equals_the_original_formula(kernel):
+    """RAFT's ConvGRU: z, r, q = conv([h, context, motion]) as the original, against the
+    rewrite with the context term computed once and the kernels regrouped by input."""
+    hidden, context, motion = 8, 6, 10
+    keys = jax.random.split(jax.random.key(1), 4)
+    h = jnp.tanh(jax.random.normal(keys[0], (1, 7, 9, hidden)))
+    ctx = jax.random.normal(keys[1], (1, 7, 9, context))
+    m = jax.random.normal(keys[2], (1, 7, 9, motion))
+    gru = ConvGRU(hidden, kernel, context, motion)
+    variables = gru.init(keys[3], ctx, method=ConvGRU.context_terms)  # creates every kernel
+    p = variables["params"]
+    terms = gru.apply(variables, ctx, method=ConvGRU.context_terms)
+    out = gru.apply(variables, h, m, terms)
+
+    def conv(x, name):
+        return conv2d(x, p[name]["kernel"], p[name]["bias"])
+
+    hx = jnp.concatenate([h, ctx, m], axis=-1)
+    z = jax.nn.sigmoid(conv(hx, "convz"))
+    r = jax.nn.sigmoid(conv(hx, "convr"))
+    q = jnp.tanh(conv(jnp.concatenate([r * h, ctx, m], axis=-1), "convq"))
+    np.testing.assert_allclose(out, (1 - z) * h + z * q, rtol=1e-5, atol=1e-6)
