@@ -18,8 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
-from jaxmvd.models.layers import (Conv, ConvWeights, conv2d, convex_upsample, instance_norm,
-                                  resize_align_corners)
+from jaxmvd.models.layers import (
+    Conv,
+    ConvWeights,
+    conv2d,
+    convex_upsample,
+    instance_norm,
+    resize_align_corners,
+)
 from jaxmvd.models.weights import import_state_dict
 
 
@@ -148,10 +154,10 @@ class ConvGRU(nn.Module):
     def __call__(self, h, motion, terms):
         hidden_zr, motion_zrq, hidden_q, context_zrq = terms
         n = self.hidden
-        x = conv2d(motion, motion_zrq) + context_zrq
-        zr = conv2d(h, hidden_zr) + x[..., : 2 * n]
+        from_x = conv2d(motion, motion_zrq) + context_zrq  # the x = [context, motion] share
+        zr = conv2d(h, hidden_zr) + from_x[..., : 2 * n]
         z, r = nn.sigmoid(zr[..., :n]), nn.sigmoid(zr[..., n:])
-        q = jnp.tanh(conv2d(r * h, hidden_q) + x[..., 2 * n:])
+        q = jnp.tanh(conv2d(r * h, hidden_q) + from_x[..., 2 * n:])
         return (1 - z) * h + z * q
 
 
