@@ -32,7 +32,7 @@ def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation
     if plain and (kh, kw) == (1, 1) and tuple(map(tuple, padding)) == ((0, 0), (0, 0)):
         sy, sx = window_strides
         return jnp.einsum("bhwc,co->bhwo", lhs[:, ::sy, ::sx], rhs[0, 0], precision=precision)
-    extra = -co % 16 if co > 16 else 0
+    extra = -co % 16 if plain and co > 16 else 0  # grouped convs need co divisible by groups
     if extra:
         rhs = jnp.pad(rhs, ((0, 0), (0, 0), (0, 0), (0, extra)))
     y = jax.lax.conv_general_dilated(
