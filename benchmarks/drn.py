@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from jaxmvd.models import DRN  # noqa: E402
 from jaxmvd.models.irm import VARIANTS  # noqa: E402
-from jaxmvd.train.drn import drn_optimizer, init_drn_state, make_drn_train_step  # noqa: E402
+from jaxmvd.train import create_train_state, drn_optimizer, make_drn_train_step  # noqa: E402
 
 MIB = 2.0 ** 20
 
@@ -66,10 +66,11 @@ def bench_train(irm, size, k, remat, repeats):
     model = DRN(irm=irm, iterations=k, remat=remat)
     image, normals, depth, confidence = inputs(size)
     gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (1, *size)), jnp.float32)
-    batch = {"image": image, "normals": normals, "depth": depth, "confidence": confidence, "gt": gt}
+    batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": confidence,
+             "gt_depth": gt}
     variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, confidence)
     optimizer = drn_optimizer()
-    state = init_drn_state(variables, optimizer)
+    state = create_train_state(variables, optimizer)
     step = make_drn_train_step(model, optimizer, donate=False)  # state reused across repeats
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()

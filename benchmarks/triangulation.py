@@ -32,7 +32,7 @@ def main() -> None:
     seq = SyntheticSequence(num_frames=args.views + 1, size=tuple(args.size), seed=0)
     sample = build_sample(seq, 0, list(range(1, args.views + 1)), tuple(args.size))
     K, rel = jnp.asarray(sample["K"]), jnp.asarray(sample["rel_poses"])
-    flows = jax.vmap(flow_from_depth, in_axes=(None, None, 0))(jnp.asarray(sample["depth"]), K, rel)
+    flows = jax.vmap(flow_from_depth, in_axes=(None, None, 0))(jnp.asarray(sample["gt_depth"]), K, rel)
     flows = flows + jax.random.normal(jax.random.key(0), flows.shape)
 
     fn = jax.jit(triangulate)

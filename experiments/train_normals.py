@@ -13,26 +13,21 @@ table and a figure to --out.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
-from experiments.sequences import SEQUENCES  # noqa: E402
-from jaxmvd.data import build_sample, open_sequence  # noqa: E402
-from jaxmvd.data.sample import prepare_frame  # noqa: E402
-from jaxmvd.evaluation import flows_for  # noqa: E402
-from jaxmvd.geometry import normals_from_depth, select_frames, triangulate  # noqa: E402
-from jaxmvd.train.normals import evaluate_normals, normal_targets, train_normal_net  # noqa: E402
+from jaxmvd.data import build_sample, open_sequence
+from jaxmvd.data.catalog import resolve_sequence, shared_data_dir
+from jaxmvd.data.sample import prepare_frame
+from jaxmvd.geometry import normals_from_depth, select_frames
+from jaxmvd.pipeline import compute_flows, triangulate_sample
+from jaxmvd.train.normals import evaluate_normals, normal_targets, train_normal_net
 
 
 def load(name: str, size, stride: int):
-    path, offsets = SEQUENCES[name]
+    path, offsets = resolve_sequence(name)
     seq = open_sequence(path)
     split = int(0.75 * len(seq))
     train, test = [], []
@@ -43,12 +38,9 @@ def load(name: str, size, stride: int):
     return seq, offsets, train, test
 
 
-_triangulate = jax.jit(triangulate)
-
-
 def triangulated_normals(seq, ref: int, offsets, size):
     sample = build_sample(seq, ref, select_frames(seq.cam_to_world, ref, "fixed", offsets), size)
-    tri = _triangulate(jnp.asarray(flows_for(sample, "dis")), sample["K"], sample["rel_poses"])
+    tri = triangulate_sample(sample, *compute_flows(sample, "dis"))
     return np.asarray(normals_from_depth(tri.depth, jnp.asarray(sample["K"])))
 
 
@@ -65,7 +57,8 @@ def main() -> None:
     size = tuple(args.size)
 
     names = ["hololens_dvmvs", "7scenes_redkitchen", "scannet_scene0707_00"] if args.shared else ["embedded"]
-    data = {name: load(name, size, args.stride) for name in names if SEQUENCES[name][0].exists()}
+    data = {name: load(name, size, args.stride) for name in names
+            if name == "embedded" or (shared_data_dir() / name).is_dir()}
     images = np.stack([x[0] for d in data.values() for x in d[2]]).astype(np.float32)
     targets = np.stack([x[1] for d in data.values() for x in d[2]])
     print(f"training on {len(images)} frames of {', '.join(data)} at {size[0]}x{size[1]}, {args.steps} steps")

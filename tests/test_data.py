@@ -83,9 +83,10 @@ def test_7scenes_split_subfolders(tmp_path):
 
 def test_embedded_sample():
     seq = open_sequence(EMBEDDED_SAMPLE)
-    assert seq.format == "dvmvs" and len(seq) == 30
+    assert seq.format == "dvmvs" and len(seq) == 200
     assert (EMBEDDED_SAMPLE / "LICENSE").is_file()
-    _check_frame(seq[29])
+    _check_frame(seq[199])
+    assert seq[0].image.shape == (240, 320, 3)
 
 
 def test_sample_builder_keys_and_shapes(synthetic):
@@ -93,7 +94,7 @@ def test_sample_builder_keys_and_shapes(synthetic):
     sample = build_sample(synthetic, 4, neighbours, (48, 64))
     assert set(sample) == set(SAMPLE_KEYS)
     assert sample["images"].shape == (5, 48, 64, 3) and sample["images"].dtype == np.float32
-    assert sample["rel_poses"].shape == (4, 4, 4) and sample["depth"].shape == (48, 64)
+    assert sample["rel_poses"].shape == (4, 4, 4) and sample["gt_depth"].shape == (48, 64)
     assert sample["K"][0, 0] == pytest.approx(synthetic.K[0, 0] / 2)
     np.testing.assert_array_equal(sample["frame_indices"], [4, 2, 3, 5, 6])
     np.testing.assert_allclose(

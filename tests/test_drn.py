@@ -300,14 +300,14 @@ def test_refinement_loss_hand_computed():
 
 
 def test_train_step_lowers_the_loss():
-    from jaxmvd.train import drn_optimizer, init_drn_state, make_drn_train_step
+    from jaxmvd.train import create_train_state, drn_optimizer, make_drn_train_step
 
     model = DRN(irm="surrogate", iterations=2, config="tiny")
     image, normals, depth, conf = _inputs(2, (32, 32))
     gt = jnp.where(depth[..., 0] > 0, depth[..., 0] * 1.1, 1.5)
-    batch = {"image": image, "normals": normals, "depth": depth, "confidence": conf, "gt": gt}
+    batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": conf, "gt_depth": gt}
     optimizer = drn_optimizer(1e-3)
-    state = init_drn_state(model.init(jax.random.key(0), image, normals, depth, conf), optimizer)
+    state = create_train_state(model.init(jax.random.key(0), image, normals, depth, conf), optimizer)
     step = make_drn_train_step(model, optimizer)
     losses = []
     for _ in range(8):

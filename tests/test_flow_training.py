@@ -9,30 +9,30 @@ from jaxmvd.data import SyntheticSequence, build_sample
 from jaxmvd.geometry import flow_from_depth
 from jaxmvd.losses import sequence_loss, triangulation_loss
 from jaxmvd.models import RAFT
-from jaxmvd.train import init_raft_state, make_raft_train_step, raft_optimizer
+from jaxmvd.train import create_train_state, make_raft_train_step, raft_optimizer
 
 
 def _triangulation_batch(size=(64, 96)):
     seq = SyntheticSequence(num_frames=5, size=size, seed=4)
     sample = build_sample(seq, 2, [0, 4], size)
-    gt_flows = jax.vmap(flow_from_depth, in_axes=(None, None, 0))(sample["depth"], sample["K"],
+    gt_flows = jax.vmap(flow_from_depth, in_axes=(None, None, 0))(sample["gt_depth"], sample["K"],
                                                                   sample["rel_poses"])
-    batch = {k: jnp.asarray(sample[k])[None] for k in ("images", "depth", "K", "rel_poses")}
+    batch = {k: jnp.asarray(sample[k])[None] for k in ("images", "gt_depth", "K", "rel_poses")}
     return batch, gt_flows[None]
 
 
 def test_triangulation_loss_zero_at_induced_flow():
     batch, gt_flows = _triangulation_batch()
     flows = jnp.stack([gt_flows] * 3)  # 3 iterations
-    zero = triangulation_loss(flows, batch["depth"], batch["K"], batch["rel_poses"])
+    zero = triangulation_loss(flows, batch["gt_depth"], batch["K"], batch["rel_poses"])
     assert float(zero) < 1e-9
     noisy = flows + jax.random.normal(jax.random.key(0), flows.shape)
     value, grad = jax.value_and_grad(triangulation_loss)(
-        noisy, batch["depth"], batch["K"], batch["rel_poses"])
+        noisy, batch["gt_depth"], batch["K"], batch["rel_poses"])
     assert float(value) > 1e-4 and bool(jnp.isfinite(grad).all())
     # Iteration weights 0.8^(M-j), normalised: a perfect last iteration lowers the loss.
     better = noisy.at[-1].set(flows[-1])
-    assert float(triangulation_loss(better, batch["depth"], batch["K"], batch["rel_poses"])) < float(value)
+    assert float(triangulation_loss(better, batch["gt_depth"], batch["K"], batch["rel_poses"])) < float(value)
 
 
 def test_sequence_loss_hand_computed():
@@ -54,7 +54,7 @@ def test_train_step_lowers_loss(loss):
     variables = model.init(jax.random.key(0), im, im, iters=1)
     optimizer = raft_optimizer(learning_rate=2e-4, total_steps=20)
     step = make_raft_train_step(model, optimizer, loss=loss, iters=2)
-    state = init_raft_state(variables, optimizer)
+    state = create_train_state(variables, optimizer)
     losses = []
     for _ in range(6):
         state, metrics = step(state, batch)

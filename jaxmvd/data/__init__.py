@@ -7,7 +7,7 @@ from jaxmvd.data.sample import SAMPLE_KEYS, build_sample, photometric_error, pre
 from jaxmvd.data.sequence import Frame, Sequence, check_intrinsics, check_pose
 from jaxmvd.data.synthetic import SyntheticScene, SyntheticSequence, random_trajectory
 
-# A 30-frame subset of the DeepVideoMVS HoloLens sample (MIT), shipped with the package.
+# The DeepVideoMVS HoloLens sample (MIT, 200 frames at 240x320), shipped with the package.
 EMBEDDED_SAMPLE = Path(__file__).parent / "embedded" / "hololens_dvmvs"
 
 __all__ = [

@@ -7,8 +7,8 @@ A sample is a plain dict of NumPy arrays (V = number of neighbour views):
 | images        | [V+1, H, W, 3]   | float32 | RGB in [0, 255]; index 0 is the keyframe            |
 | K             | [3, 3]           | float32 | intrinsics at the working size (shared by all views) |
 | rel_poses     | [V, 4, 4]        | float32 | T_{k<-ref} = inv(T_k) T_ref                         |
-| depth         | [H, W]           | float32 | keyframe GT depth, metres, 0 = invalid              |
-| valid         | [H, W]           | bool    | depth > 0                                           |
+| gt_depth      | [H, W]           | float32 | keyframe GT depth, metres, 0 = invalid              |
+| gt_valid      | [H, W]           | bool    | gt_depth > 0                                        |
 | cam_to_world  | [V+1, 4, 4]      | float64 | the frames' poses                                   |
 | frame_indices | [V+1]            | int64   | keyframe then neighbours, indices into the sequence |
 """
@@ -23,7 +23,7 @@ import numpy as np
 from jaxmvd.data.sequence import Frame, Sequence
 from jaxmvd.geometry.camera import scale_intrinsics
 
-SAMPLE_KEYS = ("images", "K", "rel_poses", "depth", "valid", "cam_to_world", "frame_indices")
+SAMPLE_KEYS = ("images", "K", "rel_poses", "gt_depth", "gt_valid", "cam_to_world", "frame_indices")
 
 
 def resize_image(image: np.ndarray, K: np.ndarray, size: tuple[int, int]):
@@ -92,8 +92,8 @@ def build_sample(
         "images": np.stack([p[0] for p in prepared]),
         "K": K.astype(np.float32),
         "rel_poses": rel.astype(np.float32),
-        "depth": depth,
-        "valid": depth > 0,
+        "gt_depth": depth,
+        "gt_valid": depth > 0,
         "cam_to_world": cam_to_world,
         "frame_indices": np.asarray(indices, np.int64),
     }
@@ -105,7 +105,7 @@ def photometric_error(sample: dict, view: int = 0, invert_pose: bool = False) ->
     A sanity check of a pose convention: the right poses give a clearly lower error than the
     same poses inverted (`invert_pose=True`, i.e. read as world-to-camera).
     """
-    depth, K = sample["depth"].astype(np.float64), sample["K"].astype(np.float64)
+    depth, K = sample["gt_depth"].astype(np.float64), sample["K"].astype(np.float64)
     cam = sample["cam_to_world"]
     if invert_pose:
         cam = np.linalg.inv(cam)

@@ -1,21 +1,10 @@
-"""Evaluation pipelines (triangulation-only depth; later the full model)."""
+"""Evaluation pipelines: triangulation-only depth, the full model, tables and figures."""
 
 from jaxmvd.evaluation.triangulation import (
-    FLOW_SOURCES,
     TriangulationResult,
-    dis_flow,
     evaluate_triangulation,
-    flows_for,
     spearman,
     spread_keyframes,
 )
 
-__all__ = [
-    "FLOW_SOURCES",
-    "TriangulationResult",
-    "dis_flow",
-    "evaluate_triangulation",
-    "flows_for",
-    "spearman",
-    "spread_keyframes",
-]
+__all__ = ["TriangulationResult", "evaluate_triangulation", "spearman", "spread_keyframes"]

@@ -74,3 +74,66 @@ def triangulation_figure(results: dict, path: Path, index: int | None = None) ->
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+PANEL_LIMITS = {"depth": 5.0, "error": 2.0}  # metres, as the reference's figures (REFERENCE §6)
+
+
+def refinement_panel(res, path: Path, rows: int = 3) -> Path:
+    """The paper's qualitative panel, one keyframe per row: RGB, normals, triangulated depth,
+    refined depth, GT depth, predicted uncertainty (sigma, m) and |refined - GT| (m)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(res.keyframes)
+    picks = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(rows, n))})
+    fig, axes = plt.subplots(len(picks), 7, figsize=(21, 2.7 * len(picks)), squeeze=False)
+    dmax, emax = PANEL_LIMITS["depth"], PANEL_LIMITS["error"]
+    for row, i in zip(axes, picks):
+        gt = res.gt_depth[i]
+        refined = res.depth[i, -1]
+        err = np.where(gt > 0, np.abs(refined - gt), np.nan)
+        normals = np.clip(0.5 - 0.5 * res.normals[i], 0, 1) if res.normals is not None else np.zeros_like(res.image[i])
+        panels = [(res.image[i], "RGB", None, None), (normals, "normals", None, None),
+                  (np.where(res.tri_depth[i] > 0, res.tri_depth[i], np.nan), "triangulated (m)", "viridis", dmax),
+                  (refined, "refined (m)", "viridis", dmax), (np.where(gt > 0, gt, np.nan), "GT (m)", "viridis", dmax),
+                  (res.sigma[i], "uncertainty sigma (m)", "magma", emax), (err, "|error| (m)", "magma", emax)]
+        for ax, (img, title, cmap, vmax) in zip(row, panels):
+            im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)
+            ax.set_title(f"{title}, kf {res.keyframes[i]}" if title == "RGB" else title, fontsize=9)
+            ax.axis("off")
+            if cmap:
+                fig.colorbar(im, ax=ax, fraction=0.035)
+    fig.suptitle(f"{res.name}: {res.gt_depth.shape[1]}x{res.gt_depth.shape[2]}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return Path(path)
+
+
+def sparsification_plot(summaries: dict, path: Path) -> Path:
+    """Sparsification curves (normalised RMSE vs fraction removed): predicted sigma, the
+    triangulation residual, and the oracle, one panel per sequence."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n, s in summaries.items() if "uncertainty" in s]
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.6), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        u = summaries[name]["uncertainty"]
+        c = u["curve"]
+        ax.plot(c["fractions"], c["sigma"], label=f"predicted sigma (AUSE {u['ause']:.3f})")
+        ax.plot(c["fractions"], c["residual"], label=f"tri. residual (AUSE {u['ause_residual']:.3f})")
+        ax.plot(c["fractions"], c["oracle"], "k--", label="oracle")
+        ax.set_xlabel("fraction of pixels removed")
+        ax.set_ylabel("RMSE / RMSE at 0")
+        ax.set_title(name)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Path(path)

@@ -2,9 +2,9 @@
 
 For keyframes spread over a sequence, neighbours chosen by a frame-selection policy, and flow
 from a chosen source, triangulate (REFERENCE §2.3) and score against GT depth with the
-reference's protocol. Flow sources: "gt" (the flow the keyframe's GT depth and the GT poses
-induce: an upper bound that checks the geometry on real poses) and "dis" (OpenCV DIS optical
-flow, the classical baseline).
+reference's protocol. Flow sources are `jaxmvd.pipeline`'s: "gt" (the flow the keyframe's GT
+depth and the GT poses induce: an upper bound that checks the geometry on real poses), "dis"
+(OpenCV DIS optical flow, the classical baseline), "raft" / "raft_flip" (given a network).
 """
 
 from __future__ import annotations
@@ -12,42 +12,13 @@ from __future__ import annotations
 from collections.abc import Sequence as SequenceABC
 from dataclasses import dataclass
 
-import cv2
-import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 from jaxmvd.data import build_sample
-from jaxmvd.geometry import flow_from_depth, select_frames, triangulate
+from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics
-
-FLOW_SOURCES = ("gt", "dis")
-
-
-@jax.jit
-def _gt_flows(depth, K, rel_poses):
-    return jax.vmap(flow_from_depth, in_axes=(None, None, 0))(depth, K, rel_poses)
-
-
-_triangulate = jax.jit(triangulate)
-
-
-def dis_flow(image_ref: np.ndarray, image_view: np.ndarray) -> np.ndarray:
-    """OpenCV DIS flow (medium preset) from the keyframe to a view, float32 [H, W, 2] pixels."""
-    gray = [cv2.cvtColor(np.clip(im, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
-            for im in (image_ref, image_view)]
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    return dis.calc(gray[0], gray[1], None).astype(np.float32)
-
-
-def flows_for(sample: dict, source: str) -> np.ndarray:
-    """Flows [V, H, W, 2] from the keyframe to each view of a sample."""
-    if source == "gt":
-        return np.asarray(_gt_flows(sample["depth"], sample["K"], sample["rel_poses"]))
-    if source == "dis":
-        return np.stack([dis_flow(sample["images"][0], im) for im in sample["images"][1:]])
-    raise ValueError(f"unknown flow source {source!r}; use one of {FLOW_SOURCES}")
+from jaxmvd.pipeline import compute_flows, triangulate_sample
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
@@ -100,6 +71,7 @@ def evaluate_triangulation(
     offsets=(-10, -5, 5, 10),
     num_views: int = 4,
     progress: bool = True,
+    raft=None,
 ) -> TriangulationResult:
     """Triangulate each keyframe of `seq` with views from `policy` and flows from `source`."""
     depths, residuals, hessians, gts, views = [], [], [], [], []
@@ -109,12 +81,11 @@ def evaluate_triangulation(
         if not neighbours:
             raise ValueError(f"{seq.root} keyframe {ref}: the {policy} policy selected no frame")
         sample = build_sample(seq, ref, neighbours, size)
-        flows = flows_for(sample, source)
-        tri = _triangulate(jnp.asarray(flows), sample["K"], sample["rel_poses"])
+        tri = triangulate_sample(sample, *compute_flows(sample, source, raft))
         depths.append(np.asarray(tri.depth))
         residuals.append(np.asarray(tri.residual))
         hessians.append(np.asarray(tri.sqrt_hessian))
-        gts.append(sample["depth"])
+        gts.append(sample["gt_depth"])
         views.append(neighbours)
     return TriangulationResult(np.stack(depths), np.stack(residuals), np.stack(hessians),
                                np.stack(gts), list(keyframes), views)

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 # A view whose Hessian s.s is below this carries no depth information (|s| < 1e-10: zero
 # parallax or a ray through the view's centre). It is treated as invalid, and the division by
@@ -107,14 +107,17 @@ def triangulate(
     intrinsics: Float[Array, "... 3 3"],
     rel_poses: Float[Array, "... v 4 4"],
     depth_range: tuple[float, float] = (0.1, 10.0),
+    flow_valid: Bool[Array, "... v h w"] | None = None,
 ) -> Triangulation:
     """Triangulate every reference pixel from its flow to V views (REFERENCE §2.3).
 
     flows: keyframe -> view k, pixels (dx, dy); intrinsics: K shared by all views, at the flow
     resolution; rel_poses: T_{k<-ref}. Per view the closed-form least-squares depth z_k is kept
     only inside `depth_range` (open interval, metres); views are fused weighted by their
-    Hessians. Finite values and gradients everywhere, including zero parallax and pixels whose
-    every view is invalid.
+    Hessians. `flow_valid` (optional) marks the flows that are matches at all (e.g. GT-induced
+    flow is undefined where the point lies behind a view camera): other views of that pixel are
+    left out, as an out-of-range z_k is. Finite values and gradients everywhere, including zero
+    parallax and pixels whose every view is invalid.
     """
     lo, hi = depth_range
     s, r = _terms(flows, intrinsics, rel_poses)
@@ -122,6 +125,8 @@ def triangulate(
     informative = hess_k > MIN_VIEW_HESSIAN
     z_k = -_dot(s, r) / jnp.where(informative, hess_k, 1.0)
     valid = informative & (z_k > lo) & (z_k < hi)
+    if flow_valid is not None:
+        valid = valid & flow_valid
     hess_k = jnp.where(valid, hess_k, 0.0)
     z_k = jnp.where(valid, z_k, 0.0)
 

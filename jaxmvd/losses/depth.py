@@ -11,17 +11,26 @@ def iteration_weights(num_outputs: int, gamma: float = 1.2):
     return gamma ** -(num_outputs - 1 - k)
 
 
-def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float = 1.2):
+ERRORS = ("absolute", "relative")
+
+
+def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float = 1.2,
+                    error: str = "absolute"):
     """The DRN loss sum_k 1.2^-(K-k) L_k over the K + 1 outputs, as the reference.
 
     depths, log_scales: [K+1, B, H, W, 1]; gt: [B, H, W] or [B, H, W, 1], 0 where unknown.
     kind="laplace": L_k = (1 / (H W)) sum_{p, gt > 0} |d_k - gt| e^(-u_k) + u_k, the Laplace negative
     log-likelihood with u the log scale; kind="l1": the same without u. The sum runs over the
     whole batch and is normalised by H*W only (not by B, not by the valid count), as the reference.
+    error="relative" replaces |d_k - gt| by |d_k - gt| / gt (u is then the log of a relative
+    scale: sigma in metres is e^u d); not the reference's, offered because the absolute error
+    lets far pixels dominate and pulls depths towards the middle of the range.
     Returns (total, per-iteration L_k [K+1]).
     """
     if kind not in ("laplace", "l1"):
         raise ValueError(f"kind must be 'laplace' or 'l1', got {kind!r}")
+    if error not in ERRORS:
+        raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
     if gt.ndim == depths.ndim - 2:
         gt = gt[..., None]
     if gt.shape != depths.shape[1:]:
@@ -29,6 +38,9 @@ def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float 
     height, width = gt.shape[1:3]
     mask = (gt > 0)[None]
     err = jnp.abs(depths - gt[None])
+    if error == "relative":
+        # Guard: gt is 0 off the mask; divide by 1 there (those pixels are masked out below).
+        err = err / jnp.where(mask, gt[None], 1.0)
     if kind == "laplace":
         # Guard: u of pixels without GT is replaced before exp, so that an extreme u there can
         # not turn into inf * 0 in the gradient.

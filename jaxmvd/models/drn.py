@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import flax.linen as nn
@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.models.irm import VARIANTS, Head, IRMStep
-from jaxmvd.models.layers import Conv, batch_norm, convex_upsample, resize_align_corners, resize_bilinear
+from jaxmvd.models.layers import Conv, convex_upsample, norm_partial, resize_align_corners, resize_bilinear
 from jaxmvd.models.resnet import ResNetPyramid
 from jaxmvd.models.weights import import_state_dict
 
@@ -36,6 +36,8 @@ class DRNConfig:
 
 CONFIGS = {
     "reference": DRNConfig(),
+    # For CPU training here: the same structure at 1/4 of the widths.
+    "small": DRNConfig((16, 32, 64, 128), 24, 24, 64),
     # For tests and quick experiments: same structure, ~1/8 of the widths.
     "tiny": DRNConfig((8, 16, 32, 64), 16, 16, 32),
 }
@@ -59,24 +61,24 @@ def lowres_triangulation(depth, confidence):
 class ConvBNReLU(nn.Module):
     features: int
     kernel: int = 1
-    axis_name: str | None = None
+    norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
         x = Conv(self.features, self.kernel, name="conv")(x)
-        return nn.relu(batch_norm(self.axis_name, "bn")(x, use_running_average=not train))
+        return nn.relu(self.norm(name="bn")(x, use_running_average=not train))
 
 
 class ExtendedUpsample(nn.Module):
     """EU(c): 1x1 c -> c/2, BN, ReLU, 3x3 c/2 -> c/2, BN, ReLU, bilinear (align_corners=False)."""
 
-    axis_name: str | None = None
+    norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, size: tuple[int, int], train: bool):
         half = x.shape[-1] // 2
-        x = ConvBNReLU(half, 1, self.axis_name, name="reduce")(x, train)
-        x = ConvBNReLU(half, 3, self.axis_name, name="conv")(x, train)
+        x = ConvBNReLU(half, 1, self.norm, name="reduce")(x, train)
+        x = ConvBNReLU(half, 3, self.norm, name="conv")(x, train)
         return resize_bilinear(x, size)
 
 
@@ -85,14 +87,14 @@ class FusionBranch(nn.Module):
 
     level: int  # 1..4
     hidden: int
-    axis_name: str | None = None
+    norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, features, sizes, train: bool):
-        x = ConvBNReLU(self.hidden * 2 ** (self.level - 1), 1, self.axis_name,
+        x = ConvBNReLU(self.hidden * 2 ** (self.level - 1), 1, self.norm,
                        name="channel_reduction")(features, train)
         for step, size in enumerate(reversed(sizes[: self.level - 1]), 1):
-            x = ExtendedUpsample(self.axis_name, name=f"extended_upsample{step}")(x, size, train)
+            x = ExtendedUpsample(self.norm, name=f"extended_upsample{step}")(x, size, train)
         return x
 
 
@@ -125,14 +127,15 @@ class DRN(nn.Module):
         if self.irm not in VARIANTS:
             raise ValueError(f"unknown IRM variant {self.irm!r}; expected one of {VARIANTS}")
         _check_inputs(image, normals, depth, confidence)
+        norm = norm_partial(self.axis_name)  # every BatchNorm syncs over axis_name under pmap
         encoders = [
-            ResNetPyramid(cfg.widths, self.axis_name, name=f"resnet_{kind}")(x, train)
+            ResNetPyramid(cfg.widths, norm, name=f"resnet_{kind}")(x, train)
             for kind, x in (("rgb", image), ("normal", normals),
                             ("depth", jnp.concatenate([depth, confidence], axis=-1)))
         ]
         levels = [jnp.concatenate(feats, axis=-1) for feats in zip(*encoders)]  # (rgb, normal, depth)
         sizes = [x.shape[1:3] for x in levels]
-        h0 = sum(FusionBranch(i, cfg.hidden, self.axis_name, name=f"feature{i}_upsampling")(x, sizes, train)
+        h0 = sum(FusionBranch(i, cfg.hidden, norm, name=f"feature{i}_upsampling")(x, sizes, train)
                  for i, x in enumerate(levels, 1))
         d0 = Head(cfg.head, 1, name="depth_feature_concat")(h0)
         m0 = Head(cfg.mask_head, MASK_CHANNELS, name="depth_upsampling")(h0)

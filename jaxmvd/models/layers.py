@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -153,6 +155,13 @@ def batch_norm(axis_name: str | None = None, name: str | None = None) -> nn.Batc
     `use_running_average=not train`. `axis_name` averages batch statistics over devices under
     `pmap` (synchronised BN)."""
     return nn.BatchNorm(momentum=0.9, epsilon=1e-5, axis_name=axis_name, name=name)
+
+
+def norm_partial(axis_name: str | None = None):
+    """The BatchNorm constructor that a network passes down to its blocks (as Flax's ImageNet
+    example does): every block's norm then syncs its statistics over `axis_name` by
+    construction. Call it as `norm(name=...)(x, use_running_average=not train)`."""
+    return functools.partial(nn.BatchNorm, momentum=0.9, epsilon=1e-5, axis_name=axis_name)
 
 
 def convex_upsample(x, mask, factor: int):

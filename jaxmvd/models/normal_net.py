@@ -8,20 +8,23 @@ The reference takes normals from a 99.5 M-parameter DORN whose weights are not r
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import flax.linen as nn
 import jax.numpy as jnp
 
-from jaxmvd.models.layers import Conv, batch_norm, resize_bilinear
+from jaxmvd.models.layers import Conv, norm_partial, resize_bilinear
 
 
 class _ConvBNReLU(nn.Module):
     features: int
     stride: int = 1
+    norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
         x = Conv(self.features, 3, self.stride, use_bias=False, name="conv")(x)
-        return nn.relu(batch_norm(name="bn")(x, use_running_average=not train))
+        return nn.relu(self.norm(name="bn")(x, use_running_average=not train))
 
 
 class NormalNet(nn.Module):
@@ -30,18 +33,20 @@ class NormalNet(nn.Module):
     image [B, H, W, 3] in [0, 1] (H, W divisible by 16) -> unit normals [B, H, W, 3]."""
 
     widths: tuple[int, ...] = (24, 48, 96, 128)
+    axis_name: str | None = None  # pmap axis for synchronised batch statistics
 
     @nn.compact
     def __call__(self, image, train: bool = False):
+        norm = norm_partial(self.axis_name)
         x = image - 0.5
         skips = []
         for i, w in enumerate(self.widths):
             skips.append(x)
-            x = _ConvBNReLU(w, 2, name=f"down{i}_0")(x, train)
-            x = _ConvBNReLU(w, 1, name=f"down{i}_1")(x, train)
+            x = _ConvBNReLU(w, 2, norm, name=f"down{i}_0")(x, train)
+            x = _ConvBNReLU(w, 1, norm, name=f"down{i}_1")(x, train)
         for i, (w, skip) in reversed(list(enumerate(zip((16,) + self.widths[:-1], skips)))):
             x = resize_bilinear(x, skip.shape[1:3])
-            x = _ConvBNReLU(w, 1, name=f"up{i}")(jnp.concatenate([x, skip], axis=-1), train)
+            x = _ConvBNReLU(w, 1, norm, name=f"up{i}")(jnp.concatenate([x, skip], axis=-1), train)
         n = Conv(3, 3, name="out")(x)
         # Guard: eps keeps the normalisation finite where the raw output is 0 (REFERENCE uses 1e-12).
         return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)

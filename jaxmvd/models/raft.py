@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import flax.linen as nn
@@ -24,6 +24,7 @@ from jaxmvd.models.layers import (
     conv2d,
     convex_upsample,
     instance_norm,
+    norm_partial,
     resize_align_corners,
 )
 from jaxmvd.models.weights import import_state_dict
@@ -58,13 +59,14 @@ class Norm(nn.Module):
     """'instance' (no affine, no statistics), 'batch' (PyTorch eps/momentum) or 'none'."""
 
     kind: str
+    batch_norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
         if self.kind == "instance":
             return instance_norm(x)
         if self.kind == "batch":
-            return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5)(x)
+            return self.batch_norm()(x, use_running_average=not train)
         return x
 
 
@@ -73,19 +75,20 @@ def _shortcut(block: nn.Module, x, train: bool):
     if block.stride == 1:
         return x
     x = Conv(block.features, 1, block.stride, name="downsample_conv")(x)
-    return Norm(block.norm, name="downsample_norm")(x, train)
+    return Norm(block.norm, block.batch_norm, name="downsample_norm")(x, train)
 
 
 class ResidualBlock(nn.Module):
     features: int
     norm: str
     stride: int = 1
+    batch_norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
         y = Conv(self.features, 3, self.stride, name="conv1")(x)
-        y = nn.relu(Norm(self.norm, name="norm1")(y, train))
-        y = nn.relu(Norm(self.norm, name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
+        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm1")(y, train))
+        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
         return nn.relu(_shortcut(self, x, train) + y)
 
 
@@ -93,13 +96,14 @@ class BottleneckBlock(nn.Module):
     features: int
     norm: str
     stride: int = 1
+    batch_norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
         mid = self.features // 4
-        y = nn.relu(Norm(self.norm, name="norm1")(Conv(mid, 1, name="conv1")(x), train))
-        y = nn.relu(Norm(self.norm, name="norm2")(Conv(mid, 3, self.stride, name="conv2")(y), train))
-        y = nn.relu(Norm(self.norm, name="norm3")(Conv(self.features, 1, name="conv3")(y), train))
+        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm1")(Conv(mid, 1, name="conv1")(x), train))
+        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm2")(Conv(mid, 3, self.stride, name="conv2")(y), train))
+        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm3")(Conv(self.features, 1, name="conv3")(y), train))
         return nn.relu(_shortcut(self, x, train) + y)
 
 
@@ -109,14 +113,15 @@ class Encoder(nn.Module):
     layers: tuple[int, ...]
     norm: str
     block: str
+    batch_norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
         block = ResidualBlock if self.block == "residual" else BottleneckBlock
-        x = nn.relu(Norm(self.norm, name="stem_norm")(Conv(self.layers[0], 7, 2, name="stem_conv")(x), train))
+        x = nn.relu(Norm(self.norm, self.batch_norm, name="stem_norm")(Conv(self.layers[0], 7, 2, name="stem_conv")(x), train))
         for stage, (features, stride) in enumerate(zip(self.layers[1:4], (1, 2, 2)), 1):
-            x = block(features, self.norm, stride, name=f"layer{stage}_0")(x, train)
-            x = block(features, self.norm, 1, name=f"layer{stage}_1")(x, train)
+            x = block(features, self.norm, stride, self.batch_norm, name=f"layer{stage}_0")(x, train)
+            x = block(features, self.norm, 1, self.batch_norm, name=f"layer{stage}_1")(x, train)
         return Conv(self.layers[4], 1, name="out_conv")(x)
 
 
@@ -247,10 +252,12 @@ class RAFT(nn.Module):
     """
 
     variant: str = "large"
+    axis_name: str | None = None  # pmap axis for synchronised batch statistics (context encoder)
 
     @nn.compact
     def __call__(self, image1, image2, iters: int = 12, train: bool = False, flow_init=None):
         cfg = CONFIGS[self.variant]
+        batch_norm = norm_partial(self.axis_name)
         b, height, width, _ = image1.shape
         if height % 8 or width % 8:
             raise ValueError(f"RAFT needs H and W divisible by 8, got {height}x{width}")
@@ -260,7 +267,8 @@ class RAFT(nn.Module):
             jnp.concatenate([image1, image2], axis=0), train)
         fmap1, fmap2 = jnp.split(fmaps, 2, axis=0)
         pyramid = pad_pyramid(correlation_pyramid(fmap1, fmap2, NUM_LEVELS), cfg.radius)
-        ctx = Encoder(cfg.context_layers, cfg.context_norm, cfg.block, name="context_encoder")(image1, train)
+        ctx = Encoder(cfg.context_layers, cfg.context_norm, cfg.block, batch_norm,
+                      name="context_encoder")(image1, train)
         hidden = jnp.tanh(ctx[..., : cfg.hidden])
         context = nn.relu(ctx[..., cfg.hidden:])
         h8, w8 = height // 8, width // 8

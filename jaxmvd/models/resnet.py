@@ -6,10 +6,12 @@ pretraining; returns the four stage outputs (H/4, H/8, H/16, H/32, rounded up).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import flax.linen as nn
 import jax.numpy as jnp
 
-from jaxmvd.models.layers import Conv, batch_norm
+from jaxmvd.models.layers import Conv, norm_partial
 
 # torchvision's ResNet init for the stage convs: kaiming_normal_(fan_out, relu).
 _kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
@@ -18,7 +20,7 @@ _kaiming_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 class BasicBlock(nn.Module):
     features: int
     stride: int = 1
-    axis_name: str | None = None
+    norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -27,7 +29,7 @@ class BasicBlock(nn.Module):
                         name=name)
 
         def bn(name, y):
-            return batch_norm(self.axis_name, name)(y, use_running_average=not train)
+            return self.norm(name=name)(y, use_running_average=not train)
 
         y = nn.relu(bn("bn1", conv("conv1", stride=self.stride)(x)))
         y = bn("bn2", conv("conv2")(y))
@@ -45,18 +47,18 @@ class ResNetPyramid(nn.Module):
     """Stem conv3x3/2 -> BN -> ReLU -> maxpool3x3/2, then layer1..layer4 (2 blocks each)."""
 
     widths: tuple[int, ...] = (64, 128, 256, 512)
-    axis_name: str | None = None
+    norm: Callable = norm_partial()
 
     @nn.compact
     def __call__(self, x, train: bool = False) -> tuple[jnp.ndarray, ...]:
         # The stem conv is a replacement made after torchvision's init: PyTorch-default init.
         x = Conv(self.widths[0], 3, 2, use_bias=False, name="conv1")(x)
-        x = batch_norm(self.axis_name, "bn1")(x, use_running_average=not train)
+        x = self.norm(name="bn1")(x, use_running_average=not train)
         x = max_pool_3x3_s2(nn.relu(x))
         outputs = []
         for stage, features in enumerate(self.widths, 1):
             stride = 1 if stage == 1 else 2
-            x = BasicBlock(features, stride, self.axis_name, name=f"layer{stage}_0")(x, train)
-            x = BasicBlock(features, 1, self.axis_name, name=f"layer{stage}_1")(x, train)
+            x = BasicBlock(features, stride, self.norm, name=f"layer{stage}_0")(x, train)
+            x = BasicBlock(features, 1, self.norm, name=f"layer{stage}_1")(x, train)
             outputs.append(x)
         return tuple(outputs)

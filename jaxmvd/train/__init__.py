@@ -1,7 +1,35 @@
-"""Training states and jitted train steps."""
+"""Training: one train state and step factory (`core`), each network's loss function, the loop."""
 
-from jaxmvd.train.drn import DRNTrainState, drn_optimizer, init_drn_state, make_drn_train_step
-from jaxmvd.train.raft import RAFTTrainState, init_raft_state, make_raft_train_step, raft_optimizer
+from jaxmvd.train.core import (
+    NonFiniteError,
+    TrainState,
+    check_finite,
+    create_train_state,
+    make_train_step,
+    replicate,
+    shard,
+    unreplicate,
+    variables_of,
+)
+from jaxmvd.train.drn import drn_loss_fn, drn_optimizer, make_drn_train_step
+from jaxmvd.train.normals import normal_loss_fn
+from jaxmvd.train.raft import make_raft_train_step, raft_loss_fn, raft_optimizer
 
-__all__ = ["DRNTrainState", "RAFTTrainState", "drn_optimizer", "init_drn_state", "init_raft_state",
-           "make_drn_train_step", "make_raft_train_step", "raft_optimizer"]
+__all__ = [
+    "NonFiniteError",
+    "TrainState",
+    "check_finite",
+    "create_train_state",
+    "drn_loss_fn",
+    "drn_optimizer",
+    "make_drn_train_step",
+    "make_raft_train_step",
+    "make_train_step",
+    "normal_loss_fn",
+    "raft_loss_fn",
+    "raft_optimizer",
+    "replicate",
+    "shard",
+    "unreplicate",
+    "variables_of",
+]

@@ -1,24 +1,17 @@
-"""DRN training state and jitted train step (REFERENCE §5.2: Adam 1e-4, no decay, no clipping)."""
+"""DRN training (REFERENCE §5.2: Adam 1e-4, no decay, no clipping) on the shared train core.
+
+A DRN batch is a dict of arrays (keys as `jaxmvd.pipeline.drn_inputs` makes them):
+image [B, H, W, 3] in [0, 1], normals [B, H, W, 3], tri_depth [B, H, W, 1] (triangulated, 0 =
+none), confidence [B, H, W, 2] (residual, sqrt Hessian), gt_depth [B, H, W] (0 = unknown).
+"""
 
 from __future__ import annotations
 
-from typing import Any
-
-import flax.struct
-import jax
-import jax.numpy as jnp
 import optax
 
 from jaxmvd.losses import refinement_loss
 from jaxmvd.models.drn import DRN
-
-
-@flax.struct.dataclass
-class DRNTrainState:
-    step: jax.Array
-    params: Any
-    batch_stats: Any
-    opt_state: Any
+from jaxmvd.train.core import make_train_step
 
 
 def drn_optimizer(learning_rate: float = 1e-4) -> optax.GradientTransformation:
@@ -26,34 +19,24 @@ def drn_optimizer(learning_rate: float = 1e-4) -> optax.GradientTransformation:
     return optax.adam(learning_rate)
 
 
-def init_drn_state(variables, optimizer: optax.GradientTransformation) -> DRNTrainState:
-    params = variables["params"]
-    return DRNTrainState(jnp.zeros((), jnp.int32), params, variables["batch_stats"], optimizer.init(params))
+def drn_loss_fn(model: DRN, kind: str = "laplace", error: str = "absolute"):
+    """The DRN's `loss_fn(params, batch_stats, batch)` for the train core (training mode).
 
+    kind and error as `refinement_loss`. Metrics: the per-iteration losses L_k [K+1]."""
 
-def drn_loss_and_updates(model: DRN, params, batch_stats, batch, kind: str = "laplace"):
-    """(loss, (new batch_stats, per-iteration losses)) of one batch in training mode.
+    def loss_fn(params, batch_stats, batch):
+        out, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["image"],
+                                   batch["normals"], batch["tri_depth"], batch["confidence"], train=True,
+                                   mutable=["batch_stats"])
+        loss, per_iter = refinement_loss(out["depth"], out["log_scale"], batch["gt_depth"], kind=kind,
+                                         error=error)
+        return loss, (updates["batch_stats"], {"loss_per_iteration": per_iter})
 
-    batch: image [B,H,W,3] in [0,1], normals [B,H,W,3], depth [B,H,W,1] (triangulated),
-    confidence [B,H,W,2], gt [B,H,W] (0 where unknown)."""
-    out, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["image"],
-                               batch["normals"], batch["depth"], batch["confidence"], train=True,
-                               mutable=["batch_stats"])
-    loss, per_iter = refinement_loss(out["depth"], out["log_scale"], batch["gt"], kind=kind)
-    return loss, (updates["batch_stats"], per_iter)
+    return loss_fn
 
 
 def make_drn_train_step(model: DRN, optimizer: optax.GradientTransformation, kind: str = "laplace",
-                        donate: bool = True):
-    """A jitted `(state, batch) -> (state, metrics)` step; the state is donated by default."""
-
-    def step(state: DRNTrainState, batch):
-        (loss, (batch_stats, per_iter)), grads = jax.value_and_grad(
-            lambda p: drn_loss_and_updates(model, p, state.batch_stats, batch, kind), has_aux=True
-        )(state.params)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": loss, "loss_per_iteration": per_iter, "grad_norm": optax.tree.norm(grads)}
-        return DRNTrainState(state.step + 1, params, batch_stats, opt_state), metrics
-
-    return jax.jit(step, donate_argnums=(0,) if donate else ())
+                        error: str = "absolute", **kwargs):
+    """`make_train_step` for the DRN. The reference's loss is a sum over the batch (normalised by
+    H W only), so device shares are summed."""
+    return make_train_step(drn_loss_fn(model, kind, error), optimizer, loss_reduction="sum", **kwargs)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,40 +10,19 @@ from tqdm.auto import tqdm
 
 from jaxmvd.geometry import normals_from_depth
 from jaxmvd.models.normal_net import NormalNet, angular_error_deg, normal_loss
+from jaxmvd.train.core import check_finite, create_train_state, make_train_step, variables_of
 
 
-@flax.struct.dataclass
-class NormalTrainState:
-    step: jax.Array
-    params: Any
-    batch_stats: Any
-    opt_state: Any
+def normal_loss_fn(model: NormalNet):
+    """The normal net's `loss_fn(params, batch_stats, batch)`: batch image [B, H, W, 3] in
+    [0, 1], normals [B, H, W, 3] (targets, 0 where undefined)."""
 
+    def loss_fn(params, batch_stats, batch):
+        pred, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["image"],
+                                    train=True, mutable=["batch_stats"])
+        return normal_loss(pred, batch["normals"]), (updates["batch_stats"], {})
 
-def init_normal_state(model: NormalNet, optimizer, image_shape, seed: int = 0) -> NormalTrainState:
-    variables = model.init(jax.random.key(seed), jnp.zeros(image_shape, jnp.float32))
-    params = variables["params"]
-    return NormalTrainState(jnp.zeros((), jnp.int32), params, variables["batch_stats"],
-                            optimizer.init(params))
-
-
-def make_normal_train_step(model: NormalNet, optimizer):
-    """Jitted `(state, images [B,H,W,3] in [0,1], target normals [B,H,W,3]) -> (state, loss)`."""
-
-    def loss_fn(params, batch_stats, images, target):
-        pred, updates = model.apply({"params": params, "batch_stats": batch_stats}, images, train=True,
-                                    mutable=["batch_stats"])
-        return normal_loss(pred, target), updates["batch_stats"]
-
-    @jax.jit
-    def step(state: NormalTrainState, images, target):
-        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, state.batch_stats, images, target)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        return NormalTrainState(state.step + 1, params, batch_stats, opt_state), loss
-
-    return step
+    return loss_fn
 
 
 def normal_targets(depth: np.ndarray, K: np.ndarray, step: int = 3) -> np.ndarray:
@@ -66,8 +42,9 @@ def train_normal_net(images: np.ndarray, targets: np.ndarray, steps: int = 300, 
     model = model or NormalNet()
     schedule = optax.cosine_decay_schedule(learning_rate, steps)
     optimizer = optax.adam(schedule)
-    state = init_normal_state(model, optimizer, (batch_size,) + images.shape[1:], seed)
-    step = make_normal_train_step(model, optimizer)
+    variables = model.init(jax.random.key(seed), jnp.zeros((batch_size,) + images.shape[1:], jnp.float32))
+    state = create_train_state(variables, optimizer)
+    step = make_train_step(normal_loss_fn(model), optimizer)
     rng = np.random.default_rng(seed)
     losses = []
     bar = tqdm(range(steps), desc="normal net", disable=not progress)
@@ -78,10 +55,11 @@ def train_normal_net(images: np.ndarray, targets: np.ndarray, steps: int = 300, 
             f = rng.uniform(size=batch_size) < 0.5
             x = np.where(f[:, None, None, None], x[:, :, ::-1], x)
             t = np.where(f[:, None, None, None], t[:, :, ::-1] * np.array([-1.0, 1.0, 1.0], np.float32), t)
-        state, loss = step(state, jnp.asarray(x), jnp.asarray(t))
-        losses.append(float(loss))
+        state, metrics = step(state, {"image": jnp.asarray(x), "normals": jnp.asarray(t)})
+        check_finite(metrics, len(losses) + 1)
+        losses.append(float(metrics["loss"]))
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
-    return model, {"params": state.params, "batch_stats": state.batch_stats}, losses
+    return model, variables_of(state), losses
 
 
 def evaluate_normals(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
@@ -94,5 +72,4 @@ def evaluate_normals(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
             **{f"<{t}": float(100 * np.mean(err < t)) for t in (11.25, 22.5, 30.0)}}
 
 
-__all__ = ["NormalTrainState", "evaluate_normals", "init_normal_state", "make_normal_train_step",
-           "normal_targets", "train_normal_net"]
+__all__ = ["evaluate_normals", "normal_loss_fn", "normal_targets", "train_normal_net"]

@@ -1,0 +1,35 @@
+"""default: the main job. The DRN on DIS triangulations of the embedded HoloLens sample.
+
+    python experiments/train.py                       # = --config default --workdir runs/default
+
+Trains the `small` DRN (2.55 M parameters, surrogate IRM, K = 3 in training and evaluation) on
+embedded frames 0-139 (keyframes 2-137, 4 views at offsets -2, -1, 1, 2), then evaluates on
+the held-out frames 150-199 (keyframes 152-197, views from the same range: no frame is shared
+with training). Flow: OpenCV DIS (no pretrained RAFT exists here; see the README).
+Normals: of the triangulated depth. Loss: the Laplace NLL on the relative error (see
+`jaxmvd.losses.refinement_loss`; the reference's absolute error is `--config.optim.loss_error=absolute`).
+
+Hardware: this project's 2-core CPU. Time and what it reaches: see the README ("Training").
+"""
+
+from ml_collections import config_dict
+
+
+def get_config() -> config_dict.ConfigDict:
+    c = config_dict.ConfigDict()
+    c.name = "default"
+    c.seed = 0
+    c.data = config_dict.ConfigDict(dict(
+        train=[dict(sequence="embedded", start=0, stop=140)],
+        eval=[dict(sequence="embedded", start=150, stop=200)],
+        size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
+        flip=True, cache=True,
+    ))
+    c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
+                                          remat=False))
+    c.optim = config_dict.ConfigDict(dict(steps=600, batch_size=4, learning_rate=5e-4, schedule="cosine",
+                                          warmup_steps=50, grad_clip=0.0, loss="laplace",
+                                          loss_error="relative"))
+    c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0, progress=True,
+                                         kill_at_step=-1, nan_at_step=-1))
+    return c

@@ -1,0 +1,29 @@
+"""smoke: a whole run in under 2 minutes, for tests and CI.
+
+    python experiments/train.py --config smoke --workdir runs/smoke
+
+The `tiny` DRN (0.74 M parameters, K = 2) at 96x128 for 8 steps of global batch 4 (so that it
+splits over 1, 2 or 4 devices) on embedded frames 0-29, evaluated on frames 40-49. Checkpoints
+every 2 steps. It checks that the machinery works; its numbers mean nothing.
+Hardware: this project's 2-core CPU; time: see the README ("Training").
+"""
+
+from ml_collections import config_dict
+
+from experiments.configs import default
+
+
+def get_config() -> config_dict.ConfigDict:
+    c = default.get_config()
+    c.name = "smoke"
+    c.data.train = [dict(sequence="embedded", start=0, stop=30, stride=3)]
+    c.data.eval = [dict(sequence="embedded", start=40, stop=50, stride=2)]
+    c.data.size = (96, 128)
+    c.model.width = "tiny"
+    c.model.iterations = 2
+    c.optim.steps = 8
+    c.optim.warmup_steps = 2
+    c.optim.learning_rate = 1e-3
+    c.loop.checkpoint_every = 2
+    c.baseline_windows = (3, 7)
+    return c

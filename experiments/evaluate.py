@@ -1,0 +1,104 @@
+"""Evaluate triangulated, classical-baseline and refined depth on any posed RGB-D sequence.
+
+    python experiments/evaluate.py --checkpoint runs/default embedded --keyframes 12
+    python experiments/evaluate.py ../shared/data/7scenes_redkitchen --flow gt --offsets -10 -5 5 10
+    python experiments/evaluate.py --checkpoint runs/default SEQ --json eval.json --out figures/
+
+SEQUENCE is a folder in any supported layout (ScanNet, 7-Scenes, DeepVideoMVS, TUM RGB-D,
+COLMAP text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs,
+7scenes_redkitchen, scannet_scene0707_00). Without --checkpoint only the triangulation and the
+classical baseline are scored. Prints the protocol, the metric rows, the uncertainty table and
+AUSE; writes the JSON ({sequence: {triangulated, baseline, refined, uncertainty}}), the
+paper-style panels and the sparsification curves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from jaxmvd.data import FORMATS
+
+
+def _keyframes(text: str | None, num_frames: int, margin: int):
+    from jaxmvd.evaluation import spread_keyframes
+
+    if text is None:
+        return spread_keyframes(num_frames, 12, margin)
+    if "," in text or not text.isdigit():
+        return [int(k) for k in text.split(",") if k]
+    return spread_keyframes(num_frames, int(text), margin)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("sequences", nargs="+", help="sequence folders or catalogue names")
+    parser.add_argument("--checkpoint", type=Path, help="a training WORKDIR (its checkpoints/)")
+    parser.add_argument("--format", default="auto", choices=("auto", *FORMATS))
+    parser.add_argument("--keyframes", help="a count spread over the sequence (default 12) or a list 10,20,30")
+    parser.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
+    parser.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
+    parser.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
+    parser.add_argument("--flow", default=None, choices=("gt", "dis", "raft", "raft_flip"),
+                        help="flow source (default: the checkpoint's, else dis)")
+    parser.add_argument("--raft-weights", type=Path, help="RAFT weights for --flow raft: an orbax folder")
+    parser.add_argument("--raft-variant", default="large", choices=("large", "small"))
+    parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
+    parser.add_argument("--json", type=Path, help="write the summary here")
+    parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
+    args = parser.parse_args()
+
+    from jaxmvd.data import open_sequence
+    from jaxmvd.data.catalog import resolve_sequence
+    from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
+    from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
+    from jaxmvd.pipeline import make_refiner
+    from jaxmvd.pipeline.flow import RaftFlow
+
+    refiner, meta, relative = None, None, False
+    baseline = {"window": 7, "weighting": "inverse_residual"}
+    if args.checkpoint is not None:
+        from jaxmvd.train.experiment import load_trained
+
+        model, variables, meta = load_trained(args.checkpoint)
+        refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
+        baseline, relative = meta["baseline"], meta["optim"]["loss_error"] == "relative"
+    flow = args.flow or (meta["data"]["flow"] if meta else "dis")
+    raft = None
+    if flow.startswith("raft"):
+        if args.raft_weights is None:
+            parser.error("--flow raft needs --raft-weights (an orbax folder, e.g. from jaxmvd.models.raft.convert_pth_to_orbax)")
+        from jaxmvd.models import RAFT
+        from jaxmvd.models.raft import load_orbax_variables
+
+        raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant))
+
+    summaries, results = {}, []
+    for name in args.sequences:
+        path, default_offsets = resolve_sequence(name)
+        offsets = tuple(args.offsets) if args.offsets else default_offsets
+        seq = open_sequence(path, args.format)
+        margin = max(abs(o) for o in offsets) if args.policy == "fixed" else 0
+        keyframes = _keyframes(args.keyframes, len(seq), margin)
+        res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
+                            num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
+                            sigma_relative=relative, keyframes=keyframes, format=args.format)
+        summaries[res.name] = summarize(res)
+        results.append(res)
+    print(f"flow {flow}, policy {args.policy}, {args.views if args.policy == 'adaptive' else ''} views")
+    print(format_tables(summaries, tuple(args.size), baseline))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(json_summary(summaries), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if refiner is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        for res in results:
+            refinement_panel(res, args.out / f"panel_{res.name}.png")
+        sparsification_plot(summaries, args.out / "sparsification.png")
+        print(f"figures in {args.out}")
+
+
+if __name__ == "__main__":
+    main()

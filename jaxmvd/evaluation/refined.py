@@ -1,0 +1,195 @@
+"""Evaluate the whole pipeline on keyframes of any sequence: triangulated vs the classical
+baseline vs refined depth, with the predicted uncertainty's sparsification.
+
+Protocol (REFERENCE §6, as the triangulation table): metrics per image, then averaged over
+keyframes; no median scaling; no depth cap. All three rows are scored on the same pixels: GT > 0
+and a triangulated depth (the refined depth is dense; `refined_dense` scores it on every GT
+pixel). Uncertainty: pixels pooled over keyframes, ranked by the predicted Laplace scale sigma
+(metres); `rmse_kept[p]` is the RMSE of the p % least uncertain, `oracle_kept[p]` that of the p %
+smallest true errors (the best any ranking can do), AUSE the area between their sparsification
+curves; `ause_residual` ranks the refined errors by the triangulation residual instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from jaxmvd.data import build_sample, open_sequence
+from jaxmvd.data.catalog import resolve_sequence
+from jaxmvd.geometry import select_frames
+from jaxmvd.metrics import depth_metrics, sparsification
+from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, compute_flows, triangulate_sample
+from jaxmvd.train.data import FrameRange, select_keyframes
+
+KEPT = (100, 95, 90, 80, 70)
+PROTOCOL = (
+    "Protocol (REFERENCE §6): {h}x{w}; metrics per image over pixels with GT > 0 and a triangulated "
+    "depth (the same pixels for every row), averaged over keyframes; no median scaling, no depth cap; "
+    "refined depth clipped to the triangulation's (0.1, 10) m. "
+    "Coverage = % of GT-valid pixels scored. Baseline = confidence-weighted median filter of the "
+    "triangulation (window {window}, {weighting} weights, chosen on training frames). Uncertainty: "
+    "pixels pooled; RMSE of the least-uncertain share kept; oracle = ranking by the true error."
+)
+
+
+@dataclass
+class KeyframeResults:
+    """Arrays [N, H, W] of one sequence's evaluated keyframes (depth and log_scale [N, K+1, H, W])."""
+
+    name: str
+    keyframes: list[int]
+    views: list[list[int]]
+    image: np.ndarray
+    gt_depth: np.ndarray
+    tri_depth: np.ndarray
+    residual: np.ndarray
+    sqrt_hessian: np.ndarray
+    baseline: np.ndarray
+    normals: np.ndarray | None = None
+    depth: np.ndarray | None = None  # refined, every IRM step
+    sigma: np.ndarray | None = None  # predicted Laplace scale of the last step, metres
+    extra: dict = field(default_factory=dict)
+
+
+def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str, offsets, num_views: int,
+                  flow: str, baseline: dict, refiner=None, raft=None, sigma_relative: bool = False,
+                  keyframes=None, format: str = "auto", progress: bool = True) -> KeyframeResults:  # noqa: A002
+    """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
+    keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
+    listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"}."""
+    path, default_offsets = resolve_sequence(sequence)
+    offsets = tuple(offsets) if offsets else default_offsets
+    seq = open_sequence(path, format)
+    if keyframes is None:
+        pairs = select_keyframes(seq.cam_to_world, frames or FrameRange(str(path)), policy, offsets, num_views,
+                                 str(path))
+    else:
+        pairs = []
+        for k in keyframes:
+            if not 0 <= k < len(seq):
+                raise IndexError(f"{path}: keyframe {k} outside the sequence's {len(seq)} frames")
+            views = select_frames(seq.cam_to_world, k, policy, offsets, num_views)
+            if not views:
+                raise ValueError(f"{path}: the {policy} policy found no view for keyframe {k}")
+            pairs.append((k, views))
+    keys = ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian", "normals", "depth", "sigma")
+    out = {k: [] for k in keys}
+    for ref, views in tqdm(pairs, desc=f"evaluate {path.name}", disable=not progress, leave=False):
+        sample = build_sample(seq, ref, views, size)
+        flows, valid = compute_flows(sample, flow, raft)
+        out["image"].append(sample["images"][0] / 255.0)
+        out["gt_depth"].append(sample["gt_depth"])
+        if refiner is None:
+            tri = [np.asarray(x) for x in triangulate_sample(sample, flows, valid)]
+            for k, x in zip(("tri_depth", "residual", "sqrt_hessian"), tri):
+                out[k].append(x)
+            continue
+        r = refiner(sample["images"][None], flows[None], valid[None], sample["K"][None],
+                    sample["rel_poses"][None])
+        for k in ("tri_depth", "residual", "sqrt_hessian", "normals"):
+            out[k].append(r[k][0])
+        # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so
+        # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
+        out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
+        scale = np.exp(r["log_scale"][-1, 0])
+        out["sigma"].append(scale * r["depth"][-1, 0] if sigma_relative else scale)
+    arrays = {k: np.stack(v) if v else None for k, v in out.items()}
+    arrays["baseline"] = classical_baseline(arrays["tri_depth"], arrays["residual"], arrays["sqrt_hessian"],
+                                            baseline["window"], baseline["weighting"])
+    name = sequence if not str(sequence).startswith(("/", ".")) else path.name
+    return KeyframeResults(name, [p[0] for p in pairs], [p[1] for p in pairs], **arrays)
+
+
+def _kept_rmse(err: np.ndarray, rank: np.ndarray) -> dict[str, float]:
+    """RMSE of the p % of pixels with the lowest `rank`, for p in KEPT."""
+    order = np.argsort(rank, kind="stable")
+    out = {}
+    for p in KEPT:
+        keep = order[: max(int(round(p / 100 * len(order))), 1)]
+        out[str(p)] = float(np.sqrt(np.mean(np.square(err[keep]))))
+    return out
+
+
+def summarize(res: KeyframeResults) -> dict:
+    """The JSON summary of one sequence (schema of `evaluate.py --json`)."""
+    gt_valid = res.gt_depth > 0
+    scored = gt_valid & (res.tri_depth > 0)
+    if not scored.any():
+        raise ValueError(f"{res.name}: no keyframe pixel has both GT and a triangulated depth")
+    coverage = 100.0 * scored.sum() / gt_valid.sum()
+
+    def row(pred, mask, cover):
+        return {**depth_metrics(pred, res.gt_depth, mask), "coverage": float(cover)}
+
+    out = {"keyframes": res.keyframes, "triangulated": row(res.tri_depth, scored, coverage),
+           "baseline": row(res.baseline, scored, coverage)}
+    if res.depth is None:
+        return out
+    refined = res.depth[:, -1]
+    out["refined"] = row(refined, scored, coverage)
+    out["refined_dense"] = row(refined, gt_valid, 100.0)
+    out["rmse_per_iteration"] = [depth_metrics(res.depth[:, k], res.gt_depth, scored)["rmse"]
+                                 for k in range(res.depth.shape[1])]
+    err = np.abs(refined - res.gt_depth)[scored]
+    sp = sparsification(refined, res.gt_depth, res.sigma, scored)
+    sp_res = sparsification(refined, res.gt_depth, res.residual, scored)
+    out["uncertainty"] = {
+        "rmse_kept": _kept_rmse(err, res.sigma[scored]),
+        "oracle_kept": _kept_rmse(err, err),
+        "residual_kept": _kept_rmse(err, res.residual[scored]),
+        "ause": sp["ause"],
+        "ause_residual": sp_res["ause"],
+        "curve": {"fractions": sp["fractions"].tolist(), "sigma": sp["curve"].tolist(),
+                  "oracle": sp["oracle"].tolist(), "residual": sp_res["curve"].tolist()},
+    }
+    return out
+
+
+ROW_COLUMNS = ("abs_rel", "sq_rel", "rmse", "log_rmse", "irmse", "sc_inv", "mad", "delta_1.05",
+               "delta_1.10", "delta_1.25", "delta_1.25^2", "delta_1.25^3", "coverage")
+
+
+def format_tables(summaries: dict, size, baseline: dict) -> str:
+    """Markdown: the protocol, the metric rows and the uncertainty table of every sequence."""
+    lines = [PROTOCOL.format(h=size[0], w=size[1], **baseline), "",
+             "| sequence | depth | " + " | ".join(ROW_COLUMNS) + " | n |", "|---" * (len(ROW_COLUMNS) + 3) + "|"]
+    for name, s in summaries.items():
+        for key in ("triangulated", "baseline", "refined", "refined_dense"):
+            if key not in s:
+                continue
+            cells = [f"{s[key][c]:.1f}" if c.startswith(("delta", "coverage")) else f"{s[key][c]:.3f}"
+                     for c in ROW_COLUMNS]
+            label = "refined (all GT pixels)" if key == "refined_dense" else key
+            lines.append(f"| {name} | {label} | " + " | ".join(cells) + f" | {len(s['keyframes'])} |")
+    if any("uncertainty" in s for s in summaries.values()):
+        lines += ["", "RMSE (m) of the least-uncertain share of pixels kept; AUSE (RMSE, normalised):", "",
+                  "| sequence | ranking | " + " | ".join(f"{p} %" for p in KEPT) + " | AUSE |",
+                  "|---" * (len(KEPT) + 3) + "|"]
+        for name, s in summaries.items():
+            u = s.get("uncertainty")
+            if u is None:
+                continue
+            for label, key, ause in (("predicted sigma", "rmse_kept", u["ause"]),
+                                     ("triangulation residual", "residual_kept", u["ause_residual"]),
+                                     ("oracle (true error)", "oracle_kept", 0.0)):
+                lines.append(f"| {name} | {label} | " + " | ".join(f"{u[key][str(p)]:.3f}" for p in KEPT)
+                             + f" | {ause:.3f} |")
+        lines += ["", "RMSE (m) at every IRM step k = 0..K (same pixels):", ""]
+        for name, s in summaries.items():
+            if "rmse_per_iteration" in s:
+                lines.append(f"- {name}: " + ", ".join(f"{v:.3f}" for v in s["rmse_per_iteration"]))
+    return "\n".join(lines)
+
+
+def json_summary(summaries: dict) -> dict:
+    """The `--json` schema: {sequence: {triangulated, baseline, refined, uncertainty, ...}}."""
+    out = {}
+    for name, s in summaries.items():
+        entry = {k: v for k, v in s.items() if k != "uncertainty"}
+        if "uncertainty" in s:
+            entry["uncertainty"] = {k: v for k, v in s["uncertainty"].items() if k != "curve"}
+        out[name] = entry
+    return out

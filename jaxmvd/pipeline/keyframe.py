@@ -1,0 +1,76 @@
+"""From a keyframe and its views to DRN inputs and refined depth: the one place the stages meet.
+
+    flows (`flow.py`) -> triangulate (geometry) -> normals (`normals.py`) -> drn_inputs -> DRN
+
+`make_refiner` compiles that chain (triangulation, normals, DRN) into one jitted function;
+training caches the triangulation half (`triangulate_sample`) and feeds `drn_inputs` batches
+to the DRN train step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmvd.geometry import Triangulation, triangulate
+from jaxmvd.pipeline.normals import keyframe_normals
+
+DEPTH_RANGE = (0.1, 10.0)  # REFERENCE §2.3: triangulated depths outside it are dropped
+
+
+def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
+    """DRN inputs of (batched) samples: a dict of arrays
+
+    image [..., H, W, 3] in [0, 1] (the keyframe), normals [..., H, W, 3], tri_depth
+    [..., H, W, 1] (metres, 0 = none), confidence [..., H, W, 2] (residual, sqrt Hessian; raw,
+    as the reference), and gt_depth [..., H, W] when the sample has it.
+    """
+    images = sample["images"]
+    out = {
+        "image": images[..., 0, :, :, :] / 255.0,
+        "normals": normals,
+        "tri_depth": triangulation.depth[..., None],
+        "confidence": jnp.stack([triangulation.residual, triangulation.sqrt_hessian], axis=-1),
+    }
+    if "gt_depth" in sample:
+        out["gt_depth"] = sample["gt_depth"]
+    return out
+
+
+_triangulate = jax.jit(triangulate, static_argnames="depth_range")
+
+
+def triangulate_sample(sample: dict, flows, flow_valid) -> Triangulation:
+    """Triangulation [H, W] of one sample from its flows [V, H, W, 2] and validity [V, H, W]."""
+    return _triangulate(jnp.asarray(flows), jnp.asarray(sample["K"]), jnp.asarray(sample["rel_poses"]),
+                        depth_range=DEPTH_RANGE, flow_valid=jnp.asarray(flow_valid))
+
+
+def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None):
+    """One jitted function for a batch of keyframes:
+
+    refine(images [B, V+1, H, W, 3] in [0, 255], flows [B, V, H, W, 2], flow_valid [B, V, H, W],
+    K [B, 3, 3], rel_poses [B, V, 4, 4]) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
+    normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
+    refined output), irm_cost [K, B, 2].
+    """
+
+    @jax.jit
+    def refine(variables, images, flows, flow_valid, K, rel_poses):
+        tri = triangulate(flows, K, rel_poses, DEPTH_RANGE, flow_valid)
+        image = images[:, 0] / 255.0
+        normals = keyframe_normals(normal_source, image, tri.depth, K, network=normal_network)
+        x = drn_inputs({"images": images}, tri, normals)
+        out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+        return {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
+                "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
+                "irm_cost": out["irm_cost"]}
+
+    def run(images, flows, flow_valid, K, rel_poses) -> dict[str, Any]:
+        out = refine(variables, *(jnp.asarray(x) for x in (images, flows, flow_valid, K, rel_poses)))
+        return {k: np.asarray(v) for k, v in out.items()}
+
+    return run

@@ -1,0 +1,190 @@
+"""A whole training run: data -> DRN training -> held-out evaluation, with its outputs.
+
+`run_experiment(workdir, settings)` is what `python experiments/train.py` calls with the
+settings made from its config. WORKDIR then holds:
+
+| path                        | what                                                              |
+| --------------------------- | ----------------------------------------------------------------- |
+| `checkpoints/`              | orbax CheckpointManager of the DRN train state (one folder per step) |
+| `settings.json`             | the run's settings (`train.py` also writes `config.json`)          |
+| `metrics.jsonl`             | one JSON object per step: step, stage, loss, grad_norm, L_k, time |
+| `tensorboard/`              | TensorBoard events                                                |
+| `loss_drn.png`              | the loss curve                                                    |
+| `eval.json`, `eval.md`      | held-out evaluation (`evaluate.py --json` schema) and its tables |
+| `panel_*.png`, `sparsification.png` | the paper-style panel per sequence and the sparsification curves |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
+from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
+from jaxmvd.models import DRN
+from jaxmvd.pipeline import choose_baseline, make_refiner
+from jaxmvd.train.checkpoint import Checkpointer
+from jaxmvd.train.data import DRNBatches, FrameRange, concatenate, triangulated_keyframes
+from jaxmvd.train.drn import drn_loss_fn
+from jaxmvd.train.loop import LoopSettings, fit
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    train: tuple[FrameRange, ...]
+    eval: tuple[FrameRange, ...]
+    size: tuple[int, int] = (240, 320)
+    policy: str = "fixed"
+    offsets: tuple[int, ...] = ()  # (): each sequence's default (`jaxmvd.data.catalog`)
+    num_views: int = 4
+    flow: str = "dis"
+    normals: str = "tri_depth"
+    flip: bool = True
+    cache: bool = True
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    irm: str = "surrogate"
+    iterations: int = 3  # K in training
+    eval_iterations: int = 0  # K at evaluation (0: as in training)
+    width: str = "small"  # a DRN config name: tiny | small | reference
+    remat: bool = False
+
+
+@dataclass(frozen=True)
+class OptimSettings:
+    steps: int = 1000
+    batch_size: int = 4  # global
+    learning_rate: float = 1e-4
+    schedule: str = "constant"  # constant (the reference) | cosine (with warm-up)
+    warmup_steps: int = 0
+    grad_clip: float = 0.0  # 0: none (the reference)
+    loss: str = "laplace"  # laplace | l1
+    loss_error: str = "absolute"  # absolute (the reference) | relative
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    data: DataSettings
+    model: ModelSettings = field(default_factory=ModelSettings)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    loop: LoopSettings = field(default_factory=lambda: LoopSettings(steps=0))
+    seed: int = 0
+    baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
+    figures: bool = True
+
+
+def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
+    if o.schedule == "constant":
+        lr = o.learning_rate
+    elif o.schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(0.0, o.learning_rate, max(o.warmup_steps, 1), max(o.steps, 2))
+    else:
+        raise ValueError(f"unknown schedule {o.schedule!r}; use 'constant' or 'cosine'")
+    adam = optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(o.grad_clip), adam) if o.grad_clip > 0 else adam
+
+
+def _examples(ranges, d: DataSettings, cache_dir, progress):
+    return concatenate([triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
+                                               num_views=d.num_views, flow=d.flow, normals=d.normals,
+                                               cache_dir=cache_dir, progress=progress) for r in ranges])
+
+
+def _to_json(x):
+    return json.loads(json.dumps(dataclasses.asdict(x), default=str))
+
+
+def drn_model(meta: dict, evaluation: bool) -> DRN:
+    m = meta["model"]
+    k = m["eval_iterations"] if evaluation and m["eval_iterations"] else m["iterations"]
+    return DRN(irm=m["irm"], iterations=k, config=m["width"], remat=m["remat"] and not evaluation)
+
+
+def run_experiment(workdir: Path, s: RunSettings) -> dict:
+    """Train the DRN on s.data.train and evaluate it on s.data.eval; returns the eval summary."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    lead = jax.process_index() == 0
+    progress = s.loop.progress and lead
+    if lead:
+        (workdir / "settings.json").write_text(json.dumps(_to_json(s), indent=2) + "\n")
+    d = s.data
+    cache_dir = workdir / "cache" if d.cache else None
+    t0 = time.perf_counter()
+    train = _examples(d.train, d, cache_dir, progress)
+    timings = {"data_s": time.perf_counter() - t0}
+    if lead:
+        print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}, "
+              f"flow {d.flow}, normals {d.normals}")
+
+    # The classical baseline's window and weights, chosen on (up to 10) training keyframes.
+    pick = np.linspace(0, len(train["image"]) - 1, min(10, len(train["image"]))).astype(int)
+    choice = choose_baseline(train["tri_depth"][pick, ..., 0], train["confidence"][pick, ..., 0],
+                             train["confidence"][pick, ..., 1], train["gt_depth"][pick], s.baseline_windows)
+    baseline = {"window": choice["window"], "weighting": choice["weighting"]}
+
+    meta = {"model": _to_json(s.model), "optim": _to_json(s.optim),
+            "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size)}, "baseline": baseline}
+    model = drn_model(meta, evaluation=False)
+    x = {k: jnp.asarray(train[k][:1]) for k in ("image", "normals", "tri_depth", "confidence")}
+    variables = model.init(jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count())
+    t0 = time.perf_counter()
+    def loss_fn_for(axis_name):
+        return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error)
+
+    variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
+                             variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
+                             checkpoint_dir=workdir / "checkpoints")
+    timings["train_s"] = time.perf_counter() - t0
+    if not lead:
+        return {}
+    t0 = time.perf_counter()
+    summaries, results = evaluate_ranges(drn_model(meta, evaluation=True), variables, meta, d.eval, d, progress)
+    timings["eval_s"] = time.perf_counter() - t0
+    report = format_tables(summaries, d.size, baseline)
+    print(report)
+    out = json_summary(summaries)
+    (workdir / "eval.json").write_text(json.dumps(out, indent=2) + "\n")
+    (workdir / "eval.md").write_text(report + "\n")
+    (workdir / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+    if s.figures:
+        for res in results:
+            refinement_panel(res, workdir / f"panel_{res.name}.png")
+        sparsification_plot(summaries, workdir / "sparsification.png")
+    return out
+
+
+def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, progress: bool = True,
+                    raft=None):
+    """(summaries {name: summary}, results) of a trained DRN on frame ranges of sequences."""
+    refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
+    relative = meta["optim"]["loss_error"] == "relative"
+    summaries, results = {}, []
+    for r in ranges:
+        res = run_keyframes(r.sequence, r, size=d.size, policy=d.policy, offsets=d.offsets,
+                            num_views=d.num_views, flow=d.flow, baseline=meta["baseline"], refiner=refiner,
+                            raft=raft, sigma_relative=relative, progress=progress)
+        if r.start > 0 or r.stop >= 0:
+            res.name = f"{res.name}[{r.start}:{r.stop}]"
+        summaries[res.name] = summarize(res)
+        results.append(res)
+    return summaries, results
+
+
+def load_trained(workdir: Path):
+    """(DRN for evaluation, variables, meta) of the latest checkpoint in WORKDIR/checkpoints."""
+    ckpt = Checkpointer(Path(workdir) / "checkpoints")
+    variables, meta = ckpt.restore_variables()
+    ckpt.close()
+    return drn_model(meta, evaluation=True), variables, meta

@@ -1,0 +1,123 @@
+"""The training loop shared by every stage: resume, step, log, checkpoint, stop on non-finite.
+
+Data parallel over this process's devices with `jax.pmap` (more than one device, or several
+processes after `jax.distributed.initialize()`), else one jitted step. `batches(step)` gives
+this process's share of the global batch of `step` as NumPy arrays; it must be a pure function
+of the step, so that resuming from a checkpoint at step n continues with exactly the batches an
+uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from jaxmvd.train.checkpoint import Checkpointer
+from jaxmvd.train.core import (
+    check_finite,
+    create_train_state,
+    make_train_step,
+    replicate,
+    shard,
+    unreplicate,
+    variables_of,
+)
+from jaxmvd.train.logging import MetricsLog, loss_curve, read_metrics
+
+AXIS = "batch"
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    steps: int
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    num_devices: int = 0  # 0: every local device
+    progress: bool = True
+    # Fault injection, for tests of resumption and of the non-finite guard (-1: off).
+    kill_at_step: int = -1  # the process exits abruptly after this step, as if killed
+    nan_at_step: int = -1  # this step's batch is made NaN
+
+
+def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: optax.GradientTransformation, variables: dict,
+        batches: Callable[[int], dict], workdir: Path, settings: LoopSettings, *, loss_reduction: str,
+        meta: dict | None = None, checkpoint_dir: Path | None = None) -> tuple[dict, list[dict]]:
+    """Train `variables` for settings.steps steps; returns (final variables, metric records).
+
+    loss_fn_for(axis_name) makes the loss function, its networks' BatchNorms synchronised over
+    `axis_name` (None on one device).
+
+    Checkpoints go to `checkpoint_dir` (default WORKDIR/checkpoints_NAME), metrics to
+    WORKDIR/metrics.jsonl (NAME-prefixed keys) and TensorBoard events to WORKDIR/tensorboard.
+    """
+    workdir = Path(workdir)
+    lead = jax.process_index() == 0
+    devices = jax.local_devices()
+    if settings.num_devices and jax.process_count() > 1:
+        raise ValueError("num_devices selects devices of a single process; multi-host runs use them all")
+    devices = devices[: settings.num_devices] if settings.num_devices else devices
+    parallel = len(devices) > 1 or jax.process_count() > 1
+    axis = AXIS if parallel else None
+    # pmap over every device of every process by default (devices=None); a subset only on one host.
+    step_fn = make_train_step(loss_fn_for(axis), optimizer, axis_name=axis, loss_reduction=loss_reduction,
+                              devices=devices if parallel and settings.num_devices else None)
+
+    state = create_train_state(variables, optimizer)
+    ckpt = Checkpointer(checkpoint_dir or workdir / f"checkpoints_{name}", settings.keep_checkpoints)
+    start = 0
+    restored = ckpt.restore(state)
+    if restored is not None:
+        state, saved_meta = restored
+        start = int(state.step)
+        if saved_meta.get("data_position") != start:
+            raise RuntimeError(f"{ckpt.directory}: checkpoint {start} has data position "
+                               f"{saved_meta.get('data_position')}")
+        if lead:
+            print(f"[{name}] resumed from step {start} ({ckpt.directory})")
+    metrics_path = workdir / "metrics.jsonl"
+    log = MetricsLog(metrics_path, workdir / "tensorboard" / name, stage=name, resume_step=start, enabled=lead)
+    meta = dict(meta or {})
+
+    def save(step: int, state):
+        ckpt.save(step, unreplicate(state) if parallel else state, {**meta, "data_position": step})
+
+    state = replicate(jax.device_get(state), devices) if parallel else jax.device_put(state, devices[0])
+    bar = tqdm(range(start, settings.steps), initial=start, total=settings.steps, desc=name,
+               disable=not (settings.progress and lead), dynamic_ncols=True)
+    tic = time.perf_counter()
+    for step in bar:
+        batch = batches(step)
+        if step + 1 == settings.nan_at_step:
+            batch = {k: v * np.float32("nan") if v.dtype.kind == "f" else v for k, v in batch.items()}
+        state, metrics = step_fn(state, shard(batch, len(devices)) if parallel else batch)
+        metrics = jax.device_get(unreplicate(metrics) if parallel else metrics)
+        check_finite(metrics, step + 1)
+        toc = time.perf_counter()
+        scalars = {"loss": metrics["loss"], "grad_norm": metrics["grad_norm"], "step_time_s": toc - tic}
+        for i, v in enumerate(np.ravel(metrics.get("loss_per_iteration", []))):
+            scalars[f"loss_k{i}"] = v
+        log.write(step + 1, scalars)
+        bar.set_postfix(loss=f"{float(metrics['loss']):.4f}")
+        tic = toc
+        if step + 1 == settings.kill_at_step:
+            os._exit(3)  # as if killed: no cleanup, no final checkpoint
+        if (step + 1) % settings.checkpoint_every == 0 or step + 1 == settings.steps:
+            save(step + 1, state)
+    bar.close()
+    if ckpt.latest_step() != settings.steps:  # e.g. resumed at the end: nothing ran
+        save(settings.steps, state)
+    log.close()
+    ckpt.close()
+    final = unreplicate(state) if parallel else state
+    records = [r for r in read_metrics(metrics_path) if r.get("stage") == name]
+    if lead and records:
+        loss_curve(records, workdir / f"loss_{name}.png", f"{name} training loss")
+    return jax.device_get(variables_of(final)), records

@@ -1,0 +1,35 @@
+"""Multi-host data parallelism on one machine: two processes (jax.distributed over localhost,
+gloo CPU collectives, 2 fake devices each) train to the same parameters as one process with
+4 devices."""
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+WORKER = Path(__file__).with_name("distributed_worker.py")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_equal_one(tmp_path):
+    port = _free_port()
+    two = [subprocess.Popen([sys.executable, str(WORKER), str(i), "2", str(port), str(tmp_path / "two.npz")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    one = subprocess.run([sys.executable, str(WORKER), "0", "1", "0", str(tmp_path / "one.npz")],
+                         capture_output=True, text=True, timeout=600)
+    outputs = [p.communicate(timeout=600)[0] for p in two]
+    assert one.returncode == 0, one.stdout + one.stderr
+    for p, text in zip(two, outputs):
+        assert p.returncode == 0, text
+    assert "2 processes, 4 devices" in outputs[0]
+    a, b = np.load(tmp_path / "two.npz"), np.load(tmp_path / "one.npz")
+    assert set(a) == set(b) and len(a) > 10
+    for key in a:
+        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-3 * np.abs(b[key]).max() + 1e-6, err_msg=key)

@@ -1,0 +1,137 @@
+"""The pipeline module: flow sources with validity, DRN inputs, the jitted refiner, the baseline."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxmvd.data import EMBEDDED_SAMPLE, SyntheticSequence, build_sample, open_sequence
+from jaxmvd.geometry import select_frames, triangulate
+from jaxmvd.models import DRN
+from jaxmvd.pipeline import (
+    FLOW_SOURCES,
+    classical_baseline,
+    compute_flows,
+    drn_inputs,
+    keyframe_normals,
+    make_refiner,
+    triangulate_sample,
+)
+from jaxmvd.pipeline.baseline import weighted_median_filter
+from jaxmvd.train.data import batch_indices, flip_horizontally
+
+
+@pytest.fixture(scope="module")
+def embedded():
+    return open_sequence(EMBEDDED_SAMPLE)
+
+
+@pytest.mark.parametrize("offsets", [(-2, -1, 1, 2), (-10, -5, 5, 10)])
+def test_gt_flow_recovers_gt_depth_exactly(embedded, offsets):
+    for ref in (20, 100, 180):
+        sample = build_sample(embedded, ref, select_frames(embedded.cam_to_world, ref, "fixed", offsets))
+        flows, valid = compute_flows(sample, "gt")
+        assert flows.shape == (4, 240, 320, 2) and valid.shape == (4, 240, 320) and valid.dtype == bool
+        tri = triangulate_sample(sample, flows, valid)
+        gt = sample["gt_depth"]
+        scored = (gt > 0) & (tri.depth > 0)
+        assert scored.sum() > 0.9 * (gt > 0).sum()
+        rel = np.abs(np.asarray(tri.depth) - gt)[scored] / gt[scored]
+        assert rel.max() < 1e-3, (ref, rel.max())
+
+
+def test_invalid_gt_flow_would_corrupt_the_triangulation(embedded):
+    """The mask matters: at wide baselines some GT-depth points fall behind a view camera, and
+    their zero flow triangulated as a match gives wrong depths."""
+    worst = 0.0
+    for ref in range(10, 190, 10):
+        sample = build_sample(embedded, ref, select_frames(embedded.cam_to_world, ref, "fixed", (-10, -5, 5, 10)))
+        flows, valid = compute_flows(sample, "gt")
+        if valid[:, sample["gt_depth"] > 0].all():
+            continue
+        unmasked = triangulate(jnp.asarray(flows), sample["K"], sample["rel_poses"])
+        gt = sample["gt_depth"]
+        scored = (gt > 0) & (np.asarray(unmasked.depth) > 0)
+        worst = max(worst, float((np.abs(np.asarray(unmasked.depth) - gt)[scored] / gt[scored]).max()))
+    assert worst > 1e-2
+
+
+def test_flow_sources_registry():
+    assert set(FLOW_SOURCES) == {"gt", "dis", "raft", "raft_flip"}
+    seq = SyntheticSequence(num_frames=5, size=(64, 96), seed=1)
+    sample = build_sample(seq, 2, [0, 4], (64, 96))
+    flows, valid = compute_flows(sample, "dis")
+    assert flows.shape == (2, 64, 96, 2) and valid.all()
+    with pytest.raises(ValueError, match="RAFT network"):
+        compute_flows(sample, "raft")
+    with pytest.raises(ValueError, match="unknown flow source"):
+        compute_flows(sample, "farneback")
+
+
+def _synthetic_sample(size=(64, 64)):
+    seq = SyntheticSequence(num_frames=6, size=size, seed=3)
+    return build_sample(seq, 2, [0, 1, 3, 4], size)
+
+
+def test_drn_inputs_equal_the_hand_built_ones():
+    sample = _synthetic_sample()
+    flows, valid = compute_flows(sample, "gt")
+    tri = triangulate_sample(sample, flows, valid)
+    normals = keyframe_normals("tri_depth", jnp.asarray(sample["images"][0] / 255.0), tri.depth,
+                               jnp.asarray(sample["K"]))
+    x = drn_inputs(sample, tri, normals)
+    # As tests/test_drn.py builds them: image in [0, 1], depth [.., 1], confidence [residual, sqrt H].
+    np.testing.assert_array_equal(x["image"], sample["images"][0] / 255.0)
+    np.testing.assert_array_equal(x["tri_depth"], np.asarray(tri.depth)[..., None])
+    np.testing.assert_array_equal(x["confidence"][..., 0], tri.residual)
+    np.testing.assert_array_equal(x["confidence"][..., 1], tri.sqrt_hessian)
+    np.testing.assert_array_equal(x["gt_depth"], sample["gt_depth"])
+    assert x["normals"].shape == (64, 64, 3)
+
+
+def test_refiner_is_the_chain_of_stages():
+    sample = _synthetic_sample()
+    flows, valid = compute_flows(sample, "gt")
+    model = DRN(irm="surrogate", iterations=2, config="tiny")
+    tri = triangulate_sample(sample, flows, valid)
+    normals = keyframe_normals("tri_depth", jnp.asarray(sample["images"][None, 0] / 255.0), tri.depth[None],
+                               jnp.asarray(sample["K"])[None])
+    x = drn_inputs({k: v[None] for k, v in sample.items()}, jax.tree.map(lambda a: a[None], tri), normals)
+    variables = model.init(jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    expected = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    refine = make_refiner(model, variables, "tri_depth")
+    out = refine(sample["images"][None], flows[None], valid[None], sample["K"][None], sample["rel_poses"][None])
+    assert out["depth"].shape == (3, 1, 64, 64) and out["log_scale"].shape == (3, 1, 64, 64)
+    np.testing.assert_allclose(out["depth"], expected["depth"][..., 0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out["tri_depth"][0], tri.depth, rtol=1e-6)
+
+
+def test_weighted_median_filter_and_hole_filling():
+    depth = np.array([[1.0, 2.0, 3.0], [4.0, 0.0, 6.0], [7.0, 8.0, 9.0]], np.float32)
+    weight = (depth > 0).astype(np.float32)
+    out = weighted_median_filter(depth, weight, 3)
+    # The centre hole takes the median of its 8 neighbours (lower median: 4).
+    assert out[1, 1] == 4.0
+    # A heavy weight wins.
+    weight[0, 0] = 100.0
+    assert weighted_median_filter(depth, weight, 3)[1, 1] == 1.0
+    # No weight anywhere in a window: stays a hole.
+    assert weighted_median_filter(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.float32), 3).max() == 0
+    base = classical_baseline(depth[None], np.ones_like(depth)[None], np.ones_like(depth)[None], 3, "uniform")
+    assert base.shape == (1, 3, 3) and (base > 0).all()
+
+
+def test_batch_order_is_a_pure_function_of_the_step():
+    a = [batch_indices(s, 4, 10, seed=0) for s in range(5)]
+    b = [batch_indices(s, 4, 10, seed=0) for s in range(5)]
+    for (i, f), (j, g) in zip(a, b):
+        np.testing.assert_array_equal(i, j)
+        np.testing.assert_array_equal(f, g)
+    # Each epoch (10 examples) visits every example once.
+    first_epoch = np.concatenate([x[0] for x in a])[:10]
+    assert sorted(first_epoch) == list(range(10))
+    batch = {"normals": np.ones((2, 2, 3, 3), np.float32), "tri_depth": np.arange(12.0).reshape(2, 2, 3, 1)}
+    out = flip_horizontally(batch, np.array([True, False]))
+    np.testing.assert_array_equal(out["normals"][0, ..., 0], -1.0)
+    np.testing.assert_array_equal(out["tri_depth"][0, :, :, 0], batch["tri_depth"][0, :, ::-1, 0])
+    np.testing.assert_array_equal(out["tri_depth"][1], batch["tri_depth"][1])

@@ -1,0 +1,116 @@
+"""The shared train core: a pmap step on 4 fake devices equals a single-device step on the same
+global batch (DRN with synchronised BatchNorm, RAFT), and a non-finite step changes nothing."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jaxmvd.models import DRN, RAFT
+from jaxmvd.train import (
+    NonFiniteError,
+    check_finite,
+    create_train_state,
+    drn_loss_fn,
+    drn_optimizer,
+    make_train_step,
+    raft_loss_fn,
+    replicate,
+    shard,
+    unreplicate,
+)
+
+DEVICES = 4
+# SGD with momentum, not Adam: Adam turns the round-off-sized gradients of a conv bias that a
+# BatchNorm follows (zero in exact arithmetic) into full learning-rate steps of random sign, so
+# the comparison would test round-off, not the step.
+_SGD = optax.sgd(0.1, momentum=0.9)
+
+
+def _drn_batch(b=4, size=(32, 32), seed=0):
+    rng = np.random.default_rng(seed)
+    h, w = size
+    tri = rng.uniform(0.5, 4.0, (b, h, w, 1)).astype(np.float32)
+    tri[rng.uniform(size=tri.shape) < 0.2] = 0.0
+    normals = rng.normal(size=(b, h, w, 3)).astype(np.float32)
+    return {"image": rng.uniform(0, 1, (b, h, w, 3)).astype(np.float32),
+            "normals": normals / np.linalg.norm(normals, axis=-1, keepdims=True),
+            "tri_depth": tri, "confidence": np.abs(rng.normal(size=(b, h, w, 2))).astype(np.float32),
+            "gt_depth": rng.uniform(0.5, 4.0, (b, h, w)).astype(np.float32)}
+
+
+def _assert_trees_close(a, b, start, tol=1e-2):
+    """The changes a - start and b - start agree leaf by leaf to `tol` of the leaf's largest change.
+
+    Float32 round-off differs between the two (other reduction orders, and BatchNorm's variance
+    E[x^2] - E[x]^2 from cross-device means), and a leaf's change is what the step computed; the
+    1e-6 floor covers the conv biases that a BatchNorm follows (their gradient is 0 up to round-off)."""
+    for (path, x), y, x0 in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), jax.tree.leaves(start)):
+        dx, dy = (np.asarray(v, np.float64) - np.asarray(x0, np.float64) for v in (x, y))
+        np.testing.assert_allclose(dx, dy, rtol=0, atol=tol * np.abs(dy).max() + 1e-6,
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+def _one_step_both_ways(make_loss_fn, optimizer, variables, batch, reduction):
+    single = make_train_step(make_loss_fn(None), optimizer, loss_reduction=reduction, donate=False)
+    s_state, s_metrics = single(create_train_state(variables, optimizer), batch)
+    devices = jax.local_devices()[:DEVICES]
+    parallel = make_train_step(make_loss_fn("batch"), optimizer, axis_name="batch", loss_reduction=reduction,
+                               donate=False, devices=devices)
+    p_state, p_metrics = parallel(replicate(create_train_state(variables, optimizer), devices),
+                                  shard(batch, DEVICES))
+    return (s_state, s_metrics), (unreplicate(p_state), unreplicate(p_metrics))
+
+
+def test_drn_pmap_step_equals_single_device_step():
+    assert jax.local_device_count() >= DEVICES, "conftest fakes 4 CPU devices"
+    model = DRN(irm="surrogate", iterations=2, config="tiny")
+    batch = _drn_batch(size=(64, 64))
+    variables = model.init(jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
+                                                                         "confidence")))
+    (s, sm), (p, pm) = _one_step_both_ways(
+        lambda axis: drn_loss_fn(model.clone(axis_name=axis)), _SGD, variables, batch, "sum")
+    np.testing.assert_allclose(pm["loss"], sm["loss"], rtol=1e-5)
+    assert int(p.step) == int(s.step) == 1
+    _assert_trees_close(p.params, s.params, variables["params"])
+    _assert_trees_close(p.batch_stats, s.batch_stats, variables["batch_stats"])
+    _assert_trees_close(p.opt_state, s.opt_state, jax.tree.map(np.zeros_like, s.opt_state))
+    # The synchronised statistics moved: they are the global batch's, not one device's quarter.
+    first = jax.tree.leaves(variables["batch_stats"])[0]
+    assert not np.allclose(jax.tree.leaves(p.batch_stats)[0], first)
+
+
+def test_raft_pmap_step_equals_single_device_step():
+    model = RAFT("small")
+    rng = np.random.default_rng(1)
+    batch = {"image1": rng.uniform(0, 255, (4, 32, 32, 3)).astype(np.float32),
+             "image2": rng.uniform(0, 255, (4, 32, 32, 3)).astype(np.float32),
+             "flow": rng.normal(size=(4, 32, 32, 2)).astype(np.float32),
+             "valid": np.ones((4, 32, 32), np.float32)}
+    variables = model.init(jax.random.key(0), batch["image1"][:1], batch["image2"][:1], iters=1)
+    (s, sm), (p, pm) = _one_step_both_ways(
+        lambda axis: raft_loss_fn(model.clone(axis_name=axis), "sequence", iters=2),
+        _SGD, variables, batch, "mean")
+    np.testing.assert_allclose(pm["loss"], sm["loss"], rtol=1e-5)
+    _assert_trees_close(p.params, s.params, variables["params"])
+    _assert_trees_close(p.opt_state, s.opt_state, jax.tree.map(np.zeros_like, s.opt_state))
+
+
+def test_nonfinite_step_leaves_the_state_and_raises():
+    model = DRN(irm="none", config="tiny")
+    batch = _drn_batch(2)
+    variables = model.init(jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
+                                                                         "confidence")))
+    optimizer = drn_optimizer()
+    step = make_train_step(drn_loss_fn(model), optimizer, loss_reduction="sum", donate=False)
+    state = create_train_state(variables, optimizer)
+    bad = dict(batch, image=batch["image"] * np.float32("nan"))
+    new, metrics = step(state, bad)
+    assert not bool(metrics["finite"])
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), new, state)
+    with pytest.raises(NonFiniteError, match="step 7"):
+        check_finite(jax.device_get(metrics), 7)
+    good, metrics = step(state, batch)
+    assert bool(metrics["finite"]) and int(good.step) == 1
+    assert jnp.isfinite(metrics["loss"])
