@@ -44,7 +44,8 @@ def examples(n=8, size=(64, 64)):
 
 data = examples()
 model = DRN(irm="surrogate", iterations=1, config="tiny")
-variables = model.init(jax.random.key(0), *(data[k][:1] for k in ("image", "normals", "tri_depth", "confidence")))
+variables = jax.jit(model.init)(jax.random.key(0),
+                                *(data[k][:1] for k in ("image", "normals", "tri_depth", "confidence")))
 batches = DRNBatches(data, 4, seed=0, flip=True, process_index=jax.process_index(),
                      process_count=jax.process_count())
 workdir = Path(out).with_suffix("") / f"process{process_id}"

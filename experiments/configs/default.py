@@ -20,8 +20,9 @@ def get_config() -> config_dict.ConfigDict:
     c.name = "default"
     c.seed = 0
     c.data = config_dict.ConfigDict(dict(
-        train=[dict(sequence="embedded", start=0, stop=140)],
-        eval=[dict(sequence="embedded", start=150, stop=200)],
+        # Frame ranges "SEQ:START:STOP[:STRIDE]" (comma-separated; SEQ a catalogue name or a folder).
+        train="embedded:0:140",
+        eval="embedded:150:200",
         size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
         flip=True, cache=True,
     ))
@@ -30,6 +31,8 @@ def get_config() -> config_dict.ConfigDict:
     c.optim = config_dict.ConfigDict(dict(steps=600, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative"))
-    c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0, progress=True,
-                                         kill_at_step=-1, nan_at_step=-1))
+    c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0,
+                                         progress=True, kill_at_step=-1, nan_at_step=-1))
+    c.baseline_windows = (3, 5, 7, 11)  # the classical baseline's windows, chosen on training frames
+    c.figures = True
     return c

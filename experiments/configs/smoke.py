@@ -16,8 +16,8 @@ from experiments.configs import default
 def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
     c.name = "smoke"
-    c.data.train = [dict(sequence="embedded", start=0, stop=30, stride=3)]
-    c.data.eval = [dict(sequence="embedded", start=40, stop=50, stride=2)]
+    c.data.train = "embedded:0:30:3"
+    c.data.eval = "embedded:40:50:2"
     c.data.size = (96, 128)
     c.model.width = "tiny"
     c.model.iterations = 2

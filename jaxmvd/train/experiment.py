@@ -137,7 +137,9 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
             "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size)}, "baseline": baseline}
     model = drn_model(meta, evaluation=False)
     x = {k: jnp.asarray(train[k][:1]) for k in ("image", "normals", "tri_depth", "confidence")}
-    variables = model.init(jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    # Jitted: run eagerly, init would compile each of its hundreds of ops on its own.
+    variables = jax.jit(model.init)(jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
+                                    x["confidence"])
     batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count())
     t0 = time.perf_counter()
     def loss_fn_for(axis_name):
@@ -147,7 +149,7 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
                              checkpoint_dir=workdir / "checkpoints")
     timings["train_s"] = time.perf_counter() - t0
-    if not lead:
+    if not lead or not d.eval:
         return {}
     t0 = time.perf_counter()
     summaries, results = evaluate_ranges(drn_model(meta, evaluation=True), variables, meta, d.eval, d, progress)

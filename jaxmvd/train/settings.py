@@ -7,8 +7,16 @@ from jaxmvd.train.experiment import DataSettings, ModelSettings, OptimSettings, 
 from jaxmvd.train.loop import LoopSettings
 
 
-def _ranges(items) -> tuple[FrameRange, ...]:
-    return tuple(FrameRange(**dict(r)) for r in items)
+def parse_ranges(spec: str) -> tuple[FrameRange, ...]:
+    """Frame ranges from "SEQ[:START[:STOP[:STRIDE]]],..." (a catalogue name or a folder per
+    range; STOP -1 = the end), e.g. "hololens_dvmvs:0:150,7scenes_redkitchen:0:400"; "" = none."""
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        name, *numbers = item.split(":")
+        if len(numbers) > 3 or not all(n.lstrip("-").isdigit() for n in numbers):
+            raise ValueError(f"frame range {item!r} is not SEQ[:START[:STOP[:STRIDE]]]")
+        out.append(FrameRange(name, *map(int, numbers)))
+    return tuple(out)
 
 
 def settings_from_dict(c: dict) -> RunSettings:
@@ -17,7 +25,9 @@ def settings_from_dict(c: dict) -> RunSettings:
     if unknown:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
     data = dict(c["data"])
-    data["train"], data["eval"] = _ranges(data["train"]), _ranges(data["eval"])
+    data["train"], data["eval"] = parse_ranges(data["train"]), parse_ranges(data["eval"])
+    if not data["train"]:
+        raise ValueError("config.data.train names no frame range")
     for key in ("size", "offsets"):
         if key in data:
             data[key] = tuple(data[key])

@@ -1,0 +1,126 @@
+"""End-to-end training runs at smoke size: outputs, resumption after a kill, 1 vs 4 devices,
+the non-finite guard, and evaluate.py on the trained checkpoint."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from experiments.configs import smoke
+from jaxmvd.train import NonFiniteError
+from jaxmvd.train.checkpoint import Checkpointer
+from jaxmvd.train.experiment import run_experiment
+from jaxmvd.train.logging import read_metrics
+from jaxmvd.train.settings import settings_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _settings(**loop):
+    c = smoke.get_config().to_dict()
+    c["loop"].update(progress=False, **loop)
+    return c
+
+
+def _run(workdir, eval_frames=True, **loop):
+    c = _settings(**loop)
+    if not eval_frames:
+        c["data"]["eval"] = ""
+    return run_experiment(workdir, settings_from_dict(c))
+
+
+def _losses(workdir):
+    return [r["loss"] for r in read_metrics(Path(workdir) / "metrics.jsonl")]
+
+
+def _params(workdir):
+    ckpt = Checkpointer(Path(workdir) / "checkpoints")
+    variables, _ = ckpt.restore_variables()
+    ckpt.close()
+    return variables
+
+
+@pytest.fixture(scope="module")
+def one_device_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("smoke1")
+    out = _run(workdir, num_devices=1)
+    return workdir, out
+
+
+def test_smoke_run_writes_its_outputs(one_device_run):
+    workdir, out = one_device_run
+    steps = smoke.get_config().optim.steps
+    assert Checkpointer(workdir / "checkpoints").latest_step() == steps
+    records = read_metrics(workdir / "metrics.jsonl")
+    assert [r["step"] for r in records] == list(range(1, steps + 1))
+    assert all(np.isfinite(r["loss"]) for r in records)
+    assert list((workdir / "tensorboard" / "drn").glob("events.out.tfevents.*"))
+    assert (workdir / "loss_drn.png").is_file() and (workdir / "settings.json").is_file()
+    summary = json.loads((workdir / "eval.json").read_text())
+    assert summary == json.loads(json.dumps(out))
+    (entry,) = summary.values()
+    for row in ("triangulated", "baseline", "refined"):
+        assert all(np.isfinite(v) for v in entry[row].values())
+    assert set(entry["uncertainty"]["rmse_kept"]) == {"100", "95", "90", "80", "70"}
+    assert np.isfinite(entry["uncertainty"]["ause"])
+
+
+def test_four_devices_give_the_one_device_losses(one_device_run, tmp_path):
+    assert jax.local_device_count() == 4
+    _run(tmp_path, eval_frames=False)  # num_devices=0: every (fake) device, global batch 4
+    four, one = _losses(tmp_path), _losses(one_device_run[0])
+    # Equal up to float32 reduction order; Adam (lr 1e-3) turns round-off-sized gradient
+    # entries into learning-rate-sized steps, so later steps drift apart by up to ~1 %.
+    np.testing.assert_allclose(four[:3], one[:3], rtol=1e-4)
+    np.testing.assert_allclose(four, one, rtol=2e-2)
+
+
+def test_killed_run_resumes_to_the_same_result(one_device_run, tmp_path):
+    workdir = tmp_path / "w"
+    cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke", "--workdir", str(workdir),
+           "--config.loop.num_devices=1", "--config.loop.progress=False", "--config.figures=False",
+           "--config.data.eval="]
+    env = dict(os.environ)
+    killed = subprocess.run(cmd + ["--config.loop.kill_at_step=5"], capture_output=True, text=True, env=env,
+                            timeout=600)
+    assert killed.returncode == 3, killed.stdout + killed.stderr
+    assert Checkpointer(workdir / "checkpoints").latest_step() == 4
+    resumed = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "resumed from step 4" in resumed.stdout
+    np.testing.assert_allclose(_losses(workdir), _losses(one_device_run[0]), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(_params(workdir)), jax.tree.leaves(_params(one_device_run[0]))):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(one_device_run, tmp_path):
+    with pytest.raises(NonFiniteError, match="step 3"):
+        _run(tmp_path, eval_frames=False, num_devices=1, nan_at_step=3)
+    ckpt = Checkpointer(tmp_path / "checkpoints")
+    assert ckpt.latest_step() == 2
+    variables, meta = ckpt.restore_variables()
+    assert meta["data_position"] == 2
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(variables))
+    np.testing.assert_allclose(_losses(tmp_path), _losses(one_device_run[0])[:2], rtol=1e-6)
+
+
+def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
+    workdir, _ = one_device_run
+    out = tmp_path / "eval.json"
+    run = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"), "--checkpoint", str(workdir),
+                          "embedded", "--keyframes", "60,120", "--size", "96", "128", "--json", str(out),
+                          "--out", str(tmp_path / "figures")], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    summary = json.loads(out.read_text())
+    entry = summary["embedded"]
+    assert entry["keyframes"] == [60, 120]
+    for row in ("triangulated", "baseline", "refined"):
+        assert all(np.isfinite(v) for v in entry[row].values()), row
+    u = entry["uncertainty"]
+    assert all(np.isfinite(v) for v in [*u["rmse_kept"].values(), *u["oracle_kept"].values(), u["ause"]])
+    assert (tmp_path / "figures" / "panel_embedded.png").is_file()
