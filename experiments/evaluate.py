@@ -32,11 +32,12 @@ def _keyframes(text: str | None, num_frames: int, margin: int):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sequences", nargs="+", help="sequence folders or catalogue names")
     parser.add_argument("--checkpoint", type=Path, help="a training WORKDIR (its checkpoints/)")
     parser.add_argument("--format", default="auto", choices=("auto", *FORMATS))
-    parser.add_argument("--keyframes", help="a count spread over the sequence (default 12) or a list 10,20,30")
+    parser.add_argument("--keyframes", help="a count spread over the sequence (default 12), or 10,20,30")
     parser.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
     parser.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
     parser.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
@@ -68,7 +69,8 @@ def main() -> None:
     raft = None
     if flow.startswith("raft"):
         if args.raft_weights is None:
-            parser.error("--flow raft needs --raft-weights (an orbax folder, e.g. from jaxmvd.models.raft.convert_pth_to_orbax)")
+            parser.error("--flow raft needs --raft-weights (an orbax folder, as "
+                         "jaxmvd.models.raft.convert_pth_to_orbax writes it)")
         from jaxmvd.models import RAFT
         from jaxmvd.models.raft import load_orbax_variables
 

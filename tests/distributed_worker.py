@@ -49,10 +49,11 @@ variables = jax.jit(model.init)(jax.random.key(0),
 batches = DRNBatches(data, 4, seed=0, flip=True, process_index=jax.process_index(),
                      process_count=jax.process_count())
 workdir = Path(out).with_suffix("") / f"process{process_id}"
-final, records = fit("drn", lambda axis: drn_loss_fn(model.clone(axis_name=axis)), optax.sgd(1e-3, momentum=0.9),
-                     variables, batches, workdir, LoopSettings(steps=2, checkpoint_every=100, progress=False),
-                     loss_reduction="sum")
+final, records = fit("drn", lambda axis: drn_loss_fn(model.clone(axis_name=axis)),
+                     optax.sgd(1e-3, momentum=0.9), variables, batches, workdir,
+                     LoopSettings(steps=2, checkpoint_every=100, progress=False), loss_reduction="sum")
 if jax.process_index() == 0:
     flat = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(final)}
     np.savez(out, **flat)
-print(f"process {process_id}: {jax.process_count()} processes, {jax.device_count()} devices, losses {[r['loss'] for r in records]}")
+losses = [r["loss"] for r in records]
+print(f"process {process_id}: {jax.process_count()} processes, {jax.device_count()} devices, losses {losses}")

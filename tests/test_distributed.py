@@ -32,4 +32,5 @@ def test_two_processes_equal_one(tmp_path):
     a, b = np.load(tmp_path / "two.npz"), np.load(tmp_path / "one.npz")
     assert set(a) == set(b) and len(a) > 10
     for key in a:
-        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-3 * np.abs(b[key]).max() + 1e-6, err_msg=key)
+        tol = 1e-3 * np.abs(b[key]).max() + 1e-6  # float32 reduction order differs
+        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=tol, err_msg=key)

@@ -45,7 +45,8 @@ def test_invalid_gt_flow_would_corrupt_the_triangulation(embedded):
     their zero flow triangulated as a match gives wrong depths."""
     worst = 0.0
     for ref in range(10, 190, 10):
-        sample = build_sample(embedded, ref, select_frames(embedded.cam_to_world, ref, "fixed", (-10, -5, 5, 10)))
+        views = select_frames(embedded.cam_to_world, ref, "fixed", (-10, -5, 5, 10))
+        sample = build_sample(embedded, ref, views)
         flows, valid = compute_flows(sample, "gt")
         if valid[:, sample["gt_depth"] > 0].all():
             continue
@@ -100,7 +101,8 @@ def test_refiner_is_the_chain_of_stages():
     variables = model.init(jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
     expected = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
     refine = make_refiner(model, variables, "tri_depth")
-    out = refine(sample["images"][None], flows[None], valid[None], sample["K"][None], sample["rel_poses"][None])
+    out = refine(sample["images"][None], flows[None], valid[None], sample["K"][None],
+                 sample["rel_poses"][None])
     assert out["depth"].shape == (3, 1, 64, 64) and out["log_scale"].shape == (3, 1, 64, 64)
     np.testing.assert_allclose(out["depth"], expected["depth"][..., 0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out["tri_depth"][0], tri.depth, rtol=1e-6)

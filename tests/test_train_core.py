@@ -46,7 +46,8 @@ def _assert_trees_close(a, b, start, tol=1e-2):
     Float32 round-off differs between the two (other reduction orders, and BatchNorm's variance
     E[x^2] - E[x]^2 from cross-device means), and a leaf's change is what the step computed; the
     1e-6 floor covers the conv biases that a BatchNorm follows (their gradient is 0 up to round-off)."""
-    for (path, x), y, x0 in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), jax.tree.leaves(start)):
+    leaves = zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), jax.tree.leaves(start))
+    for (path, x), y, x0 in leaves:
         dx, dy = (np.asarray(v, np.float64) - np.asarray(x0, np.float64) for v in (x, y))
         np.testing.assert_allclose(dx, dy, rtol=0, atol=tol * np.abs(dy).max() + 1e-6,
                                    err_msg=jax.tree_util.keystr(path))

@@ -82,9 +82,9 @@ def test_four_devices_give_the_one_device_losses(one_device_run, tmp_path):
 
 def test_killed_run_resumes_to_the_same_result(one_device_run, tmp_path):
     workdir = tmp_path / "w"
-    cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke", "--workdir", str(workdir),
-           "--config.loop.num_devices=1", "--config.loop.progress=False", "--config.figures=False",
-           "--config.data.eval="]
+    cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke",
+           "--workdir", str(workdir), "--config.loop.num_devices=1", "--config.loop.progress=False",
+           "--config.figures=False", "--config.data.eval="]
     env = dict(os.environ)
     killed = subprocess.run(cmd + ["--config.loop.kill_at_step=5"], capture_output=True, text=True, env=env,
                             timeout=600)
@@ -112,9 +112,9 @@ def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(one_device_run,
 def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     workdir, _ = one_device_run
     out = tmp_path / "eval.json"
-    run = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"), "--checkpoint", str(workdir),
-                          "embedded", "--keyframes", "60,120", "--size", "96", "128", "--json", str(out),
-                          "--out", str(tmp_path / "figures")], capture_output=True, text=True, timeout=600)
+    run = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"),
+                          "--checkpoint", str(workdir), "embedded", "--keyframes", "60,120",
+                          "--size", "96", "128", "--json", str(out), "--out", str(tmp_path / "figures")], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads(out.read_text())
     entry = summary["embedded"]

@@ -64,8 +64,8 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
     offsets = tuple(offsets) if offsets else default_offsets
     seq = open_sequence(path, format)
     if keyframes is None:
-        pairs = select_keyframes(seq.cam_to_world, frames or FrameRange(str(path)), policy, offsets, num_views,
-                                 str(path))
+        frames = frames or FrameRange(str(path))
+        pairs = select_keyframes(seq.cam_to_world, frames, policy, offsets, num_views, str(path))
     else:
         pairs = []
         for k in keyframes:
@@ -155,7 +155,8 @@ ROW_COLUMNS = ("abs_rel", "sq_rel", "rmse", "log_rmse", "irmse", "sc_inv", "mad"
 def format_tables(summaries: dict, size, baseline: dict) -> str:
     """Markdown: the protocol, the metric rows and the uncertainty table of every sequence."""
     lines = [PROTOCOL.format(h=size[0], w=size[1], **baseline), "",
-             "| sequence | depth | " + " | ".join(ROW_COLUMNS) + " | n |", "|---" * (len(ROW_COLUMNS) + 3) + "|"]
+             "| sequence | depth | " + " | ".join(ROW_COLUMNS) + " | n |",
+             "|---" * (len(ROW_COLUMNS) + 3) + "|"]
     for name, s in summaries.items():
         for key in ("triangulated", "baseline", "refined", "refined_dense"):
             if key not in s:

@@ -95,10 +95,12 @@ def refinement_panel(res, path: Path, rows: int = 3) -> Path:
         gt = res.gt_depth[i]
         refined = res.depth[i, -1]
         err = np.where(gt > 0, np.abs(refined - gt), np.nan)
-        normals = np.clip(0.5 - 0.5 * res.normals[i], 0, 1) if res.normals is not None else np.zeros_like(res.image[i])
+        normals = (np.zeros_like(res.image[i]) if res.normals is None
+                   else np.clip(0.5 - 0.5 * res.normals[i], 0, 1))
+        tri = np.where(res.tri_depth[i] > 0, res.tri_depth[i], np.nan)
         panels = [(res.image[i], "RGB", None, None), (normals, "normals", None, None),
-                  (np.where(res.tri_depth[i] > 0, res.tri_depth[i], np.nan), "triangulated (m)", "viridis", dmax),
-                  (refined, "refined (m)", "viridis", dmax), (np.where(gt > 0, gt, np.nan), "GT (m)", "viridis", dmax),
+                  (tri, "triangulated (m)", "viridis", dmax), (refined, "refined (m)", "viridis", dmax),
+                  (np.where(gt > 0, gt, np.nan), "GT (m)", "viridis", dmax),
                   (res.sigma[i], "uncertainty sigma (m)", "magma", emax), (err, "|error| (m)", "magma", emax)]
         for ax, (img, title, cmap, vmax) in zip(row, panels):
             im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)

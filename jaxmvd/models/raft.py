@@ -87,8 +87,9 @@ class ResidualBlock(nn.Module):
     @nn.compact
     def __call__(self, x, train: bool):
         y = Conv(self.features, 3, self.stride, name="conv1")(x)
-        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm1")(y, train))
-        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
+        norm = functools.partial(Norm, self.norm, self.batch_norm)
+        y = nn.relu(norm(name="norm1")(y, train))
+        y = nn.relu(norm(name="norm2")(Conv(self.features, 3, name="conv2")(y), train))
         return nn.relu(_shortcut(self, x, train) + y)
 
 
@@ -101,9 +102,10 @@ class BottleneckBlock(nn.Module):
     @nn.compact
     def __call__(self, x, train: bool):
         mid = self.features // 4
-        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm1")(Conv(mid, 1, name="conv1")(x), train))
-        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm2")(Conv(mid, 3, self.stride, name="conv2")(y), train))
-        y = nn.relu(Norm(self.norm, self.batch_norm, name="norm3")(Conv(self.features, 1, name="conv3")(y), train))
+        norm = functools.partial(Norm, self.norm, self.batch_norm)
+        y = nn.relu(norm(name="norm1")(Conv(mid, 1, name="conv1")(x), train))
+        y = nn.relu(norm(name="norm2")(Conv(mid, 3, self.stride, name="conv2")(y), train))
+        y = nn.relu(norm(name="norm3")(Conv(self.features, 1, name="conv3")(y), train))
         return nn.relu(_shortcut(self, x, train) + y)
 
 
@@ -118,7 +120,8 @@ class Encoder(nn.Module):
     @nn.compact
     def __call__(self, x, train: bool):
         block = ResidualBlock if self.block == "residual" else BottleneckBlock
-        x = nn.relu(Norm(self.norm, self.batch_norm, name="stem_norm")(Conv(self.layers[0], 7, 2, name="stem_conv")(x), train))
+        stem = Conv(self.layers[0], 7, 2, name="stem_conv")(x)
+        x = nn.relu(Norm(self.norm, self.batch_norm, name="stem_norm")(stem, train))
         for stage, (features, stride) in enumerate(zip(self.layers[1:4], (1, 2, 2)), 1):
             x = block(features, self.norm, stride, self.batch_norm, name=f"layer{stage}_0")(x, train)
             x = block(features, self.norm, 1, self.batch_norm, name=f"layer{stage}_1")(x, train)

@@ -66,9 +66,11 @@ def weighted_median_filter(depth: np.ndarray, weight: np.ndarray, window: int) -
 def classical_baseline(tri_depth, residual, sqrt_hessian, window: int = 7,
                        weighting: str = "inverse_residual") -> np.ndarray:
     """The baseline depth [..., H, W] of triangulations [..., H, W]."""
-    tri_depth, residual, sqrt_hessian = (np.asarray(x, np.float32) for x in (tri_depth, residual, sqrt_hessian))
-    flat = [x.reshape((-1,) + x.shape[-2:]) for x in (tri_depth, residual, sqrt_hessian)]
-    out = [weighted_median_filter(d, confidence_weights(d, r, h, weighting), window) for d, r, h in zip(*flat)]
+    arrays = [np.asarray(x, np.float32) for x in (tri_depth, residual, sqrt_hessian)]
+    flat = [x.reshape((-1,) + x.shape[-2:]) for x in arrays]
+    out = [weighted_median_filter(d, confidence_weights(d, r, h, weighting), window)
+           for d, r, h in zip(*flat)]
+    tri_depth = arrays[0]
     return np.stack(out).reshape(tri_depth.shape)
 
 

@@ -1,11 +1,11 @@
 """Flow sources: keyframe -> view flows [V, H, W, 2] in pixels and a validity mask [V, H, W].
 
-| name        | flow                                                     | valid                         |
-| ----------- | -------------------------------------------------------- | ----------------------------- |
-| `gt`        | induced by the keyframe's GT depth and the GT poses      | GT depth > 0 and in front of the view |
-| `dis`       | OpenCV DIS optical flow (medium preset), the classical one | everywhere                    |
-| `raft`      | RAFT (`RaftFlow`: a model, its variables, iterations)    | everywhere                    |
-| `raft_flip` | RAFT with flip test-time augmentation (REFERENCE §2.2)   | everywhere                    |
+| name        | flow                                                  | valid                            |
+| ----------- | ----------------------------------------------------- | -------------------------------- |
+| `gt`        | induced by the keyframe's GT depth and the GT poses   | GT depth > 0, in front of the view |
+| `dis`       | OpenCV DIS optical flow (medium preset)               | everywhere                       |
+| `raft`      | RAFT (`RaftFlow`: a model, its variables, iterations) | everywhere                       |
+| `raft_flip` | RAFT with flip test-time augmentation (REFERENCE §2.2) | everywhere                      |
 
 The mask says where a flow is a match at all; `jaxmvd.geometry.triangulate(..., flow_valid=)`
 leaves the other views of a pixel out. (GT-induced flow is 0 where the point lies behind a

@@ -152,7 +152,8 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
     if not lead or not d.eval:
         return {}
     t0 = time.perf_counter()
-    summaries, results = evaluate_ranges(drn_model(meta, evaluation=True), variables, meta, d.eval, d, progress)
+    model = drn_model(meta, evaluation=True)
+    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress)
     timings["eval_s"] = time.perf_counter() - t0
     report = format_tables(summaries, d.size, baseline)
     print(report)

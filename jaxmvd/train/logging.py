@@ -31,7 +31,8 @@ class MetricsLog:
         if tensorboard_dir is not None:
             from tensorboardX import SummaryWriter
 
-            self.writer = SummaryWriter(str(tensorboard_dir), purge_step=resume_step + 1 if resume_step else None)
+            purge = resume_step + 1 if resume_step else None  # drop events logged after the checkpoint
+            self.writer = SummaryWriter(str(tensorboard_dir), purge_step=purge)
 
     def write(self, step: int, scalars: dict[str, float]) -> None:
         if not self.enabled:

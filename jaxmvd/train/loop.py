@@ -47,9 +47,10 @@ class LoopSettings:
     nan_at_step: int = -1  # this step's batch is made NaN
 
 
-def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: optax.GradientTransformation, variables: dict,
-        batches: Callable[[int], dict], workdir: Path, settings: LoopSettings, *, loss_reduction: str,
-        meta: dict | None = None, checkpoint_dir: Path | None = None) -> tuple[dict, list[dict]]:
+def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: optax.GradientTransformation,
+        variables: dict, batches: Callable[[int], dict], workdir: Path, settings: LoopSettings, *,
+        loss_reduction: str, meta: dict | None = None,
+        checkpoint_dir: Path | None = None) -> tuple[dict, list[dict]]:
     """Train `variables` for settings.steps steps; returns (final variables, metric records).
 
     loss_fn_for(axis_name) makes the loss function, its networks' BatchNorms synchronised over
@@ -83,7 +84,8 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
         if lead:
             print(f"[{name}] resumed from step {start} ({ckpt.directory})")
     metrics_path = workdir / "metrics.jsonl"
-    log = MetricsLog(metrics_path, workdir / "tensorboard" / name, stage=name, resume_step=start, enabled=lead)
+    log = MetricsLog(metrics_path, workdir / "tensorboard" / name, stage=name, resume_step=start,
+                     enabled=lead)
     meta = dict(meta or {})
 
     def save(step: int, state):
