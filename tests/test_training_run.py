@@ -114,7 +114,8 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     out = tmp_path / "eval.json"
     run = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"),
                           "--checkpoint", str(workdir), "embedded", "--keyframes", "60,120",
-                          "--size", "96", "128", "--json", str(out), "--out", str(tmp_path / "figures")], capture_output=True, text=True, timeout=600)
+                          "--size", "96", "128", "--json", str(out), "--out", str(tmp_path / "figures")],
+                         capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads(out.read_text())
     entry = summary["embedded"]
