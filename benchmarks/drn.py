@@ -1,7 +1,9 @@
 """DRN speed and memory per IRM variant at 240x320 (batch 1, jitted, CPU by default).
 
     python benchmarks/drn.py [--repeats 5] [--variants surrogate grad grad_fo solver none]
-                             [--train-k 1 3 5 7] [--train-variants surrogate grad]
+                             [--train-k 1 3 5 7] [--train-variants surrogate grad] [--batch B]
+    python benchmarks/drn.py --torch --variants --train-k 5 --train-variants surrogate \
+        --checkpointing no --batch 2 --torch-train-k 5 --k 5    # the training step against PyTorch
 
 1. Inference with K = 7: compile time apart, median run time.
 2. One training step (forward + backward of the Laplace refinement loss, Adam update) for
@@ -62,10 +64,10 @@ def bench_inference(irm, size, k, repeats):
     return compile_s, timed(compiled, variables, *args, repeats=repeats)
 
 
-def bench_train(irm, size, k, remat, repeats):
+def bench_train(irm, size, k, remat, repeats, batch_size=1):
     model = DRN(irm=irm, iterations=k, remat=remat)
-    image, normals, depth, confidence = inputs(size)
-    gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (1, *size)), jnp.float32)
+    image, normals, depth, confidence = inputs(size, batch_size)
+    gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (batch_size, *size)), jnp.float32)
     batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": confidence,
              "gt_depth": gt}
     variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, confidence)
@@ -81,9 +83,9 @@ def bench_train(irm, size, k, remat, repeats):
                                                                + mem.output_size_in_bytes) / MIB
 
 
-def bench_torch_reference(size, k, repeats, threads):
+def bench_torch_reference(size, k, repeats, threads, train_k=None, batch_size=1):
     """The PyTorch build of the reference DRN (tests/torch_drn_reference.py): inference with K
-    and one Adam training step with K, for scale."""
+    (batch 1) and one Adam training step with train_k (default K) at `batch_size`, for scale."""
     import torch
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -93,7 +95,10 @@ def bench_torch_reference(size, k, repeats, threads):
     model = ReferenceDRN().eval()
     image, normals, depth, confidence = (torch.from_numpy(np.array(x)).permute(0, 3, 1, 2)
                                          for x in inputs(size))
-    gt = torch.from_numpy(np.random.default_rng(1).uniform(0.5, 4.0, (1, 1, *size)).astype(np.float32))
+    train_k = k if train_k is None else train_k
+    batch = [torch.from_numpy(np.array(x)).permute(0, 3, 1, 2) for x in inputs(size, batch_size)]
+    gt = np.random.default_rng(1).uniform(0.5, 4.0, (batch_size, 1, *size)).astype(np.float32)
+    gt = torch.from_numpy(gt)
 
     def infer():
         with torch.no_grad():
@@ -102,8 +107,8 @@ def bench_torch_reference(size, k, repeats, threads):
     optimizer = torch.optim.Adam(model.parameters(), 1e-4)
 
     def train_step():
-        depths, log_scales = model(image, normals, depth, confidence, k)
-        loss = sum(1.2 ** -(k - i) * ((d - gt).abs() * torch.exp(-u) + u).sum() / (size[0] * size[1])
+        depths, log_scales = model(*batch, train_k)
+        loss = sum(1.2 ** -(train_k - i) * ((d - gt).abs() * torch.exp(-u) + u).sum() / (size[0] * size[1])
                    for i, (d, u) in enumerate(zip(depths, log_scales)))
         optimizer.zero_grad()
         loss.backward()
@@ -136,11 +141,13 @@ def main() -> None:
                         help="train rows without / with jax.checkpoint of the IRM step")
     parser.add_argument("--torch", action="store_true",
                         help="also time the PyTorch build of the reference (surrogate), same threads")
+    parser.add_argument("--batch", type=int, default=1, help="batch size of the training steps")
+    parser.add_argument("--torch-train-k", type=int, help="K of the PyTorch training step (default --k)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     size = tuple(args.size)
-    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()}, {size[0]}x{size[1]}, batch 1, "
-          f"median of {args.repeats}")
+    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()}, {size[0]}x{size[1]}, inference "
+          f"batch 1, training batch {args.batch}, median of {args.repeats}")
     results = {"inference": {}, "train": []}
     print("\n| IRM variant | K | compile s | inference ms |\n|---|---|---|---|")
     for irm in args.variants:
@@ -152,11 +159,13 @@ def main() -> None:
         import os
 
         threads = int(os.environ.get("TORCH_THREADS", os.cpu_count() or 1))
-        inf_s, train_s = bench_torch_reference(size, args.k, args.repeats, threads)
+        train_k = args.torch_train_k or args.k
+        inf_s, train_s = bench_torch_reference(size, args.k, args.repeats, threads, train_k, args.batch)
         results["torch_reference"] = {"k": args.k, "inference_ms": 1e3 * inf_s, "train_step_s": train_s,
-                                      "threads": threads}
+                                      "train_k": train_k, "batch": args.batch, "threads": threads}
         print(f"| PyTorch reference (surrogate, {threads} threads) | {args.k} | - | {1e3 * inf_s:.0f} |")
-        print(f"PyTorch reference train step (K = {args.k}): {train_s:.2f} s", flush=True)
+        print(f"PyTorch reference train step (K = {train_k}, batch {args.batch}): {train_s:.2f} s",
+              flush=True)
     if args.train_k:
         print("\n| IRM variant | K | checkpointed | compile s | train step s | peak temp MiB "
               "| args+out MiB |")
@@ -164,7 +173,8 @@ def main() -> None:
     for irm in args.train_variants:
         for k in args.train_k:
             for remat in [c == "yes" for c in args.checkpointing]:
-                compile_s, seconds, temp, io = bench_train(irm, size, k, remat, max(2, args.repeats // 2))
+                compile_s, seconds, temp, io = bench_train(irm, size, k, remat, max(2, args.repeats // 2),
+                                                           args.batch)
                 results["train"].append({"irm": irm, "k": k, "remat": remat, "compile_s": compile_s,
                                          "s": seconds, "temp_mib": temp, "io_mib": io})
                 print(f"| {irm} | {k} | {'yes' if remat else 'no'} | {compile_s:.1f} | {seconds:.2f} | "
