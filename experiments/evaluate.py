@@ -57,17 +57,16 @@ def main() -> None:
     from jaxmvd.pipeline import make_refiner
     from jaxmvd.pipeline.flow import RaftFlow
 
-    refiner, meta, relative = None, None, False
+    refiner, meta, relative, raft = None, None, False, None
     baseline = {"window": 7, "weighting": "inverse_residual"}
     if args.checkpoint is not None:
         from jaxmvd.train.experiment import load_trained
 
-        model, variables, meta = load_trained(args.checkpoint)
+        model, variables, meta, raft = load_trained(args.checkpoint)
         refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
         baseline, relative = meta["baseline"], meta["optim"]["loss_error"] == "relative"
     flow = args.flow or (meta["data"]["flow"] if meta else "dis")
-    raft = None
-    if flow.startswith("raft"):
+    if args.raft_weights is not None or (flow.startswith("raft") and raft is None):
         if args.raft_weights is None:
             parser.error("--flow raft needs --raft-weights (an orbax folder, as "
                          "jaxmvd.models.raft.convert_pth_to_orbax writes it)")
@@ -88,7 +87,8 @@ def main() -> None:
                             sigma_relative=relative, keyframes=keyframes, format=args.format)
         summaries[res.name] = summarize(res)
         results.append(res)
-    print(f"flow {flow}, policy {args.policy}, {args.views if args.policy == 'adaptive' else ''} views")
+    views = f"{args.views} views" if args.policy == "adaptive" else f"offsets {args.offsets or 'per sequence'}"
+    print(f"flow {flow}, policy {args.policy}, {views}")
     print(format_tables(summaries, tuple(args.size), baseline))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -125,3 +125,19 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     u = entry["uncertainty"]
     assert all(np.isfinite(v) for v in [*u["rmse_kept"].values(), *u["oracle_kept"].values(), u["ause"]])
     assert (tmp_path / "figures" / "panel_embedded.png").is_file()
+
+
+def test_flow_stage_trains_raft_for_the_drn(tmp_path):
+    """RAFT trained here (synthetic GT flow, then l_o on the posed frames) feeds the DRN."""
+    c = _settings(num_devices=1)
+    c["data"].update(flow="raft", eval="")
+    c["optim"]["steps"] = 2
+    c["flow"] = dict(enabled=True, variant="small", synthetic_steps=1, synthetic_scenes=1, real_steps=1,
+                     batch_size=2, iters=2, eval_iters=2)
+    run_experiment(tmp_path, settings_from_dict(c))
+    for name in ("checkpoints_flow_synthetic", "checkpoints_flow", "checkpoints"):
+        assert Checkpointer(tmp_path / name).latest_step() is not None, name
+    stages = {r["stage"] for r in read_metrics(tmp_path / "metrics.jsonl")}
+    assert stages == {"flow_synthetic", "flow", "drn"}
+    meta = Checkpointer(tmp_path / "checkpoints").restore_meta()
+    assert meta["data"]["raft"]["from_checkpoint"] and meta["data"]["flow"] == "raft"

@@ -33,6 +33,10 @@ def get_config() -> config_dict.ConfigDict:
                                           loss_error="relative"))
     c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0,
                                          progress=True, kill_at_step=-1, nan_at_step=-1))
+    # The flow stage (RAFT trained here; used when data.flow is raft or raft_flip): off, DIS is used.
+    c.flow = config_dict.ConfigDict(dict(enabled=False, variant="small", init="", synthetic_steps=0,
+                                         synthetic_scenes=16, real_steps=0, batch_size=4, views=2,
+                                         learning_rate=4e-4, iters=6, eval_iters=12))
     c.baseline_windows = (3, 5, 7, 11)  # the classical baseline's windows, chosen on training frames
     c.figures = True
     return c

@@ -141,15 +141,16 @@ def flip_horizontally(batch: dict, flips: np.ndarray) -> dict:
     return out
 
 
-class DRNBatches:
-    """`batches(step)` -> this process's share of the global batch of `step` (NumPy dict)."""
+class Batches:
+    """`batches(step)` -> this process's share of the global batch of `step` (NumPy dict of the
+    examples' `keys`), optionally with random horizontal flips (DRN inputs only)."""
 
-    def __init__(self, examples: dict, global_batch: int, seed: int, flip: bool = True,
-                 process_index: int = 0, process_count: int = 1):
+    def __init__(self, examples: dict, global_batch: int, seed: int, flip: bool = False,
+                 process_index: int = 0, process_count: int = 1, keys=None):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} does not split over {process_count} processes")
-        self.examples = {k: examples[k] for k in DRN_KEYS}
-        self.num_examples = len(examples["image"])
+        self.examples = {k: examples[k] for k in (keys or examples)}
+        self.num_examples = len(next(iter(self.examples.values())))
         self.global_batch, self.seed, self.flip = global_batch, seed, flip
         share = global_batch // process_count
         self.local = slice(process_index * share, (process_index + 1) * share)
@@ -159,3 +160,9 @@ class DRNBatches:
         indices, flips = indices[self.local], flips[self.local]
         batch = {k: v[indices] for k, v in self.examples.items()}
         return flip_horizontally(batch, flips) if self.flip else batch
+
+
+def DRNBatches(examples: dict, global_batch: int, seed: int, flip: bool = True, process_index: int = 0,
+               process_count: int = 1) -> Batches:
+    """Batches of DRN inputs (`DRN_KEYS`), flipped at random when `flip`."""
+    return Batches(examples, global_batch, seed, flip, process_index, process_count, DRN_KEYS)

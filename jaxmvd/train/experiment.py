@@ -34,6 +34,7 @@ from jaxmvd.pipeline import choose_baseline, make_refiner
 from jaxmvd.train.checkpoint import Checkpointer
 from jaxmvd.train.data import DRNBatches, FrameRange, concatenate, triangulated_keyframes
 from jaxmvd.train.drn import drn_loss_fn
+from jaxmvd.train.flow_stage import FlowSettings, flow_checkpoint, train_flow
 from jaxmvd.train.loop import LoopSettings, fit
 
 
@@ -78,6 +79,7 @@ class RunSettings:
     model: ModelSettings = field(default_factory=ModelSettings)
     optim: OptimSettings = field(default_factory=OptimSettings)
     loop: LoopSettings = field(default_factory=lambda: LoopSettings(steps=0))
+    flow: FlowSettings = field(default_factory=FlowSettings)
     seed: int = 0
     baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
     figures: bool = True
@@ -87,17 +89,19 @@ def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
     if o.schedule == "constant":
         lr = o.learning_rate
     elif o.schedule == "cosine":
-        lr = optax.warmup_cosine_decay_schedule(0.0, o.learning_rate, max(o.warmup_steps, 1), max(o.steps, 2))
+        warmup = max(o.warmup_steps, 1)
+        lr = optax.warmup_cosine_decay_schedule(0.0, o.learning_rate, warmup, max(o.steps, warmup + 1))
     else:
         raise ValueError(f"unknown schedule {o.schedule!r}; use 'constant' or 'cosine'")
     adam = optax.adam(lr)
     return optax.chain(optax.clip_by_global_norm(o.grad_clip), adam) if o.grad_clip > 0 else adam
 
 
-def _examples(ranges, d: DataSettings, cache_dir, progress):
+def _examples(ranges, d: DataSettings, cache_dir, progress, raft=None):
     return concatenate([triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
                                                num_views=d.num_views, flow=d.flow, normals=d.normals,
-                                               cache_dir=cache_dir, progress=progress) for r in ranges])
+                                               cache_dir=cache_dir, raft=raft, progress=progress)
+                        for r in ranges])
 
 
 def _to_json(x):
@@ -120,9 +124,28 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
         (workdir / "settings.json").write_text(json.dumps(_to_json(s), indent=2) + "\n")
     d = s.data
     cache_dir = workdir / "cache" if d.cache else None
+    timings, raft, raft_meta = {}, None, None
+    if d.flow.startswith("raft"):
+        f = s.flow
+        if not (f.enabled and (f.synthetic_steps or f.real_steps)) and not f.init:
+            raise ValueError(f"flow source {d.flow!r} needs RAFT weights: enable the flow stage "
+                             "(config.flow.enabled with synthetic_steps or real_steps) or give "
+                             "config.flow.init")
+        t0 = time.perf_counter()
+        # Without the stage, only the imported weights (no training phase).
+        stage = f if f.enabled else dataclasses.replace(f, synthetic_steps=0, real_steps=0)
+        raft = train_flow(workdir, stage, d.train, d, s.loop, s.seed)
+        timings["flow_s"] = time.perf_counter() - t0
+        ckpt = flow_checkpoint(workdir) if f.enabled else None
+        raft_meta = {"variant": f.variant, "eval_iters": f.eval_iters,
+                     "weights": str(ckpt.resolve()) if ckpt else str(Path(f.init).resolve()),
+                     "from_checkpoint": ckpt is not None}
+    elif s.flow.enabled:
+        raise ValueError(f"the flow stage trains RAFT, but config.data.flow is {d.flow!r}: "
+                         "use raft or raft_flip")
     t0 = time.perf_counter()
-    train = _examples(d.train, d, cache_dir, progress)
-    timings = {"data_s": time.perf_counter() - t0}
+    train = _examples(d.train, d, cache_dir, progress, raft)
+    timings["data_s"] = time.perf_counter() - t0
     if lead:
         print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}, "
               f"flow {d.flow}, normals {d.normals}")
@@ -134,7 +157,8 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
     baseline = {"window": choice["window"], "weighting": choice["weighting"]}
 
     meta = {"model": _to_json(s.model), "optim": _to_json(s.optim),
-            "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size)}, "baseline": baseline}
+            "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size), "raft": raft_meta},
+            "baseline": baseline}
     model = drn_model(meta, evaluation=False)
     x = {k: jnp.asarray(train[k][:1]) for k in ("image", "normals", "tri_depth", "confidence")}
     # Jitted: run eagerly, init would compile each of its hundreds of ops on its own.
@@ -153,7 +177,7 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
         return {}
     t0 = time.perf_counter()
     model = drn_model(meta, evaluation=True)
-    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress)
+    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress, raft)
     timings["eval_s"] = time.perf_counter() - t0
     report = format_tables(summaries, d.size, baseline)
     print(report)
@@ -186,8 +210,23 @@ def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, 
 
 
 def load_trained(workdir: Path):
-    """(DRN for evaluation, variables, meta) of the latest checkpoint in WORKDIR/checkpoints."""
+    """(DRN for evaluation, variables, meta, RaftFlow or None) of the latest checkpoint in
+    WORKDIR/checkpoints; the RAFT is the one the DRN was trained with, if its flow was RAFT's."""
     ckpt = Checkpointer(Path(workdir) / "checkpoints")
     variables, meta = ckpt.restore_variables()
     ckpt.close()
-    return drn_model(meta, evaluation=True), variables, meta
+    raft = None
+    r = meta["data"].get("raft")
+    if r:
+        from jaxmvd.models import RAFT
+        from jaxmvd.models.raft import load_orbax_variables
+        from jaxmvd.pipeline import RaftFlow
+
+        if r["from_checkpoint"]:
+            flow_ckpt = Checkpointer(Path(r["weights"]))
+            raft_variables, _ = flow_ckpt.restore_variables()
+            flow_ckpt.close()
+        else:
+            raft_variables = load_orbax_variables(r["weights"], r["variant"])
+        raft = RaftFlow(RAFT(r["variant"]), raft_variables, r["eval_iters"])
+    return drn_model(meta, evaluation=True), variables, meta, raft
