@@ -87,7 +87,8 @@ def main() -> None:
                             sigma_relative=relative, keyframes=keyframes, format=args.format)
         summaries[res.name] = summarize(res)
         results.append(res)
-    views = f"{args.views} views" if args.policy == "adaptive" else f"offsets {args.offsets or 'per sequence'}"
+    views = (f"{args.views} views" if args.policy == "adaptive"
+             else f"offsets {args.offsets or 'per sequence'}")
     print(f"flow {flow}, policy {args.policy}, {views}")
     print(format_tables(summaries, tuple(args.size), baseline))
     if args.json:
