@@ -12,7 +12,6 @@ reads them); each process then reads its own share of every global batch.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -60,7 +59,6 @@ def main(argv) -> None:
     out = run_experiment(workdir, settings_from_dict(config.to_dict()))
     if out and jax.process_index() == 0:
         print(f"wrote {workdir}/eval.json ({', '.join(out)})")
-        json.dumps(out)
 
 
 if __name__ == "__main__":

@@ -57,7 +57,8 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
     `axis_name` (None on one device).
 
     Checkpoints go to `checkpoint_dir` (default WORKDIR/checkpoints_NAME), metrics to
-    WORKDIR/metrics.jsonl (NAME-prefixed keys) and TensorBoard events to WORKDIR/tensorboard.
+    WORKDIR/metrics.jsonl (lines with stage = NAME), TensorBoard events to WORKDIR/tensorboard/NAME
+    and the loss curve to WORKDIR/loss_NAME.png.
     """
     workdir = Path(workdir)
     lead = jax.process_index() == 0
@@ -78,6 +79,9 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
     if restored is not None:
         state, saved_meta = restored
         start = int(state.step)
+        if start > settings.steps:
+            raise ValueError(f"{ckpt.directory} holds step {start}, past the {settings.steps} steps "
+                             "asked for: use another workdir or more steps")
         if saved_meta.get("data_position") != start:
             raise RuntimeError(f"{ckpt.directory}: checkpoint {start} has data position "
                                f"{saved_meta.get('data_position')}")
@@ -95,28 +99,30 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
     bar = tqdm(range(start, settings.steps), initial=start, total=settings.steps, desc=name,
                disable=not (settings.progress and lead), dynamic_ncols=True)
     tic = time.perf_counter()
-    for step in bar:
-        batch = batches(step)
-        if step + 1 == settings.nan_at_step:
-            batch = {k: v * np.float32("nan") if v.dtype.kind == "f" else v for k, v in batch.items()}
-        state, metrics = step_fn(state, shard(batch, len(devices)) if parallel else batch)
-        metrics = jax.device_get(unreplicate(metrics) if parallel else metrics)
-        check_finite(metrics, step + 1)
-        toc = time.perf_counter()
-        scalars = {"loss": metrics["loss"], "grad_norm": metrics["grad_norm"], "step_time_s": toc - tic}
-        for i, v in enumerate(np.ravel(metrics.get("loss_per_iteration", []))):
-            scalars[f"loss_k{i}"] = v
-        log.write(step + 1, scalars)
-        bar.set_postfix(loss=f"{float(metrics['loss']):.4f}")
-        tic = toc
-        if step + 1 == settings.kill_at_step:
-            os._exit(3)  # as if killed: no cleanup, no final checkpoint
-        if (step + 1) % settings.checkpoint_every == 0 or step + 1 == settings.steps:
-            save(step + 1, state)
-    bar.close()
-    if ckpt.latest_step() != settings.steps:  # e.g. resumed at the end: nothing ran
+    try:
+        for step in bar:
+            batch = batches(step)
+            if step + 1 == settings.nan_at_step:
+                batch = {k: v * np.float32("nan") if v.dtype.kind == "f" else v for k, v in batch.items()}
+            state, metrics = step_fn(state, shard(batch, len(devices)) if parallel else batch)
+            metrics = jax.device_get(unreplicate(metrics) if parallel else metrics)
+            check_finite(metrics, step + 1)
+            toc = time.perf_counter()
+            scalars = {"loss": metrics["loss"], "grad_norm": metrics["grad_norm"], "step_time_s": toc - tic}
+            for i, v in enumerate(np.ravel(metrics.get("loss_per_iteration", []))):
+                scalars[f"loss_k{i}"] = v
+            log.write(step + 1, scalars)
+            bar.set_postfix(loss=f"{float(metrics['loss']):.4f}")
+            tic = toc
+            if step + 1 == settings.kill_at_step:
+                os._exit(3)  # as if killed: no cleanup, no final checkpoint
+            if (step + 1) % settings.checkpoint_every == 0 or step + 1 == settings.steps:
+                save(step + 1, state)
+    finally:
+        bar.close()
+        log.close()
+    if ckpt.latest_step() != settings.steps:  # settings.steps = 0: the initial state
         save(settings.steps, state)
-    log.close()
     ckpt.close()
     final = unreplicate(state) if parallel else state
     records = [r for r in read_metrics(metrics_path) if r.get("stage") == name]
