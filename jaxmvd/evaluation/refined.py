@@ -182,7 +182,32 @@ def format_tables(summaries: dict, size, baseline: dict) -> str:
         for name, s in summaries.items():
             if "rmse_per_iteration" in s:
                 lines.append(f"- {name}: " + ", ".join(f"{v:.3f}" for v in s["rmse_per_iteration"]))
+        lines += ["", "Refined vs the triangulation and the baseline; uncertainty vs the oracle:", ""]
+        for name, s in summaries.items():
+            if "uncertainty" in s:
+                g = gains(s)
+                lines.append(
+                    f"- {name}: RMSE x{g['rmse_vs_triangulated']:.2f} of triangulated, "
+                    f"x{g['rmse_vs_baseline']:.2f} of baseline; abs_rel x{g['abs_rel_vs_triangulated']:.2f}; "
+                    f"delta_1.25 {g['delta_1.25_minus_triangulated']:+.1f} points; sigma earns "
+                    f"{100 * g['share_of_oracle_gain_90']:.0f} % of the oracle's RMSE gain at 90 % kept "
+                    f"({100 * g['uncertainty_gain_90']:.1f} of {100 * g['oracle_gain_90']:.1f} %); AUSE "
+                    f"{s['uncertainty']['ause']:.3f} vs {s['uncertainty']['ause_residual']:.3f} by residual")
     return "\n".join(lines)
+
+
+def gains(s: dict) -> dict:
+    """What refinement buys, as ratios to the triangulation and the baseline, and the share of
+    the oracle's RMSE gain at 90 % kept that the predicted uncertainty earns."""
+    t, b, r, u = s["triangulated"], s["baseline"], s["refined"], s["uncertainty"]
+    gain = 1 - u["rmse_kept"]["90"] / u["rmse_kept"]["100"]
+    oracle = 1 - u["oracle_kept"]["90"] / u["oracle_kept"]["100"]
+    return {"rmse_vs_triangulated": r["rmse"] / t["rmse"], "rmse_vs_baseline": r["rmse"] / b["rmse"],
+            "abs_rel_vs_triangulated": r["abs_rel"] / t["abs_rel"],
+            "delta_1.25_minus_triangulated": r["delta_1.25"] - t["delta_1.25"],
+            "uncertainty_gain_90": gain, "oracle_gain_90": oracle,
+            "share_of_oracle_gain_90": gain / oracle if oracle > 0 else float("nan"),
+            "ause_minus_residual_ause": u["ause"] - u["ause_residual"]}
 
 
 def json_summary(summaries: dict) -> dict:
@@ -192,5 +217,6 @@ def json_summary(summaries: dict) -> dict:
         entry = {k: v for k, v in s.items() if k != "uncertainty"}
         if "uncertainty" in s:
             entry["uncertainty"] = {k: v for k, v in s["uncertainty"].items() if k != "curve"}
+            entry["gains"] = gains(s)
         out[name] = entry
     return out
