@@ -88,7 +88,7 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                 out[k].append(x)
             continue
         r = refiner(sample["images"][None], flows[None], valid[None], sample["K"][None],
-                    sample["rel_poses"][None])
+                    sample["rel_poses"][None], sample["gt_depth"][None])
         for k in ("tri_depth", "residual", "sqrt_hessian", "normals"):
             out[k].append(r[k][0])
         # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so

@@ -53,24 +53,27 @@ def make_refiner(model, variables, normal_source: str = "tri_depth", normal_netw
     """One jitted function for a batch of keyframes:
 
     refine(images [B, V+1, H, W, 3] in [0, 255], flows [B, V, H, W, 2], flow_valid [B, V, H, W],
-    K [B, 3, 3], rel_poses [B, V, 4, 4]) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
+    K [B, 3, 3], rel_poses [B, V, 4, 4], gt_depth [B, H, W] (only for the oracle normal source
+    "gt_depth")) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
     normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
     refined output), irm_cost [K, B, 2].
     """
 
     @jax.jit
-    def refine(variables, images, flows, flow_valid, K, rel_poses):
+    def refine(variables, images, flows, flow_valid, K, rel_poses, gt_depth):
         tri = triangulate(flows, K, rel_poses, DEPTH_RANGE, flow_valid)
         image = images[:, 0] / 255.0
-        normals = keyframe_normals(normal_source, image, tri.depth, K, network=normal_network)
+        normals = keyframe_normals(normal_source, image, tri.depth, K, gt_depth, normal_network)
         x = drn_inputs({"images": images}, tri, normals)
         out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
         return {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
                 "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
                 "irm_cost": out["irm_cost"]}
 
-    def run(images, flows, flow_valid, K, rel_poses) -> dict[str, Any]:
-        out = refine(variables, *(jnp.asarray(x) for x in (images, flows, flow_valid, K, rel_poses)))
+    def run(images, flows, flow_valid, K, rel_poses, gt_depth=None) -> dict[str, Any]:
+        args = [jnp.asarray(x) for x in (images, flows, flow_valid, K, rel_poses)]
+        gt = None if gt_depth is None or normal_source != "gt_depth" else jnp.asarray(gt_depth)
+        out = refine(variables, *args, gt)
         return {k: np.asarray(v) for k, v in out.items()}
 
     return run

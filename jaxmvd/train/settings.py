@@ -30,6 +30,9 @@ def settings_from_dict(c: dict) -> RunSettings:
     data["train"], data["eval"] = parse_ranges(data["train"]), parse_ranges(data["eval"])
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
+    if data.get("normals") == "network":
+        raise ValueError("normal source 'network' needs a trained normal net, which train.py does not train "
+                         "yet (experiments/train_normals.py does); use tri_depth, constant or gt_depth")
     for key in ("size", "offsets"):
         if key in data:
             data[key] = tuple(data[key])
