@@ -165,10 +165,11 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
     variables = jax.jit(model.init)(jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
                                     x["confidence"])
     batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count())
-    t0 = time.perf_counter()
+
     def loss_fn_for(axis_name):
         return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error)
 
+    t0 = time.perf_counter()
     variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
                              checkpoint_dir=workdir / "checkpoints")
