@@ -150,17 +150,11 @@ def resize_bilinear(x, size: tuple[int, int], align_corners: bool = False):
     return jnp.einsum("oh,bhwc,pw->bopc", my, x, mx)
 
 
-def batch_norm(axis_name: str | None = None, name: str | None = None) -> nn.BatchNorm:
-    """BatchNorm2d with PyTorch's eps 1e-5 and momentum 0.1 (Flax momentum 0.9); call it with
-    `use_running_average=not train`. `axis_name` averages batch statistics over devices under
-    `pmap` (synchronised BN)."""
-    return nn.BatchNorm(momentum=0.9, epsilon=1e-5, axis_name=axis_name, name=name)
-
-
 def norm_partial(axis_name: str | None = None):
-    """The BatchNorm constructor that a network passes down to its blocks (as Flax's ImageNet
-    example does): every block's norm then syncs its statistics over `axis_name` by
-    construction. Call it as `norm(name=...)(x, use_running_average=not train)`."""
+    """BatchNorm2d with PyTorch's eps 1e-5 and momentum 0.1 (Flax momentum 0.9), as the
+    constructor a network passes down to its blocks (as Flax's ImageNet example does): every
+    block's norm then syncs its statistics over `axis_name` under pmap by construction. Call it
+    as `norm(name=...)(x, use_running_average=not train)`."""
     return functools.partial(nn.BatchNorm, momentum=0.9, epsilon=1e-5, axis_name=axis_name)
 
 
