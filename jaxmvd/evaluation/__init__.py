@@ -1,10 +1,13 @@
-"""Evaluation pipelines: triangulation-only depth, the full model, tables and figures."""
+"""Evaluation of the pipeline on any sequence: rows, uncertainty tables, figures."""
 
-from jaxmvd.evaluation.triangulation import (
-    TriangulationResult,
-    evaluate_triangulation,
-    spearman,
+from jaxmvd.evaluation.refined import (
+    KeyframeResults,
+    format_tables,
+    json_summary,
+    run_keyframes,
     spread_keyframes,
+    summarize,
 )
 
-__all__ = ["TriangulationResult", "evaluate_triangulation", "spearman", "spread_keyframes"]
+__all__ = ["KeyframeResults", "format_tables", "json_summary", "run_keyframes", "spread_keyframes",
+           "summarize"]

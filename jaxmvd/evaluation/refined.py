@@ -103,6 +103,14 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
     return KeyframeResults(name, [p[0] for p in pairs], [p[1] for p in pairs], **arrays)
 
 
+def spread_keyframes(num_frames: int, count: int, margin: int) -> list[int]:
+    """`count` keyframes evenly over [margin, num_frames - 1 - margin]."""
+    lo, hi = margin, num_frames - 1 - margin
+    if hi < lo:
+        raise ValueError(f"a sequence of {num_frames} frames has no keyframe {margin} frames from both ends")
+    return sorted({int(round(x)) for x in np.linspace(lo, hi, count)})
+
+
 def _kept_rmse(err: np.ndarray, rank: np.ndarray) -> dict[str, float]:
     """RMSE of the p % of pixels with the lowest `rank`, for p in KEPT."""
     order = np.argsort(rank, kind="stable")
