@@ -206,7 +206,6 @@ def test_pose_count_mismatch(dvmvs_copy):
 
 
 @pytest.mark.parametrize("corrupt, message", [
-    (lambda p: p.__setitem__((2, 0, 3), np.nan), "non-finite"),
     (lambda p: p.__setitem__((2, slice(0, 3), slice(0, 3)), 2 * p[2, :3, :3]), "not rigid"),
     (lambda p: p.__setitem__((2, 3, 0), 0.5), "last row"),
 ])
@@ -242,3 +241,107 @@ def test_unreadable_image_is_named(dvmvs_copy):
 def test_sample_without_neighbours(synthetic):
     with pytest.raises(ValueError, match="no neighbour"):
         build_sample(synthetic, 2, [])
+
+
+# --- Silent failures that became messages or correct results (issue 11, section 4) ---------------
+
+
+def test_non_finite_poses_are_skipped_with_a_warning(dvmvs_copy):
+    poses = np.loadtxt(dvmvs_copy / "poses.txt").reshape(-1, 4, 4)
+    poses[2, 0, 3] = np.nan
+    poses[5, 1, 1] = np.inf
+    np.savetxt(dvmvs_copy / "poses.txt", poses.reshape(-1, 16))
+    with pytest.warns(UserWarning, match="left out 2 frame.*non-finite poses: 00002, 00005"):
+        seq = open_sequence(dvmvs_copy)
+    assert len(seq) == 6 and "00002" not in seq.names and seq.dropped_frames == ["00002", "00005"]
+    assert seq[2].name == "00003"  # frames keep their own names
+    np.testing.assert_allclose(seq[2].cam_to_world, poses[3])
+    poses[:-1, 0, 3] = np.nan
+    np.savetxt(dvmvs_copy / "poses.txt", poses.reshape(-1, 16))
+    with pytest.raises(ValueError, match="7 of 8 frames have non-finite poses.*fewer than 2"):
+        open_sequence(dvmvs_copy)
+
+
+def test_7scenes_missing_colour_is_named_not_shifted(tmp_path, synthetic):
+    root = synthetic.write_7scenes(tmp_path / "seq")
+    assert open_sequence(root).names[3] == "frame-000003"
+    (root / "frame-000003.color.png").unlink()
+    with pytest.raises(FileNotFoundError, match="frame-000003.color.png"):
+        open_sequence(root)
+
+
+def test_7scenes_numbering_gap_is_reported_and_names_are_numbers(tmp_path, synthetic):
+    root = synthetic.write_7scenes(tmp_path / "seq")
+    for path in root.glob("frame-000004.*"):
+        path.unlink()
+    with pytest.warns(UserWarning, match="skip 4"):
+        seq = open_sequence(root)
+    assert len(seq) == 7 and seq[4].name == "frame-000005"
+    np.testing.assert_allclose(seq[4].cam_to_world, synthetic.cam_to_world[5])
+
+
+def test_7scenes_without_intrinsics_file(tmp_path, synthetic):
+    root = synthetic.write_7scenes(tmp_path / "seq", intrinsics=False)  # 128x96 images
+    with pytest.raises(ValueError, match="not 7-Scenes' 640x480.*--intrinsics FILE"):
+        open_sequence(root)
+    K = synthetic.K
+    seq = open_sequence(root, intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    np.testing.assert_allclose(seq[0].K, K)
+
+
+def test_depth_of_another_size_says_what_to_do(dvmvs_copy, synthetic):
+    for path in (dvmvs_copy / "depth").glob("*.png"):
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(path), cv2.resize(raw, (64, 48), interpolation=cv2.INTER_NEAREST))
+    seq = open_sequence(dvmvs_copy)
+    with pytest.raises(ValueError, match="64x48 but its image 00000.png is 128x96.*'scaled'"):
+        seq[0]
+    frame = open_sequence(dvmvs_copy, depth_intrinsics="scaled")[0]
+    assert frame.depth.shape == (48, 64)
+    # The scaled depth camera samples the same scene: resampled to the image, it matches.
+    sample = build_sample(open_sequence(dvmvs_copy, depth_intrinsics="scaled"), 0, [1], (96, 128))
+    full = build_sample(synthetic, 0, [1], (96, 128))["gt_depth"]
+    both = (sample["gt_depth"] > 0) & (full > 0)
+    assert np.median(np.abs(sample["gt_depth"][both] - full[both])) < 0.05
+
+
+def test_scannet_pgm_depth(tmp_path, synthetic):
+    root = synthetic.write_scannet(tmp_path / "scannet", depth_suffix=".pgm")
+    seq = open_sequence(root)
+    assert seq.format == "scannet" and len(seq) == 8 and seq.depth_paths[0].suffix == ".pgm"
+    np.testing.assert_allclose(seq[3].depth, synthetic[3].depth, atol=6e-4)
+
+
+def test_scannet_missing_colour_is_named(tmp_path, synthetic):
+    root = synthetic.write_scannet(tmp_path / "scannet")
+    (root / "color" / "5.jpg").unlink()
+    with pytest.raises(FileNotFoundError, match="color/5.jpg"):
+        open_sequence(root)
+
+
+def test_depth_in_metres_as_integers_is_detected(dvmvs_copy, synthetic):
+    for i in range(len(synthetic)):
+        metres = np.round(synthetic[i].depth).astype(np.uint16)
+        cv2.imwrite(str(dvmvs_copy / "depth" / f"{i:05d}.png"), metres)
+    seq = open_sequence(dvmvs_copy)
+    with pytest.raises(ValueError, match=r"largest value is \d, i.e. \d.0 mm.*Metres stored as integers"):
+        seq[0]
+    assert open_sequence(dvmvs_copy, depth_scale=1)[0].depth.max() >= 1.0
+
+
+def test_float_depth_written_as_png_says_why(dvmvs_copy, synthetic):
+    cv2.imwrite(str(dvmvs_copy / "depth" / "00000.png"), synthetic[0].depth)  # OpenCV: 8-bit
+    with pytest.raises(ValueError, match="is 8-bit.*float array to PNG.*uint16"):
+        open_sequence(dvmvs_copy)[0]
+
+
+def test_pose_convention_and_intrinsics_overrides(dvmvs_copy, synthetic):
+    poses = np.loadtxt(dvmvs_copy / "poses.txt").reshape(-1, 4, 4)
+    np.savetxt(dvmvs_copy / "poses.txt", np.linalg.inv(poses).reshape(-1, 16))
+    seq = open_sequence(dvmvs_copy, pose_convention="world_to_cam")
+    np.testing.assert_allclose(seq.cam_to_world, poses, atol=1e-9)
+    K = np.array([[100.0, 0, 60], [0, 100, 40], [0, 0, 1]])
+    np.savetxt(dvmvs_copy / "myK.txt", [100, 100, 60, 40])
+    np.testing.assert_allclose(open_sequence(dvmvs_copy, intrinsics=dvmvs_copy / "myK.txt")[0].K, K)
+    with pytest.raises(ValueError, match="pose convention"):
+        open_sequence(dvmvs_copy, pose_convention="camera_to_world")

@@ -6,14 +6,13 @@ files, count mismatches and malformed poses or intrinsics raise errors naming th
 
 from __future__ import annotations
 
-import functools
 import re
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from jaxmvd.data.sequence import Sequence, read_depth
+from jaxmvd.data.sequence import Sequence
 
 FORMATS = ("scannet", "7scenes", "dvmvs", "tum", "colmap")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -60,66 +59,128 @@ def _matching(paths: list[Path], folder: Path, suffixes, what: str) -> list[Path
     """For each path, the file in `folder` with the same stem and one of `suffixes`."""
     out = []
     for path in paths:
-        stem = path.name.split(".")[0] if what == "7scenes" else path.stem
         for suffix in suffixes:
-            candidate = folder / (stem + suffix)
+            candidate = folder / (path.stem + suffix)
             if candidate.is_file():
                 out.append(candidate)
                 break
         else:
             raise FileNotFoundError(
-                f"no {'/'.join(suffixes)} file in {folder} for frame {path.name}"
+                f"no {what} file ({'/'.join(suffixes)}) in {folder} for frame {path.name}"
             )
     return out
 
 
-def read_scannet(root: Path) -> Sequence:
-    """ScanNet SensReader export: color/N.jpg, depth/N.png (mm), pose/N.txt, intrinsic/."""
-    images = sorted(
-        (p for p in (root / "color").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
-    )
-    depth_paths = _matching(images, root / "depth", (".png",), "depth")
-    pose_paths = _matching(images, root / "pose", (".txt",), "pose")
-    poses = [_load_matrix(p, (4, 4), "pose") for p in pose_paths]
+def _numbered(folder: Path, pattern: str) -> dict[int, Path]:
+    """{frame number: path} of the files in `folder` whose name fully matches `pattern` (a regex
+    with one group, the number)."""
+    regex = re.compile(pattern, re.IGNORECASE)
+    out = {}
+    for path in folder.iterdir() if folder.is_dir() else ():
+        match = regex.fullmatch(path.name)
+        if match:
+            out[int(match.group(1))] = path
+    return out
+
+
+def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]]) -> tuple[list[int], dict]:
+    """Frames keyed by their file number: {part: [path per frame]} for the numbers any part has.
+
+    parts: {part: (folder, regex with the number as its group, expected name for messages)}.
+    A number that some part lacks is an error naming the missing file (never a silent drop that
+    would shift every later frame). Gaps in the numbering (a frame with no file at all) are
+    reported as skipped frames."""
+    found = {part: _numbered(folder, pattern) for part, (folder, pattern, _) in parts.items()}
+    numbers = sorted(set().union(*found.values()))
+    if not numbers:
+        raise ValueError(f"{root}: no frames found ({', '.join(e for _, _, e in parts.values())})")
+    missing = [(n, part) for n in numbers for part in parts if n not in found[part]]
+    if missing:
+        listed = "; ".join(f"{parts[part][0] / parts[part][2].format(n=n)}" for n, part in missing[:5])
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise FileNotFoundError(f"{root}: frame file(s) missing: {listed}{more}. Every frame needs "
+                                f"all of: {', '.join(parts)}")
+    steps = np.diff(numbers)
+    if len(steps):
+        usual = int(np.bincount(steps).argmax())
+        skipped = [f"{a + usual}..{b - usual}" if b - a > 2 * usual else f"{a + usual}"
+                   for a, b in zip(numbers[:-1], numbers[1:]) if b - a > usual]
+        if skipped:
+            warnings.warn(f"{root}: frame numbers step by {usual} but skip {', '.join(skipped[:10])}"
+                          f"{' ...' if len(skipped) > 10 else ''} (no files): those frames are absent",
+                          stacklevel=3)
+    return numbers, {part: [found[part][n] for n in numbers] for part in parts}
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """(H, W) of an image file."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"cannot decode image file {path}")
+    return image.shape[:2]
+
+
+def read_scannet(root: Path, depth_scale: float = 1000.0) -> Sequence:
+    """ScanNet SensReader export: color/N.jpg, depth/N.png|pgm (mm), pose/N.txt, intrinsic/.
+
+    Poses with non-finite entries (lost tracking) are left out with a warning."""
+    numbers, files = _frame_table(root, {
+        "colour": (root / "color", r"(\d+)\.(?:jpg|jpeg|png)", "{n}.jpg"),
+        "depth": (root / "depth", r"(\d+)\.(?:png|pgm)", "{n}.png"),
+        "pose": (root / "pose", r"(\d+)\.txt", "{n}.txt"),
+    })
+    poses = [_load_matrix(p, (4, 4), "pose") for p in files["pose"]]
     k_color = _load_intrinsics(root / "intrinsic" / "intrinsic_color.txt")
     k_depth = _load_intrinsics(root / "intrinsic" / "intrinsic_depth.txt")
-    n = len(images)
+    n = len(numbers)
     return Sequence(
-        root, "scannet", [p.stem for p in images], images, np.asarray(poses),
-        np.repeat(k_color[None], n, 0), depth_paths,
-        functools.partial(read_depth, scale=1000.0), np.repeat(k_depth[None], n, 0),
+        root, "scannet", [str(i) for i in numbers], files["colour"], np.asarray(poses),
+        np.repeat(k_color[None], n, 0), files["depth"], depth_scale, np.repeat(k_depth[None], n, 0),
     )
 
 
-def read_7scenes(root: Path) -> Sequence:
+SEVEN_SCENES_SIZE = (480, 640)
+
+
+def read_7scenes(root: Path, intrinsics=None, depth_scale: float = 1000.0) -> Sequence:
     """7-Scenes / tsdf-fusion: frame-N.color.(jpg|png), .depth.(png|pgm) (mm; 0 and 65535
-    invalid), .pose.txt; flat or in color/ depth/ pose/ subfolders; camera-intrinsics.txt."""
+    invalid), .pose.txt; flat or in color/ depth/ pose/ subfolders; camera-intrinsics.txt (a 3x3
+    K). Frames are keyed by their number N. Without camera-intrinsics.txt (and no `intrinsics`),
+    7-Scenes' published K is used only for 640x480 images."""
     split = (root / "pose").is_dir()
-    color_dir = root / "color" if split else root
-    depth_dir = root / "depth" if split else root
-    pose_dir = root / "pose" if split else root
-    images = sorted(
-        (p for p in color_dir.glob("frame-*.color.*") if p.suffix.lower() in IMAGE_SUFFIXES),
-        key=_natural_key,
-    )
-    depth_paths = _matching(images, depth_dir, (".depth.png", ".depth.pgm"), "7scenes")
-    pose_paths = _matching(images, pose_dir, (".pose.txt",), "7scenes")
-    poses = [_load_matrix(p, (4, 4), "pose") for p in pose_paths]
+    folder = {part: (root / part if split else root) for part in ("color", "depth", "pose")}
+    numbers, files = _frame_table(root, {
+        "colour": (folder["color"], r"frame-(\d+)\.color\.(?:jpg|jpeg|png)", "frame-{n:06d}.color.png"),
+        "depth": (folder["depth"], r"frame-(\d+)\.depth\.(?:png|pgm)", "frame-{n:06d}.depth.png"),
+        "pose": (folder["pose"], r"frame-(\d+)\.pose\.txt", "frame-{n:06d}.pose.txt"),
+    })
+    poses = [_load_matrix(p, (4, 4), "pose") for p in files["pose"]]
     k_path = root / "camera-intrinsics.txt"
-    if k_path.is_file():
+    if intrinsics is not None:
+        K = np.asarray(intrinsics, np.float64)
+    elif k_path.is_file():
         K = _load_intrinsics(k_path)
     else:
+        size = _image_size(files["colour"][0])
+        if size != SEVEN_SCENES_SIZE:
+            raise ValueError(
+                f"{root}: no camera-intrinsics.txt, and the images are {size[1]}x{size[0]}, not "
+                f"7-Scenes' 640x480, so its published K (fx=fy=585, cx=320, cy=240) cannot be "
+                f"theirs. Write the camera's 3x3 K to {k_path} (three rows 'fx 0 cx', '0 fy cy', "
+                f"'0 0 1'), or pass --intrinsics FILE or --fx --fy --cx --cy")
         warnings.warn(f"{root}: no camera-intrinsics.txt, using 7-Scenes' fx=fy=585, cx=320, cy=240",
                       stacklevel=2)
         K = SEVEN_SCENES_K
-    names = [p.name.split(".")[0] for p in images]
+    names = [f"frame-{i:06d}" for i in numbers]
     return Sequence(
-        root, "7scenes", names, images, np.asarray(poses), np.repeat(K[None], len(images), 0),
-        depth_paths, functools.partial(read_depth, scale=1000.0, invalid_values=(0, 65535)),
+        root, "7scenes", names, files["colour"], np.asarray(poses), np.repeat(K[None], len(names), 0),
+        files["depth"], depth_scale, depth_invalid=(0, 65535),
     )
 
 
-def read_dvmvs(root: Path) -> Sequence:
+def read_dvmvs(root: Path, depth_scale: float = 1000.0) -> Sequence:
     """DeepVideoMVS: images/*.png, depth/*.png (mm), K.txt, poses.txt (one flattened 4x4 per
     line, camera-to-world, in sorted file-name order)."""
     images = sorted(
@@ -138,8 +199,7 @@ def read_dvmvs(root: Path) -> Sequence:
     K = _load_intrinsics(root / "K.txt")
     return Sequence(
         root, "dvmvs", [p.stem for p in images], images, flat.reshape(-1, 4, 4),
-        np.repeat(K[None], len(images), 0), depth_paths,
-        functools.partial(read_depth, scale=1000.0),
+        np.repeat(K[None], len(images), 0), depth_paths, depth_scale,
     )
 
 
@@ -172,7 +232,7 @@ def quaternion_to_matrix(qx, qy, qz, qw) -> np.ndarray:
     ])
 
 
-def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02) -> Sequence:
+def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02, depth_scale: float = 5000.0) -> Sequence:
     """TUM RGB-D: rgb.txt, depth.txt, groundtruth.txt (t tx ty tz qx qy qz qw, camera-to-world).
 
     Each colour frame takes the nearest depth and ground-truth pose within `max_dt` seconds;
@@ -218,7 +278,7 @@ def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02) -> Sequence:
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
     return Sequence(
         root, "tum", names, images, np.asarray(poses), np.repeat(K[None], len(names), 0),
-        depths if depth else None, functools.partial(read_depth, scale=5000.0),
+        depths if depth else None, depth_scale,
     )
 
 
@@ -241,11 +301,13 @@ def _colmap_camera(model: str, params: list[float], where: str) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
-def read_colmap(root: Path) -> Sequence:
+def read_colmap(root: Path, depth_scale: float = 1000.0) -> Sequence:
     """COLMAP text model (cameras.txt, images.txt; world-to-camera quaternions) and images/.
 
-    No depth. COLMAP poses are up to an unknown scale unless the model was scaled to metres.
+    No depth (`depth_scale` is accepted and unused). COLMAP poses are up to an unknown scale
+    unless the model was scaled to metres.
     """
+    del depth_scale
     model = _colmap_dir(root)
     cam_path, img_path = model / "cameras.txt", model / "images.txt"
     cameras = {}
@@ -310,10 +372,37 @@ def detect_format(root: Path) -> str:
     )
 
 
-def open_sequence(path, format: str = "auto", **kwargs) -> Sequence:  # noqa: A002 (public API name)
+def load_intrinsics(source) -> np.ndarray:
+    """A 3x3 K from a matrix, a (fx, fy, cx, cy) tuple or a text file (3x3, ScanNet 4x4, or
+    the four numbers fx fy cx cy)."""
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"intrinsics file not found: {path}")
+        values = np.loadtxt(path, dtype=np.float64)
+        if values.size == 4:
+            source = values.ravel()
+        else:
+            return _load_intrinsics(path)
+    values = np.asarray(source, np.float64)
+    if values.shape == (4,):
+        fx, fy, cx, cy = values
+        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    if values.shape != (3, 3):
+        raise ValueError(f"intrinsics must be 3x3 or (fx, fy, cx, cy), got shape {values.shape}")
+    return values
+
+
+def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 (public API name)
+                  pose_convention: str = "cam_to_world", depth_scale: float | None = None,
+                  depth_intrinsics=None, **kwargs) -> Sequence:
     """Open a posed sequence folder; `format` is "auto" or one of FORMATS.
 
-    Extra keyword arguments go to the reader (TUM: `intrinsics`, `max_dt`).
+    Overrides for a user's own data: `intrinsics` (3x3, (fx, fy, cx, cy) or a file) for every
+    frame; `pose_convention` "world_to_cam" when the pose files hold world-to-camera matrices;
+    `depth_scale` (depth file values per metre; the layout's default otherwise);
+    `depth_intrinsics` ("scaled", a 3x3 K or a file). Extra keyword arguments go to the reader
+    (TUM: `max_dt`).
     """
     root = Path(path)
     if not root.is_dir():
@@ -325,4 +414,15 @@ def open_sequence(path, format: str = "auto", **kwargs) -> Sequence:  # noqa: A0
     }
     if fmt not in readers:
         raise ValueError(f"unknown format {fmt!r}; use 'auto' or one of {FORMATS}")
-    return readers[fmt](root, **kwargs)
+    K = None if intrinsics is None else load_intrinsics(intrinsics)
+    if K is not None and fmt in ("7scenes", "tum"):
+        kwargs["intrinsics"] = K  # these readers would otherwise refuse or guess
+    if depth_scale is not None:
+        kwargs["depth_scale"] = float(depth_scale)
+    seq = readers[fmt](root, **kwargs)
+    if isinstance(depth_intrinsics, (str, Path)) and str(depth_intrinsics) != "scaled":
+        depth_intrinsics = load_intrinsics(depth_intrinsics)
+    if K is not None or pose_convention != "cam_to_world" or depth_intrinsics is not None:
+        seq = seq.with_overrides(intrinsics=K, pose_convention=pose_convention,
+                                 depth_intrinsics=depth_intrinsics)
+    return seq

@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from jaxmvd.geometry.camera import scale_intrinsics
+
 # Tolerances for "rigid": poses written to text with 6-7 significant digits are orthonormal to
 # about 1e-6; 1e-3 accepts those and rejects scaled, sheared or transposed-translation matrices.
 ORTHONORMAL_TOL = 1e-3
 BOTTOM_ROW_TOL = 1e-6
+POSE_CONVENTIONS = ("cam_to_world", "world_to_cam")
+
+
+def _listing(names, limit: int = 10) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
 
 
 @dataclass(frozen=True)
@@ -67,24 +75,59 @@ def read_image(path: Path) -> np.ndarray:
     return bgr[:, :, ::-1].copy()
 
 
+# A depth map whose farthest valid pixel is nearer than this is taken as a unit error: RGB-D
+# sensors see nothing closer than ~0.2 m, and metres stored as integers read as a few mm.
+MIN_PLAUSIBLE_MAX_DEPTH = 0.1
+
+
 def read_depth(path: Path, scale: float, invalid_values=(0,)) -> np.ndarray:
-    """float32 metres from a 16-bit depth image (value / scale); `invalid_values` become 0."""
+    """float32 metres from a 16-bit depth image (value / scale); `invalid_values` become 0.
+
+    Refuses 8-bit files (what OpenCV makes of a float array written to PNG) and maps whose
+    values cannot be depths at this scale (metres stored as integers), saying what to do."""
     if not path.is_file():
         raise FileNotFoundError(f"depth file not found: {path}")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ValueError(f"cannot decode depth file {path}")
+    if raw.dtype == np.uint8:
+        raise ValueError(
+            f"depth file {path} is 8-bit: depth must be 16-bit (e.g. millimetres). OpenCV writes "
+            "a float array to PNG as 8-bit, rounding and clipping it to 0..255, so metres lose "
+            "all precision. Write `(depth_m * 1000).round().astype(np.uint16)` to PNG instead "
+            "(and read it with --depth-scale 1000, the default)")
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise ValueError(f"depth file {path} must be single-channel 16-bit, got {raw.dtype} {raw.shape}")
     invalid = np.isin(raw, invalid_values)
-    return np.where(invalid, 0.0, raw / scale).astype(np.float32)
+    depth = np.where(invalid, 0.0, raw / scale).astype(np.float32)
+    if (~invalid).any() and depth.max() < MIN_PLAUSIBLE_MAX_DEPTH:
+        top = int(raw[~invalid].max())
+        raise ValueError(
+            f"depth file {path}: its largest value is {top}, i.e. {top / scale * 1000:.1f} mm at "
+            f"depth scale {scale:g} (values per metre); no scene is that close. Metres stored "
+            f"as integers? Store millimetres (depth_m * 1000 as uint16), or pass the right "
+            f"--depth-scale (depth_scale= in open_sequence)")
+    return depth
+
+
+def invalid_pose_frames(cam_to_world, names) -> list[str]:
+    """Names of the frames whose pose has non-finite entries (ScanNet exports hold such frames
+    where tracking was lost)."""
+    return [name for pose, name in zip(cam_to_world, names) if not np.all(np.isfinite(pose))]
 
 
 class Sequence:
     """Frames of one posed sequence. `len(seq)`, `seq[i]` -> Frame (loaded on access).
 
-    Poses and intrinsics are read and validated when the sequence is opened; images and depth
-    maps are read on access and checked against the sequence's image and depth sizes.
+    Poses and intrinsics are read and validated when the sequence is opened; frames whose pose
+    has non-finite entries are left out with a warning naming them (an error when fewer than
+    two frames remain). Images and depth maps are read on access and checked against the
+    sequence's image and depth sizes. `names` are the frames' own names (file numbers), so a
+    left-out frame never renames the others.
+
+    depth_scale: depth file values per metre; depth_invalid: raw values meaning "no depth";
+    depth_intrinsics: [N, 3, 3], or "scaled" for depth registered to the image but stored at
+    another resolution (K scaled to the depth size), or None (depth at the image's size).
     """
 
     def __init__(
@@ -96,8 +139,9 @@ class Sequence:
         cam_to_world: np.ndarray,
         intrinsics: np.ndarray,
         depth_paths: list[Path] | None = None,
-        depth_reader: Callable[[Path], np.ndarray] | None = None,
-        depth_intrinsics: np.ndarray | None = None,
+        depth_scale: float = 1000.0,
+        depth_intrinsics: np.ndarray | str | None = None,
+        depth_invalid: tuple[int, ...] = (0,),
     ):
         n = len(names)
         counts = {"images": len(image_paths), "poses": len(cam_to_world)}
@@ -109,17 +153,39 @@ class Sequence:
             raise ValueError(f"{root}: frame counts differ: {counts} for {n} frame names")
         if n == 0:
             raise ValueError(f"{root}: the sequence has no frames")
+        if not (np.isfinite(depth_scale) and depth_scale > 0):
+            raise ValueError(f"{root}: depth scale must be a positive number of values per metre, "
+                             f"got {depth_scale}")
+        dropped = invalid_pose_frames(cam_to_world, names)
+        if dropped:
+            keep = [i for i, name in enumerate(names) if name not in set(dropped)]
+            if len(keep) < 2:
+                raise ValueError(f"{root}: {len(dropped)} of {n} frames have non-finite poses "
+                                 f"({_listing(dropped)}); fewer than 2 frames remain")
+            warnings.warn(f"{root}: left out {len(dropped)} frame(s) with non-finite poses: "
+                          f"{_listing(dropped)}", stacklevel=3)
+            names = [names[i] for i in keep]
+            image_paths = [image_paths[i] for i in keep]
+            cam_to_world, intrinsics = np.asarray(cam_to_world)[keep], np.asarray(intrinsics)[keep]
+            if depth_paths is not None:
+                depth_paths = [depth_paths[i] for i in keep]
+            if depth_intrinsics is not None and not isinstance(depth_intrinsics, str):
+                depth_intrinsics = np.asarray(depth_intrinsics)[keep]
+        self.dropped_frames = dropped
         self.root, self.format, self.names = Path(root), fmt, list(names)
         self.image_paths, self.depth_paths = list(image_paths), depth_paths
-        self._depth_reader = depth_reader
+        self.depth_scale, self.depth_invalid = float(depth_scale), tuple(depth_invalid)
         self.cam_to_world = np.stack(
             [check_pose(p, f"{root} frame {name}") for p, name in zip(cam_to_world, names)]
         )
         self.intrinsics = np.stack(
             [check_intrinsics(k, f"{root} frame {name}") for k, name in zip(intrinsics, names)]
         )
-        self.depth_intrinsics = None
-        if depth_intrinsics is not None:
+        self.depth_intrinsics = depth_intrinsics if isinstance(depth_intrinsics, str) else None
+        if self.depth_intrinsics not in (None, "scaled"):
+            raise ValueError(f"{root}: depth_intrinsics must be K matrices, 'scaled' or None, "
+                             f"got {depth_intrinsics!r}")
+        if depth_intrinsics is not None and not isinstance(depth_intrinsics, str):
             self.depth_intrinsics = np.stack(
                 [check_intrinsics(k, f"{root} depth of frame {name}")
                  for k, name in zip(depth_intrinsics, names)]
@@ -142,19 +208,52 @@ class Sequence:
         self._image_size = self._check_size(image.shape[:2], self._image_size, self.image_paths[index])
         depth, depth_K = None, None
         if self.depth_paths is not None:
-            depth = self._depth_reader(self.depth_paths[index])
+            depth = read_depth(self.depth_paths[index], self.depth_scale, self.depth_invalid)
             self._depth_size = self._check_size(depth.shape, self._depth_size, self.depth_paths[index])
-            depth_K = (self.intrinsics if self.depth_intrinsics is None else self.depth_intrinsics)[index]
-            if self.depth_intrinsics is None and depth.shape != image.shape[:2]:
-                raise ValueError(
-                    f"depth {self.depth_paths[index]} is {depth.shape} but its image is "
-                    f"{image.shape[:2]}, and the format gives no separate depth intrinsics"
-                )
+            depth_K = self._depth_K(index, image.shape[:2], depth.shape)
         return Frame(
             image=image, depth=depth, cam_to_world=self.cam_to_world[index].copy(),
             K=self.intrinsics[index].copy(), name=self.names[index],
             depth_K=None if depth_K is None else depth_K.copy(),
         )
+
+    def _depth_K(self, index: int, image_hw, depth_hw) -> np.ndarray:
+        """The depth map's intrinsics: its own, the image's K scaled to its size, or the image's."""
+        K = self.intrinsics[index]
+        if self.depth_intrinsics is None:
+            if tuple(depth_hw) != tuple(image_hw):
+                (dh, dw), (ih, iw) = depth_hw, image_hw
+                raise ValueError(
+                    f"depth {self.depth_paths[index]} is {dw}x{dh} but its image "
+                    f"{self.image_paths[index].name} is {iw}x{ih} (W x H), and this "
+                    f"{self.format} layout has one K. If the depth is registered to the colour "
+                    f"image at another resolution, open it with depth_intrinsics='scaled' (CLI "
+                    f"--depth-intrinsics scaled); if the depth camera differs, give its 3x3 K "
+                    f"(depth_intrinsics=K, CLI --depth-intrinsics FILE); or resize the depth "
+                    f"maps to the colour size with nearest-neighbour interpolation")
+            return K
+        if isinstance(self.depth_intrinsics, str):  # "scaled"
+            (dh, dw), (ih, iw) = depth_hw, image_hw
+            return scale_intrinsics(K, dw / iw, dh / ih)
+        return self.depth_intrinsics[index]
+
+    def with_overrides(self, *, intrinsics=None, pose_convention: str = "cam_to_world",
+                       depth_scale: float | None = None, depth_intrinsics=None) -> Sequence:
+        """The same frames with user-given intrinsics (3x3, for every frame), poses read as
+        world-to-camera (inverted), another depth scale or other depth intrinsics."""
+        if pose_convention not in POSE_CONVENTIONS:
+            raise ValueError(f"pose convention must be one of {POSE_CONVENTIONS}, got {pose_convention!r}")
+        n = len(self)
+        poses = self.cam_to_world if pose_convention == "cam_to_world" else np.linalg.inv(self.cam_to_world)
+        K = self.intrinsics if intrinsics is None else np.repeat(
+            check_intrinsics(intrinsics, f"{self.root}: given intrinsics")[None], n, 0)
+        if depth_intrinsics is None:
+            depth_intrinsics = self.depth_intrinsics
+        elif not isinstance(depth_intrinsics, str):
+            depth_intrinsics = np.repeat(np.asarray(depth_intrinsics, np.float64)[None], n, 0)
+        return Sequence(self.root, self.format, self.names, self.image_paths, poses, K, self.depth_paths,
+                        self.depth_scale if depth_scale is None else depth_scale, depth_intrinsics,
+                        self.depth_invalid)
 
     @staticmethod
     def _check_size(shape, expected, path):

@@ -196,3 +196,42 @@ class SyntheticSequence:
         np.savetxt(folder / "K.txt", self.K)
         np.savetxt(folder / "poses.txt", self.cam_to_world.reshape(len(self), 16))
         return folder
+
+    def _depth_mm(self, frame: Frame) -> np.ndarray:
+        return np.round(frame.depth * 1000).astype(np.uint16)
+
+    def write_7scenes(self, folder, intrinsics: bool = True) -> Path:
+        """Write the 7-Scenes layout (frame-N.color.png, .depth.png in mm, .pose.txt, and
+        camera-intrinsics.txt unless `intrinsics` is False)."""
+        import cv2
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        for i in range(len(self)):
+            frame, stem = self[i], folder / f"frame-{i:06d}"
+            cv2.imwrite(f"{stem}.color.png", frame.image[:, :, ::-1])
+            cv2.imwrite(f"{stem}.depth.png", self._depth_mm(frame))
+            np.savetxt(f"{stem}.pose.txt", frame.cam_to_world)
+        if intrinsics:
+            np.savetxt(folder / "camera-intrinsics.txt", self.K)
+        return folder
+
+    def write_scannet(self, folder, depth_suffix: str = ".png") -> Path:
+        """Write the ScanNet export layout (color/N.jpg, depth/N.png or .pgm, pose/N.txt,
+        intrinsic/intrinsic_color.txt and intrinsic_depth.txt as 4x4)."""
+        import cv2
+
+        folder = Path(folder)
+        for sub in ("color", "depth", "pose", "intrinsic"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        for i in range(len(self)):
+            frame = self[i]
+            cv2.imwrite(str(folder / "color" / f"{i}.jpg"), frame.image[:, :, ::-1],
+                        [cv2.IMWRITE_JPEG_QUALITY, 95])
+            cv2.imwrite(str(folder / "depth" / f"{i}{depth_suffix}"), self._depth_mm(frame))
+            np.savetxt(folder / "pose" / f"{i}.txt", frame.cam_to_world)
+        K4 = np.eye(4)
+        K4[:3, :3] = self.K
+        for name in ("intrinsic_color.txt", "intrinsic_depth.txt"):
+            np.savetxt(folder / "intrinsic" / name, K4)
+        return folder
