@@ -27,3 +27,17 @@ def shared_sequence(name: str) -> Path:
     if not path.is_dir():
         pytest.skip(f"{path} not present")
     return path
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """(workdir, eval summary) of one `--config smoke` training run on 1 device, shared by the
+    tests that need a trained checkpoint (read-only)."""
+    from experiments.configs import smoke
+    from jaxmvd.train.experiment import run_experiment
+    from jaxmvd.train.settings import settings_from_dict
+
+    workdir = tmp_path_factory.mktemp("smoke1")
+    c = smoke.get_config().to_dict()
+    c["loop"].update(progress=False, num_devices=1)
+    return workdir, run_experiment(workdir, settings_from_dict(c))

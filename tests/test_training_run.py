@@ -46,10 +46,8 @@ def _params(workdir):
 
 
 @pytest.fixture(scope="module")
-def one_device_run(tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("smoke1")
-    out = _run(workdir, num_devices=1)
-    return workdir, out
+def one_device_run(smoke_run):
+    return smoke_run
 
 
 def test_smoke_run_writes_its_outputs(one_device_run):

@@ -95,7 +95,8 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
         # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
         out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
         scale = np.exp(r["log_scale"][-1, 0])
-        out["sigma"].append(scale * r["depth"][-1, 0] if sigma_relative else scale)
+        # A relative-error model predicts sigma / depth: scale by the clipped (positive) depth.
+        out["sigma"].append(scale * out["depth"][-1][-1] if sigma_relative else scale)
     arrays = {k: np.stack(v) if v else None for k, v in out.items()}
     arrays["baseline"] = classical_baseline(arrays["tri_depth"], arrays["residual"], arrays["sqrt_hessian"],
                                             baseline["window"], baseline["weighting"])

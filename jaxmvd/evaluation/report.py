@@ -69,3 +69,38 @@ def sparsification_plot(summaries: dict, path: Path) -> Path:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return Path(path)
+
+
+def keyframe_panel(path: Path, image, normals, tri_depth, depth, sigma, gt_depth=None,
+                   title: str = "") -> Path:
+    """One keyframe as the paper's panel: RGB, normals, triangulated, refined, (GT,) sigma
+    (, |error|) — GT and error only when the sequence has depth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dmax, emax = PANEL_LIMITS["depth"], PANEL_LIMITS["error"]
+    panels = [(image, "RGB", None, None), (np.clip(0.5 - 0.5 * normals, 0, 1), "normals", None, None),
+              (np.where(tri_depth > 0, tri_depth, np.nan), "triangulated (m)", "viridis", dmax),
+              (depth, "refined (m)", "viridis", dmax)]
+    if gt_depth is not None and (gt_depth > 0).any():
+        panels.append((np.where(gt_depth > 0, gt_depth, np.nan), "GT (m)", "viridis", dmax))
+    panels.append((sigma, "uncertainty sigma (m)", "magma", emax))
+    if gt_depth is not None and (gt_depth > 0).any():
+        error = np.where(gt_depth > 0, np.abs(depth - gt_depth), np.nan)
+        panels.append((error, "|error| (m)", "magma", emax))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3 * len(panels), 2.8), squeeze=False)
+    for ax, (img, name, cmap, vmax) in zip(axes[0], panels):
+        im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)
+        ax.set_title(name, fontsize=9)
+        ax.axis("off")
+        if cmap:
+            fig.colorbar(im, ax=ax, fraction=0.035)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return path

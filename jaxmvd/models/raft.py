@@ -252,6 +252,11 @@ class RAFT(nn.Module):
 
     `train=False` returns the final flow [B, H, W, 2]; `train=True` returns every iteration's
     upsampled flow [iters, B, H, W, 2] (and batch statistics update: mutable=["batch_stats"]).
+
+    One keyframe to many views (inference): image1 [1, H, W, 3] with image2 [V, H, W, 3] encodes
+    the keyframe's features and context once and shares them by all V flows (the same flows as
+    V pairs: the feature encoder normalises per image, the context encoder uses running BN
+    statistics in inference).
     """
 
     variant: str = "large"
@@ -261,17 +266,26 @@ class RAFT(nn.Module):
     def __call__(self, image1, image2, iters: int = 12, train: bool = False, flow_init=None):
         cfg = CONFIGS[self.variant]
         batch_norm = norm_partial(self.axis_name)
-        b, height, width, _ = image1.shape
+        b1, height, width, _ = image1.shape
+        b = image2.shape[0]
         if height % 8 or width % 8:
             raise ValueError(f"RAFT needs H and W divisible by 8, got {height}x{width}")
+        shared = b1 == 1 and b > 1  # one keyframe, many views
+        if b1 != b and not shared:
+            raise ValueError(f"RAFT pairs need equal batches (or one keyframe), got {b1} and {b}")
+        if shared and train:
+            raise ValueError("one keyframe to many views is for inference (train=False): in "
+                             "training the context encoder's batch statistics need every pair")
         image1 = 2 * (image1 / 255.0) - 1.0
         image2 = 2 * (image2 / 255.0) - 1.0
         fmaps = Encoder(cfg.feature_layers, "instance", cfg.block, name="feature_encoder")(
             jnp.concatenate([image1, image2], axis=0), train)
-        fmap1, fmap2 = jnp.split(fmaps, 2, axis=0)
+        fmap1, fmap2 = fmaps[:b1], fmaps[b1:]
+        fmap1 = jnp.broadcast_to(fmap1, fmap2.shape)
         pyramid = pad_pyramid(correlation_pyramid(fmap1, fmap2, NUM_LEVELS), cfg.radius)
         ctx = Encoder(cfg.context_layers, cfg.context_norm, cfg.block, batch_norm,
                       name="context_encoder")(image1, train)
+        ctx = jnp.broadcast_to(ctx, (b,) + ctx.shape[1:])
         hidden = jnp.tanh(ctx[..., : cfg.hidden])
         context = nn.relu(ctx[..., cfg.hidden:])
         h8, w8 = height // 8, width // 8

@@ -14,6 +14,7 @@ view: triangulating that zero as a match made the `gt` upper bound inexact at wi
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,7 +44,8 @@ def dis_flow(image_ref: np.ndarray, image_view: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RaftFlow:
-    """A RAFT network ready to run: all V views of a keyframe go through it as one batch."""
+    """A RAFT network ready to run: all V views of a keyframe go through it as one batch, the
+    keyframe's feature and context encodings computed once (`RAFT`'s one-to-many mode)."""
 
     model: RAFT
     variables: Any
@@ -53,15 +55,16 @@ class RaftFlow:
     def __call__(self, images: np.ndarray, flip: bool = False) -> np.ndarray:
         """images [V+1, H, W, 3] in [0, 255], keyframe first -> flows [V, H, W, 2]."""
         if flip not in self._apply:
-            def run(variables, ref, views):
-                ref = jnp.broadcast_to(ref[None], views.shape)
-                if flip:
-                    return flip_tta_flow(self.model, variables, ref, views, self.iters)
-                return self.model.apply(variables, ref, views, iters=self.iters)
-
-            self._apply[flip] = jax.jit(run)
+            self._apply[flip] = jax.jit(functools.partial(self.flows, flip=flip))
         images = jnp.asarray(images, jnp.float32)
-        return np.asarray(self._apply[flip](self.variables, images[0], images[1:]))
+        return np.asarray(self._apply[flip](self.variables, images))
+
+    def flows(self, variables, images, flip: bool = False):
+        """Traceable: images [V+1, H, W, 3] (keyframe first) -> flows [V, H, W, 2]."""
+        ref, views = images[:1], images[1:]
+        if flip:
+            return flip_tta_flow(self.model, variables, ref, views, self.iters)
+        return self.model.apply(variables, ref, views, iters=self.iters)
 
 
 def _gt(sample, raft):

@@ -19,6 +19,7 @@ from jaxmvd.geometry import Triangulation, triangulate
 from jaxmvd.pipeline.normals import keyframe_normals
 
 DEPTH_RANGE = (0.1, 10.0)  # REFERENCE §2.3: triangulated depths outside it are dropped
+STEP_KEYS = ("depth", "log_scale", "irm_cost")  # outputs with a leading IRM-step axis
 
 
 def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
@@ -49,17 +50,9 @@ def triangulate_sample(sample: dict, flows, flow_valid) -> Triangulation:
                         depth_range=DEPTH_RANGE, flow_valid=jnp.asarray(flow_valid))
 
 
-def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None):
-    """One jitted function for a batch of keyframes:
+def _refine_fn(model, normal_source: str, normal_network):
+    """Traceable triangulation -> normals -> DRN of a batch (see `make_refiner`)."""
 
-    refine(images [B, V+1, H, W, 3] in [0, 255], flows [B, V, H, W, 2], flow_valid [B, V, H, W],
-    K [B, 3, 3], rel_poses [B, V, 4, 4], gt_depth [B, H, W] (only for the oracle normal source
-    "gt_depth")) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
-    normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
-    refined output), irm_cost [K, B, 2].
-    """
-
-    @jax.jit
     def refine(variables, images, flows, flow_valid, K, rel_poses, gt_depth):
         tri = triangulate(flows, K, rel_poses, DEPTH_RANGE, flow_valid)
         image = images[:, 0] / 255.0
@@ -70,10 +63,57 @@ def make_refiner(model, variables, normal_source: str = "tri_depth", normal_netw
                 "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
                 "irm_cost": out["irm_cost"]}
 
+    return refine
+
+
+def make_keyframe_predictor(model, variables, raft, flip: bool = False, normal_source: str = "tri_depth",
+                            normal_network=None):
+    """One jitted function for a whole keyframe with RAFT flow: the V views' flows in one RAFT
+    call sharing the keyframe's encodings (`RaftFlow`), triangulation, normals and the DRN.
+
+    predict(images [V+1, H, W, 3] in [0, 255], K [3, 3], rel_poses [V, 4, 4]) -> the dict of
+    `make_refiner` without the batch axis, plus flows [V, H, W, 2]. `predict.jitted` is the
+    jitted function of (drn_variables, raft_variables, images, K, rel_poses) (for benchmarks).
+    """
+    if normal_source == "gt_depth":
+        raise ValueError("the whole-keyframe predictor has no GT depth; use another normal source")
+    refine = _refine_fn(model, normal_source, normal_network)
+
+    @jax.jit
+    def jitted(variables, raft_variables, images, K, rel_poses):
+        flows = raft.flows(raft_variables, images, flip=flip)
+        valid = jnp.ones(flows.shape[:-1], bool)
+        out = refine(variables, images[None], flows[None], valid[None], K[None], rel_poses[None], None)
+        # Drop the batch axis: it follows the IRM-step axis in depth, log_scale and irm_cost.
+        out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
+        return {**out, "flows": flows}
+
+    def predict(images, K, rel_poses) -> dict[str, Any]:
+        args = (jnp.asarray(x, jnp.float32) for x in (images, K, rel_poses))
+        out = jitted(variables, raft.variables, *args)
+        return {k: np.asarray(v) for k, v in out.items()}
+
+    predict.jitted = jitted
+    return predict
+
+
+def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None):
+    """One jitted function for a batch of keyframes:
+
+    refine(images [B, V+1, H, W, 3] in [0, 255], flows [B, V, H, W, 2], flow_valid [B, V, H, W],
+    K [B, 3, 3], rel_poses [B, V, 4, 4], gt_depth [B, H, W] (only for the oracle normal source
+    "gt_depth")) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
+    normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
+    refined output), irm_cost [K, B, 2].
+    """
+
+    refine = jax.jit(_refine_fn(model, normal_source, normal_network))
+
     def run(images, flows, flow_valid, K, rel_poses, gt_depth=None) -> dict[str, Any]:
         args = [jnp.asarray(x) for x in (images, flows, flow_valid, K, rel_poses)]
         gt = None if gt_depth is None or normal_source != "gt_depth" else jnp.asarray(gt_depth)
         out = refine(variables, *args, gt)
         return {k: np.asarray(v) for k, v in out.items()}
 
+    run.jitted = refine  # (variables, images, flows, flow_valid, K, rel_poses, gt_depth), batched
     return run

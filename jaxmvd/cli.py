@@ -1,0 +1,218 @@
+"""The `jaxmvd` command: predict, evaluate, train, convert, check.
+
+    jaxmvd check SEQUENCE                                  # poses, intrinsics, depth scale
+    jaxmvd predict SEQUENCE --checkpoint runs/default --out out/   # depth, uncertainty, PLY
+    jaxmvd evaluate --checkpoint runs/default SEQUENCE     # = python experiments/evaluate.py
+    jaxmvd train --config smoke --workdir runs/smoke       # = python experiments/train.py
+    jaxmvd convert --raft raft-things.pth --out weights/raft      # PyTorch -> orbax
+
+SEQUENCE is a folder in any supported layout (ScanNet, 7-Scenes, DeepVideoMVS, TUM RGB-D, COLMAP
+text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs, ...).
+`jaxmvd SUBCOMMAND --help` explains each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import runpy
+import sys
+import warnings
+from pathlib import Path
+
+from jaxmvd.data.readers import FORMATS
+from jaxmvd.data.sequence import POSE_CONVENTIONS
+
+
+def _add_sequence_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("the sequence and its calibration")
+    g.add_argument("sequence", help="sequence folder or catalogue name")
+    g.add_argument("--format", default="auto", choices=("auto", *FORMATS), help="layout (default: detect)")
+    g.add_argument("--pose-convention", default="cam_to_world", choices=POSE_CONVENTIONS,
+                   help="what the pose files hold (default cam_to_world, the convention)")
+    g.add_argument("--intrinsics", type=Path,
+                   help="a text file with a 3x3 K (or ScanNet 4x4, or the four numbers fx fy cx cy) "
+                        "for the full-size images; overrides the layout's own")
+    for name in ("fx", "fy", "cx", "cy"):
+        g.add_argument(f"--{name}", type=float, help="intrinsics, pixels at the full image size (all four)")
+    g.add_argument("--depth-scale", type=float,
+                   help="depth file values per metre (default: the layout's; 1000 = millimetres)")
+    g.add_argument("--depth-intrinsics",
+                   help="'scaled' (depth registered to colour at another size) or a K file for depth")
+
+
+def _open(args):
+    from jaxmvd.data import open_sequence
+    from jaxmvd.data.catalog import resolve_sequence
+
+    path, default_offsets = resolve_sequence(args.sequence)
+    intrinsics = args.intrinsics
+    given = [getattr(args, n) for n in ("fx", "fy", "cx", "cy")]
+    if any(v is not None for v in given):
+        if not all(v is not None for v in given):
+            raise SystemExit("error: --fx --fy --cx --cy go together (all four)")
+        if intrinsics is not None:
+            raise SystemExit("error: give --intrinsics FILE or --fx --fy --cx --cy, not both")
+        intrinsics = tuple(given)
+    seq = open_sequence(path, args.format, intrinsics=intrinsics, pose_convention=args.pose_convention,
+                        depth_scale=args.depth_scale, depth_intrinsics=args.depth_intrinsics)
+    return seq, default_offsets
+
+
+def _run_check(seq, offsets, strict: bool) -> bool:
+    from jaxmvd.data.checks import check_sequence
+
+    report = check_sequence(seq, offsets=offsets)
+    print(report.format())
+    if report.problems and strict:
+        raise SystemExit(f"stopped: {len(report.problems)} problem(s) found by the checks (--strict)")
+    return report.ok
+
+
+def cmd_check(args) -> int:
+    seq, default_offsets = _open(args)
+    dropped = f", {len(seq.dropped_frames)} left out" if seq.dropped_frames else ""
+    print(f"{seq}: {len(seq)} frames{dropped}")
+    ok = _run_check(seq, tuple(args.offsets or default_offsets), strict=False)
+    return 0 if ok else 1
+
+
+def cmd_predict(args) -> int:
+    from jaxmvd.models import RAFT
+    from jaxmvd.models.raft import load_orbax_variables
+    from jaxmvd.pipeline import RaftFlow
+    from jaxmvd.predict import Predictor, PredictSettings, predict_sequence
+    from jaxmvd.train.experiment import load_trained
+
+    seq, default_offsets = _open(args)
+    offsets = tuple(args.offsets or default_offsets)
+    print(f"{seq}: {len(seq)} frames")
+    if not args.no_check:
+        if not _run_check(seq, offsets, args.strict):
+            warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
+                          stacklevel=1)
+    model, variables, meta, raft = load_trained(args.checkpoint)
+    flow = args.flow or meta["data"]["flow"]
+    if args.raft_weights is not None:
+        raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant),
+                        args.raft_iters)
+    size = tuple(args.size or meta["data"]["size"])
+    settings = PredictSettings(
+        keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
+        flow=flow, max_sigma=args.max_sigma, panels=not args.no_panels,
+        extra={"checkpoint": str(args.checkpoint), "pose_convention": args.pose_convention})
+    summary = predict_sequence(seq, args.out, Predictor(model, variables, meta, raft, flow), settings,
+                               progress=not args.no_progress)
+    t = summary["timings"]
+    stages = ", ".join(f"{s} {v['median_s'] * 1e3:.0f} ms" for s, v in t.items() if s != "compile_s")
+    compiled = "" if t["compile_s"] is None else f"; compile {t['compile_s']:.1f} s"
+    print(f"{len(summary['frames'])} keyframes in {args.out} (per keyframe: {stages}{compiled}); "
+          f"point cloud {summary['point_cloud']['points']} points")
+    if "metrics" in summary:
+        m = summary["metrics"]
+        print("vs GT: " + "; ".join(f"{row} abs_rel {m[row]['abs_rel']:.3f} rmse {m[row]['rmse']:.3f} "
+                                    f"d<1.25 {m[row]['delta_1.25']:.1f}" for row in m))
+    return 0
+
+
+def cmd_convert(args) -> int:
+    if args.raft is None and args.drn is None:
+        raise SystemExit("error: give --raft PTH and/or --drn CKPT")
+    from jaxmvd.models.raft import convert_pth_to_orbax
+
+    out = Path(args.out).resolve()
+    raft_dir = None
+    if args.raft is not None:
+        raft_dir = convert_pth_to_orbax(args.raft, out / "raft" if args.drn else out, args.raft_variant)
+        print(f"RAFT ({args.raft_variant}) -> {raft_dir}")
+    if args.drn is not None:
+        from jaxmvd.train.convert import convert_reference_drn
+
+        workdir = convert_reference_drn(args.drn, out, raft_dir, args.raft_variant, args.normals)
+        print(f"reference DRN -> {workdir} (use --checkpoint {workdir})")
+    return 0
+
+
+def _forward(module: str, argv: list[str], prog: str) -> int:
+    """Run an experiments/ script as if called directly."""
+    sys.argv = [prog, *argv]
+    try:
+        runpy.run_module(module, run_name="__main__")
+    except SystemExit as exit_:
+        return int(exit_.code or 0) if not isinstance(exit_.code, str) else 1
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxmvd", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("check", help="pose, intrinsics and depth-scale checks of a sequence",
+                       description="Reproject a few keyframe pairs under the poses as given, inverted "
+                                   "and with transposed rotations; check K against the image size and "
+                                   "the depth's scale. Exit status 1 when a problem is found.")
+    _add_sequence_arguments(p)
+    p.add_argument("--offsets", type=int, nargs="+", help="view offsets of the checked pairs")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("predict", help="depth, uncertainty and a fused point cloud for a sequence",
+                       description="Refined depth (PNG mm, NPY m), uncertainty (NPY, PNG), panels, a fused "
+                                   "PLY and summary.json per run. Re-running skips finished keyframes.")
+    _add_sequence_arguments(p)
+    p.add_argument("--checkpoint", type=Path, required=True,
+                   help="a training WORKDIR (or `jaxmvd convert` output)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--keyframes", help="every N-th frame (default 5), or a list 10,20,30")
+    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
+    p.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
+    p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
+                   help="working size (default: the checkpoint's)")
+    p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
+    p.add_argument("--raft-weights", type=Path, help="RAFT weights (orbax folder from `jaxmvd convert`)")
+    p.add_argument("--raft-variant", default="large", choices=("large", "small"))
+    p.add_argument("--raft-iters", type=int, default=12)
+    p.add_argument("--max-sigma", type=float,
+                   help="drop points with predicted sigma above this (metres) from the PLY")
+    p.add_argument("--strict", action="store_true", help="stop when the checks find a problem")
+    p.add_argument("--no-check", action="store_true", help="skip the checks")
+    p.add_argument("--no-panels", action="store_true", help="no per-keyframe figure (faster)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("convert", help="official PyTorch RAFT / reference DRN checkpoints -> orbax",
+                       description="--raft PTH: princeton-vl, torchvision or the reference's raft.ckpt. "
+                                   "--drn CKPT: the reference's drn.ckpt, written as a WORKDIR that "
+                                   "--checkpoint accepts (with the RAFT, when both are given). Needs torch.")
+    p.add_argument("--raft", type=Path)
+    p.add_argument("--raft-variant", default="large", choices=("large", "small"))
+    p.add_argument("--drn", type=Path)
+    p.add_argument("--normals", default="tri_depth", choices=("tri_depth", "constant"),
+                   help="normal source recorded for the converted DRN (the reference used a learned net)")
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_convert)
+
+    for name, module, what in (("train", "experiments.train", "python experiments/train.py"),
+                               ("evaluate", "experiments.evaluate", "python experiments/evaluate.py")):
+        p = sub.add_parser(name, help=f"the same as {what} (arguments passed on; --help there)",
+                           add_help=False)
+        p.set_defaults(func=None, module=module, prog=f"jaxmvd {name}")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if argv and argv[0] in ("train", "evaluate"):
+        module = {"train": "experiments.train", "evaluate": "experiments.evaluate"}[argv[0]]
+        return _forward(module, argv[1:], f"jaxmvd {argv[0]}")
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,252 @@
+"""Checks of a user's sequence before the heavy work: pose convention, intrinsics, depth scale.
+
+Wrong poses and intrinsics do not crash anything: they give plausible-looking, wrong depth. So
+before predicting, a few keyframe pairs are reprojected under the poses as given and under the
+usual mistakes, and the numbers are printed:
+
+- `as given`: T_{view<-key} = inv(T_view) T_key from camera-to-world poses (the convention);
+- `inverted`: the files hold world-to-camera matrices (pass `--pose-convention world_to_cam`);
+- `transposed R`: the rotation block was written transposed (row- vs column-major).
+
+Per pair and hypothesis, with the keyframe's depth (GT) when the sequence has it:
+photometric = mean |RGB| error of the view warped into the keyframe; geometric = median
+|z - d_view| / d_view of keyframe points reprojected into the view's depth map. Without depth,
+epipolar = median Sampson distance (pixels) of DIS flow matches to the hypothesis' epipolar
+geometry. A hypothesis other than `as given` that fits clearly better (error below
+`BETTER_RATIO` times the given one's on most pairs) is reported as a problem, as are intrinsics
+that do not fit the image size and depth at an implausible scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from jaxmvd.data.sample import prepare_frame
+from jaxmvd.geometry import select_frames
+
+BETTER_RATIO = 0.7  # another pose hypothesis must beat the given one by 30 % to be flagged
+PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # cx / W and cy / H of any ordinary camera
+FOV_RANGE_DEG = (20.0, 150.0)  # horizontal field of view
+# Metres: a plausible median depth for this pipeline (it triangulates and refines within
+# 0.1-10 m, as the reference); beyond, the depth scale is wrong or the scene is out of range.
+DEPTH_MEDIAN_RANGE = (0.2, 10.0)
+POOR_FIT = {"geometric": 0.05, "epipolar": 2.0}  # median error of poses that do not explain the data
+MIN_PIXELS = 200  # fewer scored pixels than this: the hypothesis leaves the view (error = inf)
+
+
+def _transposed(pose: np.ndarray) -> np.ndarray:
+    out = pose.copy()
+    out[..., :3, :3] = np.swapaxes(pose[..., :3, :3], -1, -2)
+    return out
+
+
+HYPOTHESES = {
+    "as given": lambda poses: poses,
+    "inverted": lambda poses: np.linalg.inv(poses),
+    "transposed R": _transposed,
+}
+ADVICE = {
+    "inverted": "the poses look inverted (world-to-camera): pass --pose-convention world_to_cam",
+    "transposed R": "the rotations look transposed: write each pose's 3x3 rotation block transposed "
+                    "(row-major vs column-major)",
+}
+
+
+def _project(depth, K, rel):
+    """Keyframe pixels with depth, moved into the view: (u, v, z) [H, W] each and a validity mask."""
+    height, width = depth.shape
+    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    pts = (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])) * depth.ravel()
+    pts = rel[:3, :3] @ pts + rel[:3, 3:]
+    z = pts[2]
+    ok = (depth.ravel() > 0) & (z > 1e-3)  # guard: points behind or at the view camera
+    proj = K @ (pts / np.where(ok, z, 1.0))
+    pu, pv = proj[0].reshape(height, width), proj[1].reshape(height, width)
+    ok = ok.reshape(height, width) & (pu >= 0) & (pu <= width - 1) & (pv >= 0) & (pv <= height - 1)
+    return pu, pv, z.reshape(height, width), ok
+
+
+def photometric(image_key, image_view, depth_key, K, rel) -> float:
+    """Mean |RGB| (0-255) of the view warped into the keyframe by depth and pose."""
+    pu, pv, _, ok = _project(depth_key, K, rel)
+    if ok.sum() < MIN_PIXELS:
+        return float("inf")
+    warped = cv2.remap(image_view, pu.astype(np.float32), pv.astype(np.float32), cv2.INTER_LINEAR)
+    return float(np.mean(np.abs(warped[ok] - image_key[ok])))
+
+
+def geometric(depth_key, depth_view, K, rel) -> float:
+    """Median relative disagreement between reprojected keyframe depth and the view's depth."""
+    pu, pv, z, ok = _project(depth_key, K, rel)
+    iu, iv = np.round(pu).astype(int).clip(0, depth_key.shape[1] - 1), np.round(pv).astype(int).clip(
+        0, depth_key.shape[0] - 1)
+    d_view = depth_view[iv, iu]
+    ok &= d_view > 0
+    if ok.sum() < MIN_PIXELS:
+        return float("inf")
+    return float(np.median(np.abs(z[ok] - d_view[ok]) / d_view[ok]))
+
+
+def epipolar(image_key, image_view, K, rel) -> float:
+    """Median Sampson distance (pixels) of DIS flow matches under the pose's essential matrix."""
+    from jaxmvd.pipeline.flow import dis_flow  # the pipeline's DIS settings
+
+    flow = dis_flow(image_key, image_view)
+    height, width = flow.shape[:2]
+    v, u = np.mgrid[0:height:4, 0:width:4]
+    x1 = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    x2 = x1 + np.concatenate([flow[v, u].reshape(-1, 2).T, np.zeros((1, u.size))])
+    t = rel[:3, 3]
+    if np.linalg.norm(t) < 1e-6:  # guard: no baseline, no epipolar geometry to test
+        return float("nan")
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ (tx @ rel[:3, :3]) @ Kinv
+    Fx1, Ftx2 = F @ x1, F.T @ x2
+    num = np.sum(x2 * Fx1, axis=0) ** 2
+    den = Fx1[0] ** 2 + Fx1[1] ** 2 + Ftx2[0] ** 2 + Ftx2[1] ** 2
+    return float(np.median(np.sqrt(num / np.maximum(den, 1e-12))))
+
+
+@dataclass
+class CheckReport:
+    """The numbers of `check_sequence` and the problems they point to."""
+
+    sequence: str
+    image_size: tuple[int, int]
+    K: np.ndarray
+    pairs: list[tuple[int, int]]
+    measure: str  # "photometric+geometric" or "epipolar"
+    errors: dict[str, list[dict]] = field(default_factory=dict)  # hypothesis -> per pair
+    median_depth: float | None = None
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def format(self) -> str:
+        h, w = self.image_size
+        K = self.K
+        lines = [f"check {self.sequence}: {w}x{h} images, fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} "
+                 f"cx {K[0, 2]:.1f} cy {K[1, 2]:.1f} "
+                 f"(horizontal FOV {np.degrees(2 * np.arctan(w / (2 * K[0, 0]))):.0f} deg)"]
+        if self.median_depth is not None:
+            lines.append(f"median GT depth {self.median_depth:.2f} m")
+        keys = list(next(iter(self.errors.values()))[0]) if self.pairs else []
+        lines.append(f"pose hypotheses on {len(self.pairs)} pairs ({self.measure}; lower is better):")
+        lines.append("  pair        " + "".join(f"{name:>26}" for name in self.errors))
+        for i, (ref, view) in enumerate(self.pairs):
+            cells = "".join(f"{' / '.join(_fmt(self.errors[n][i][k]) for k in keys):>26}"
+                            for n in self.errors)
+            lines.append(f"  {ref:>4}->{view:<5} {cells}")
+        lines.append("  (" + " / ".join(keys) + ")")
+        lines += [f"PROBLEM: {p}" for p in self.problems] or ["no problem found"]
+        return "\n".join(lines)
+
+
+def _fmt(x: float) -> str:
+    return "inf" if not np.isfinite(x) else (f"{x:.3f}" if x < 1 else f"{x:.1f}")
+
+
+def check_intrinsics_fit(K: np.ndarray, size: tuple[int, int]) -> list[str]:
+    """Problems of a K for images of size (H, W): principal point off-centre, implausible FOV."""
+    height, width = size
+    problems = []
+    cx, cy = K[0, 2] / width, K[1, 2] / height
+    lo, hi = PRINCIPAL_POINT_RANGE
+    if not (lo <= cx <= hi and lo <= cy <= hi):
+        guess = f"{2 * K[0, 2] + 1:.0f}x{2 * K[1, 2] + 1:.0f}"
+        problems.append(f"the principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is far from the centre of "
+                        f"the {width}x{height} images: K looks like it belongs to images of about "
+                        f"{guess}; scale K to the image size or pass the right --intrinsics")
+    fov = np.degrees(2 * np.arctan(width / (2 * K[0, 0])))
+    if not FOV_RANGE_DEG[0] <= fov <= FOV_RANGE_DEG[1]:
+        problems.append(f"fx = {K[0, 0]:.1f} gives a {fov:.0f} deg horizontal field of view for "
+                        f"{width} px wide images; intrinsics for another resolution?")
+    if abs(K[0, 0] / K[1, 1] - 1) > 0.2:
+        problems.append(f"fx / fy = {K[0, 0] / K[1, 1]:.2f}: non-square pixels, or fx and fy for "
+                        "different image sizes")
+    return problems
+
+
+def _check_pairs(seq, num_pairs: int, offsets) -> list[tuple[int, int]]:
+    n = len(seq)
+    margin = max(abs(o) for o in offsets)
+    if n < 2:
+        raise ValueError(f"{seq.root}: a sequence of {n} frame(s) cannot be checked")
+    refs = np.linspace(min(margin, n - 1), max(n - 1 - margin, 0), num_pairs).round().astype(int)
+    pairs = []
+    for ref in sorted(set(refs.tolist())):
+        views = select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets))
+        if views:
+            # The farthest selected view: the most parallax, so the clearest verdict.
+            pairs.append((ref, max(views, key=lambda v: abs(v - ref))))
+    if not pairs:
+        raise ValueError(f"{seq.root}: no keyframe pair with offsets {offsets} to check")
+    return pairs
+
+
+def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 320),
+                   pairs=None) -> CheckReport:
+    """Reproject `num_pairs` keyframe pairs under every pose hypothesis; check K and depth scale.
+
+    Returns the report; `report.problems` is empty when the poses as given fit best, K fits the
+    images and the depth has a plausible scale."""
+    pairs = pairs or _check_pairs(seq, num_pairs, tuple(offsets))
+    first = seq[pairs[0][0]]
+    image_size = first.image.shape[:2]
+    report = CheckReport(str(seq.root), image_size, first.K, pairs,
+                         "photometric / geometric" if seq.has_depth else "epipolar")
+    report.problems += check_intrinsics_fit(first.K, image_size)
+    prepared, depths = {}, []
+    for i in sorted({i for p in pairs for i in p}):
+        prepared[i] = prepare_frame(seq[i], size)
+        if prepared[i][2] is not None and (prepared[i][2] > 0).any():
+            depths.append(np.median(prepared[i][2][prepared[i][2] > 0]))
+    K = prepared[pairs[0][0]][1]
+    if depths:
+        report.median_depth = float(np.median(depths))
+        lo, hi = DEPTH_MEDIAN_RANGE
+        if not lo <= report.median_depth <= hi:
+            report.problems.append(
+                f"the median GT depth is {report.median_depth:.3g} m, outside a plausible "
+                f"{lo}-{hi} m (the pipeline's range): wrong --depth-scale (values per metre; now "
+                f"{seq.depth_scale:g})?")
+    for name, hypothesis in HYPOTHESES.items():
+        poses = hypothesis(seq.cam_to_world)
+        rows = []
+        for ref, view in pairs:
+            rel = np.linalg.inv(poses[view]) @ poses[ref]
+            (im_k, _, d_k), (im_v, _, d_v) = prepared[ref], prepared[view]
+            if seq.has_depth:
+                rows.append({"photometric": photometric(im_k, im_v, d_k, K, rel),
+                             "geometric": geometric(d_k, d_v, K, rel)})
+            else:
+                rows.append({"epipolar": epipolar(im_k, im_v, K, rel)})
+        report.errors[name] = rows
+    given = report.errors["as given"]
+    key = "geometric" if seq.has_depth else "epipolar"
+    better_fits = {}
+    for name in ("inverted", "transposed R"):
+        better = 0
+        for mine, theirs in zip(report.errors[name], given):
+            a, b = mine[key], theirs[key]
+            if np.isfinite(a) and (not np.isfinite(b) or a < BETTER_RATIO * b):
+                better += 1
+        if better > len(pairs) / 2:
+            better_fits[name] = (better, np.nanmedian([row[key] for row in report.errors[name]]))
+    if better_fits:  # report the best-fitting alternative only
+        name = min(better_fits, key=lambda n: better_fits[n][1])
+        report.problems.append(
+            f"{ADVICE[name]} (it fits better on {better_fits[name][0]} of {len(pairs)} pairs)")
+    poor = [row[key] for row in given if not row[key] <= POOR_FIT[key]]  # (nan and inf count as poor)
+    if len(poor) > len(pairs) / 2:
+        report.problems.append(
+            f"the poses as given do not explain the images: median {key} error above "
+            f"{POOR_FIT[key]} on {len(poor)} of {len(pairs)} pairs (wrong frames' poses, units or "
+            f"intrinsics?)")
+    return report

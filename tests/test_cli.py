@@ -1,0 +1,180 @@
+"""The `jaxmvd` command on the embedded sample: predict's files, the fused point cloud, resuming,
+the pose check on real poses, whole-keyframe inference and checkpoint conversion."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from plyfile import PlyData
+
+from jaxmvd.cli import main
+from jaxmvd.data import EMBEDDED_SAMPLE, build_sample, open_sequence
+from jaxmvd.data.checks import check_sequence
+from jaxmvd.models import DRN, RAFT
+from jaxmvd.outputs import read_depth_png
+from jaxmvd.pipeline import RaftFlow, make_refiner
+from jaxmvd.pipeline.keyframe import make_keyframe_predictor
+
+KEYFRAMES = "152,175,197"
+
+
+@pytest.fixture(scope="module")
+def predicted(smoke_run, tmp_path_factory):
+    """Two predict runs of the smoke checkpoint: all points, then sigma capped at the median."""
+    workdir, _ = smoke_run
+    out_all = tmp_path_factory.mktemp("predict_all")
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(out_all),
+                 "--keyframes", KEYFRAMES, "--no-progress"]) == 0
+    sigma = np.concatenate([np.load(p).ravel() for p in sorted((out_all / "uncertainty").glob("*.npy"))])
+    max_sigma = float(np.median(sigma))
+    out_capped = tmp_path_factory.mktemp("predict_capped")
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(out_capped),
+                 "--keyframes", KEYFRAMES, "--max-sigma", str(max_sigma), "--no-progress",
+                 "--no-check"]) == 0
+    return workdir, out_all, out_capped, max_sigma
+
+
+def test_predict_writes_every_file_in_agreeing_units(predicted):
+    _, out, _, _ = predicted
+    summary = json.loads((out / "summary.json").read_text())
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    names = [seq.names[int(k)] for k in KEYFRAMES.split(",")]
+    assert summary["frames"] == names
+    for name in names:
+        for sub, suffix in (("depth", ".png"), ("depth", ".npy"), ("uncertainty", ".npy"),
+                            ("uncertainty", ".png"), ("panels", ".png"), ("frames", ".json")):
+            assert (out / sub / f"{name}{suffix}").is_file(), (sub, name, suffix)
+        metres = np.load(out / "depth" / f"{name}.npy")
+        assert metres.dtype == np.float32 and np.isfinite(metres).all() and metres.min() > 0
+        raw = cv2.imread(str(out / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        assert raw.dtype == np.uint16 and raw.shape == metres.shape
+        np.testing.assert_allclose(read_depth_png(out / "depth" / f"{name}.png"), metres, atol=5e-4 + 1e-7)
+        sigma = np.load(out / "uncertainty" / f"{name}.npy")
+        assert sigma.shape == metres.shape and np.isfinite(sigma).all() and sigma.min() > 0
+    assert set(summary["timings"]) >= {"read", "flow", "network", "write", "compile_s"}
+    assert {"triangulated", "refined"} <= set(summary["metrics"])
+
+
+def test_point_cloud_drops_pixels_above_max_sigma(predicted):
+    _, out_all, out_capped, max_sigma = predicted
+    total = sum(np.load(p).size for p in (out_all / "depth").glob("*.npy"))
+    kept = sum(int((np.load(p) <= max_sigma).sum()) for p in (out_capped / "uncertainty").glob("*.npy"))
+    cloud_all = PlyData.read(str(out_all / "points.ply"))["vertex"]
+    cloud = PlyData.read(str(out_capped / "points.ply"))["vertex"]
+    assert cloud_all.count == total
+    assert cloud.count == kept and 0.3 * total < kept < 0.7 * total
+    assert float(np.max(cloud["sigma"])) <= max_sigma
+    xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1)
+    assert np.isfinite(xyz).all() and {"red", "green", "blue"} <= set(cloud.data.dtype.names)
+    # The clouds of the keyframes agree: every point lies within the scene's extent.
+    poses = open_sequence(EMBEDDED_SAMPLE).cam_to_world[:, :3, 3]
+    assert np.all(np.linalg.norm(xyz - poses.mean(0), axis=1) < 15.0)
+
+
+def test_rerun_skips_finished_keyframes_and_redoes_a_missing_one(predicted, capsys):
+    workdir, out, _, _ = predicted
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    missing = seq.names[175]
+    before = np.load(out / "depth" / f"{missing}.npy")
+    (out / "frames" / f"{missing}.json").unlink()  # as if killed before this keyframe finished
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(out),
+                 "--keyframes", KEYFRAMES, "--no-progress", "--no-check"]) == 0
+    assert "2 of 3 keyframes already" in capsys.readouterr().out
+    np.testing.assert_allclose(np.load(out / "depth" / f"{missing}.npy"), before, rtol=1e-5, atol=1e-5)
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(out),
+                 "--keyframes", "10,20", "--no-progress", "--no-check"]) == 2
+    assert "holds a run with other settings" in capsys.readouterr().err
+
+
+def test_pose_check_flags_inverted_poses_on_the_real_sample(capsys):
+    assert main(["check", "embedded"]) == 0
+    assert "no problem found" in capsys.readouterr().out
+    assert main(["check", "embedded", "--pose-convention", "world_to_cam"]) == 1
+    assert "poses look inverted" in capsys.readouterr().out
+    report = check_sequence(open_sequence(EMBEDDED_SAMPLE))
+    assert report.ok and all(row["geometric"] < 0.01 for row in report.errors["as given"])
+
+
+def test_pose_check_without_depth_uses_epipolar_geometry():
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    seq.depth_paths = None  # as a COLMAP sequence: no depth
+    assert check_sequence(seq).ok
+    inverted = open_sequence(EMBEDDED_SAMPLE, pose_convention="world_to_cam")
+    inverted.depth_paths = None
+    assert any("inverted" in p for p in check_sequence(inverted).problems)
+
+
+def test_check_flags_intrinsics_for_another_resolution_and_wrong_depth_scale(capsys):
+    K = open_sequence(EMBEDDED_SAMPLE).intrinsics[0]
+    scaled = [str(2 * K[0, 0]), str(2 * K[1, 1]), str(2 * K[0, 2]), str(2 * K[1, 2])]
+    assert main(["check", "embedded", "--fx", scaled[0], "--fy", scaled[1], "--cx", scaled[2],
+                 "--cy", scaled[3]]) == 1
+    assert "principal point" in capsys.readouterr().out
+    assert main(["check", "embedded", "--depth-scale", "100"]) == 1  # mm read as cm
+    assert "wrong --depth-scale" in capsys.readouterr().out
+
+
+def test_strict_predict_stops_on_inverted_poses(smoke_run, tmp_path):
+    workdir, _ = smoke_run
+    with pytest.raises(SystemExit, match="--strict"):
+        main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(tmp_path / "o"),
+              "--pose-convention", "world_to_cam", "--strict", "--keyframes", "100"])
+    assert not (tmp_path / "o" / "depth").exists()
+
+
+def test_console_script_help_on_every_subcommand():
+    for sub in ("predict", "evaluate", "check", "convert"):
+        out = subprocess.run([sys.executable, "-m", "jaxmvd.cli", sub, "--help"], capture_output=True,
+                             text=True, check=True).stdout
+        assert "usage" in out.lower() and len(out) > 200, sub
+
+
+def test_whole_keyframe_predictor_equals_pairwise_raft_and_refiner():
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    sample = build_sample(seq, 60, [58, 59, 61, 62], (64, 96))
+    z = jnp.zeros((1, 64, 96, 3))
+    raft_model = RAFT("small")
+    raft = RaftFlow(raft_model, raft_model.init(jax.random.key(0), z, z, iters=1), iters=3)
+    drn = DRN(irm="surrogate", iterations=2, config="tiny")
+    variables = drn.init(jax.random.key(1), z, z, jnp.ones((1, 64, 96, 1)), jnp.zeros((1, 64, 96, 2)))
+    images = jnp.asarray(sample["images"])
+    pairs = raft_model.apply(raft.variables, jnp.broadcast_to(images[:1], images[1:].shape), images[1:],
+                             iters=3)
+    for flip in (False, True):
+        out = make_keyframe_predictor(drn, variables, raft, flip=flip)(sample["images"], sample["K"],
+                                                                       sample["rel_poses"])
+        flows = raft(sample["images"], flip=flip)
+        if not flip:
+            np.testing.assert_allclose(out["flows"], pairs, atol=1e-4)
+        ref = make_refiner(drn, variables)(sample["images"][None], flows[None],
+                                           np.ones(flows.shape[:-1], bool)[None], sample["K"][None],
+                                           sample["rel_poses"][None])
+        np.testing.assert_allclose(out["depth"], ref["depth"][:, 0], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(out["tri_depth"], ref["tri_depth"][0], rtol=1e-5, atol=1e-5)
+
+
+def test_convert_reference_drn_and_raft_into_a_checkpoint(tmp_path):
+    torch = pytest.importorskip("torch")
+    from torch_drn_reference import ReferenceDRN, randomised
+    from torchvision.models.optical_flow import raft_small
+
+    from jaxmvd.models.drn import from_reference_state_dict
+    from jaxmvd.models.raft import from_torch_state_dict
+    from jaxmvd.train.experiment import load_trained
+
+    drn = randomised(ReferenceDRN())
+    torch.save(drn.state_dict(), tmp_path / "drn.ckpt")
+    torch.save(raft_small(weights=None).state_dict(), tmp_path / "raft.pth")
+    assert main(["convert", "--drn", str(tmp_path / "drn.ckpt"), "--raft", str(tmp_path / "raft.pth"),
+                 "--raft-variant", "small", "--out", str(tmp_path / "ref")]) == 0
+    model, variables, meta, raft = load_trained(tmp_path / "ref")
+    assert model.irm == "surrogate" and model.iterations == 7 and meta["data"]["flow"] == "raft"
+    want = from_reference_state_dict({k: v.detach().numpy() for k, v in drn.state_dict().items()})
+    jax.tree.map(np.testing.assert_array_equal, variables, want)
+    raft_sd = {k: v.numpy() for k, v in torch.load(tmp_path / "raft.pth").items()}
+    jax.tree.map(np.testing.assert_array_equal, raft.variables, from_torch_state_dict(raft_sd, "small"))
