@@ -31,7 +31,7 @@ from jaxmvd.data import build_sample
 from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
-from jaxmvd.pipeline.keyframe import make_keyframe_predictor, make_refiner
+from jaxmvd.pipeline.keyframe import STEP_KEYS, make_keyframe_predictor, make_refiner
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
 
@@ -121,7 +121,7 @@ class Predictor:
         out = jax.tree.map(np.asarray, self._compiled(*args))
         timings["network"] = time.perf_counter() - t
         if self._args is None:  # drop the batch axis (it follows the IRM-step axis where there is one)
-            out = {k: v[:, 0] if k in ("depth", "log_scale", "irm_cost") else v[0] for k, v in out.items()}
+            out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
         return out, timings
 
 

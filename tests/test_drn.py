@@ -11,7 +11,7 @@ import pytest
 from jaxmvd.losses import iteration_weights, refinement_loss
 from jaxmvd.models import DRN
 from jaxmvd.models import drn as drn_lib
-from jaxmvd.models.irm import VARIANTS, IRMStep, decoder_cost
+from jaxmvd.models.irm import IRM_STEPS, VARIANTS, decoder_cost
 from jaxmvd.models.layers import convex_upsample
 
 
@@ -180,7 +180,7 @@ def test_reference_state_dict_import_is_strict(reference):
 def test_grad_inner_gradient_equals_finite_differences():
     rng = np.random.default_rng(0)
     h = rng.normal(size=(1, 6, 7, 8))
-    step = IRMStep("grad", hidden=8, head=8, mask_head=16)
+    step = IRM_STEPS["grad"](hidden=8, head=8, mask_head=16)
     lowres = jnp.asarray(rng.uniform(0.5, 2.0, (1, 6, 7, 3)), jnp.float32)
     variables = step.init(jax.random.key(1), (jnp.asarray(h, jnp.float32), lowres[..., :1],
                                               jnp.zeros((1, 6, 7, 144))), None, lowres)

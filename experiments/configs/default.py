@@ -26,8 +26,10 @@ def get_config() -> config_dict.ConfigDict:
         size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
         flip=True, cache=True,
     ))
+    # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
+    # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
-                                          remat=False))
+                                          remat=False, solver_steps=4, solver_adjoint="recursive"))
     c.optim = config_dict.ConfigDict(dict(steps=600, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative"))

@@ -75,7 +75,8 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
             if not views:
                 raise ValueError(f"{path}: the {policy} policy found no view for keyframe {k}")
             pairs.append((k, views))
-    keys = ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian", "normals", "depth", "sigma")
+    keys = ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian", "normals", "depth", "sigma",
+            "irm_cost", "irm_converged")
     out = {k: [] for k in keys}
     for ref, views in tqdm(pairs, desc=f"evaluate {path.name}", disable=not progress, leave=False):
         sample = build_sample(seq, ref, views, size)
@@ -91,6 +92,8 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                     sample["rel_poses"][None], sample["gt_depth"][None])
         for k in ("tri_depth", "residual", "sqrt_hessian", "normals"):
             out[k].append(r[k][0])
+        out["irm_cost"].append(r["irm_cost"][:, 0])  # [K, (before, after)]
+        out["irm_converged"].append(r["irm_converged"][:, 0])
         # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so
         # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
         out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
@@ -98,10 +101,12 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
         # A relative-error model predicts sigma / depth: scale by the clipped (positive) depth.
         out["sigma"].append(scale * out["depth"][-1][-1] if sigma_relative else scale)
     arrays = {k: np.stack(v) if v else None for k, v in out.items()}
+    extra = {k: arrays.pop(k) for k in ("irm_cost", "irm_converged")}
     arrays["baseline"] = classical_baseline(arrays["tri_depth"], arrays["residual"], arrays["sqrt_hessian"],
                                             baseline["window"], baseline["weighting"])
     name = sequence if not str(sequence).startswith(("/", ".")) else path.name
-    return KeyframeResults(name, [p[0] for p in pairs], [p[1] for p in pairs], **arrays)
+    return KeyframeResults(name, [p[0] for p in pairs], [p[1] for p in pairs], **arrays,
+                           extra={k: v for k, v in extra.items() if v is not None})
 
 
 def spread_keyframes(num_frames: int, count: int, margin: int) -> list[int]:

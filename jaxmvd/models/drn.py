@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmvd.models.irm import VARIANTS, Head, IRMStep
+from jaxmvd.models.irm import IRM_STEPS, VARIANTS, Head, SolverStep
 from jaxmvd.models.layers import Conv, convex_upsample, norm_partial, resize_align_corners, resize_bilinear
 from jaxmvd.models.resnet import ResNetPyramid
 from jaxmvd.models.weights import import_state_dict
@@ -105,7 +105,8 @@ class DRN(nn.Module):
     normals [B, H, W, 3], depth [B, H, W, 1] (triangulated, 0 invalid), confidence [B, H, W, 2]
     (residual, sqrt Hessian, raw). Returns a dict with `depth` and `log_scale`, each
     [K+1, B, H, W, 1] (entry 0 from the initial heads), and `irm_cost` [K, B, 2]: the weighted
-    LS cost per valid pixel before and after each step. K = 0 for irm="none".
+    LS cost per valid pixel before and after each step, `irm_converged` [K, B] (False where the
+    `solver` variant's solve ran out of steps; True for the learned variants). K = 0 for irm="none".
     With train=True pass mutable=["batch_stats"].
     """
 
@@ -113,7 +114,11 @@ class DRN(nn.Module):
     iterations: int = 5
     config: str | DRNConfig = "reference"
     remat: bool = False  # jax.checkpoint each IRM step: training memory O(1) in K
-    solver_steps: int = 4
+    solver_steps: int = 4  # the `solver` variant's fields (`jaxmvd.models.irm.SolverStep`)
+    solver_adjoint: str = "recursive"
+    solver_prox: float = SolverStep.prox
+    solver_rtol: float = SolverStep.rtol
+    solver_atol: float = SolverStep.atol
     axis_name: str | None = None  # pmap axis for synchronised batch statistics
     # None: unrolled scan, unless remat. XLA:CPU runs the backward pass of a rolled scan ~10x
     # slower (K = 3 loss gradient: 30 s rolled, 1.8 s unrolled), but in an unrolled scan XLA undoes
@@ -144,14 +149,19 @@ class DRN(nn.Module):
         k = 0 if self.irm == "none" else self.iterations
         hs, ds, ms = h0[None], d0[None], m0[None]
         costs = jnp.zeros((0, b, 2), h0.dtype)
+        converged = jnp.zeros((0, b), bool)
         if k > 0:
-            step = nn.remat(IRMStep) if self.remat else IRMStep
+            step_class = IRM_STEPS[self.irm]
+            fields = dict(hidden=cfg.hidden, head=cfg.head, mask_head=cfg.mask_head)
+            if step_class is SolverStep:
+                fields.update(max_steps=self.solver_steps, adjoint=self.solver_adjoint, prox=self.solver_prox,
+                              rtol=self.solver_rtol, atol=self.solver_atol)
+            step = nn.remat(step_class) if self.remat else step_class
             scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
                            in_axes=(0, nn.broadcast), length=k,
                            unroll=_scan_unroll(self.unroll, self.remat))
-            _, (h_k, d_k, m_k, costs) = scan(
-                self.irm, cfg.hidden, cfg.head, cfg.mask_head, self.solver_steps, name="update_block"
-            )((h0, d0, m0), None, lowres_triangulation(depth, confidence))
+            _, (h_k, d_k, m_k, costs, converged) = scan(**fields, name="update_block")(
+                (h0, d0, m0), None, lowres_triangulation(depth, confidence))
             hs = jnp.concatenate([hs, h_k], axis=0)
             ds = jnp.concatenate([ds, d_k], axis=0)
             ms = jnp.concatenate([ms, m_k], axis=0)
@@ -160,7 +170,8 @@ class DRN(nn.Module):
         split = lambda x: x.reshape((k + 1, b) + x.shape[1:])  # noqa: E731
         depths = convex_upsample(merge(ds), merge(ms), UPSAMPLE)
         log_scales = UncertaintyHead(cfg.head, name="depth_output_uncertainty")(merge(hs), image.shape[1:3])
-        return {"depth": split(depths), "log_scale": split(log_scales), "irm_cost": costs}
+        return {"depth": split(depths), "log_scale": split(log_scales), "irm_cost": costs,
+                "irm_converged": converged}
 
 
 def _scan_unroll(unroll: bool | int | None, remat: bool) -> int:

@@ -19,7 +19,7 @@ from jaxmvd.geometry import Triangulation, triangulate
 from jaxmvd.pipeline.normals import keyframe_normals
 
 DEPTH_RANGE = (0.1, 10.0)  # REFERENCE §2.3: triangulated depths outside it are dropped
-STEP_KEYS = ("depth", "log_scale", "irm_cost")  # outputs with a leading IRM-step axis
+STEP_KEYS = ("depth", "log_scale", "irm_cost", "irm_converged")  # outputs with a leading IRM-step axis
 
 
 def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
@@ -61,7 +61,7 @@ def _refine_fn(model, normal_source: str, normal_network):
         out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
         return {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
                 "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
-                "irm_cost": out["irm_cost"]}
+                "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"]}
 
     return refine
 
@@ -104,7 +104,7 @@ def make_refiner(model, variables, normal_source: str = "tri_depth", normal_netw
     K [B, 3, 3], rel_poses [B, V, 4, 4], gt_depth [B, H, W] (only for the oracle normal source
     "gt_depth")) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
     normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
-    refined output), irm_cost [K, B, 2].
+    refined output), irm_cost [K, B, 2], irm_converged [K, B].
     """
 
     refine = jax.jit(_refine_fn(model, normal_source, normal_network))

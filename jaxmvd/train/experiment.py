@@ -59,6 +59,8 @@ class ModelSettings:
     eval_iterations: int = 0  # K at evaluation (0: as in training)
     width: str = "small"  # a DRN config name: tiny | small | reference
     remat: bool = False
+    solver_steps: int = 4  # the `solver` IRM: optimistix steps per IRM step, and its adjoint
+    solver_adjoint: str = "recursive"  # recursive (unrolled) | implicit (IFT)
 
 
 @dataclass(frozen=True)
@@ -111,11 +113,14 @@ def _to_json(x):
 def drn_model(meta: dict, evaluation: bool) -> DRN:
     m = meta["model"]
     k = m["eval_iterations"] if evaluation and m["eval_iterations"] else m["iterations"]
-    return DRN(irm=m["irm"], iterations=k, config=m["width"], remat=m["remat"] and not evaluation)
+    return DRN(irm=m["irm"], iterations=k, config=m["width"], remat=m["remat"] and not evaluation,
+               solver_steps=m.get("solver_steps", 4), solver_adjoint=m.get("solver_adjoint", "recursive"))
 
 
-def run_experiment(workdir: Path, s: RunSettings) -> dict:
-    """Train the DRN on s.data.train and evaluate it on s.data.eval; returns the eval summary."""
+def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> dict:
+    """Train the DRN on s.data.train and evaluate it on s.data.eval; returns the eval summary.
+    `cache_dir` (default WORKDIR/cache) holds the triangulated keyframes; runs on the same data
+    may share it."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     lead = jax.process_index() == 0
@@ -123,7 +128,7 @@ def run_experiment(workdir: Path, s: RunSettings) -> dict:
     if lead:
         (workdir / "settings.json").write_text(json.dumps(_to_json(s), indent=2) + "\n")
     d = s.data
-    cache_dir = workdir / "cache" if d.cache else None
+    cache_dir = (Path(cache_dir) if cache_dir else workdir / "cache") if d.cache else None
     timings, raft, raft_meta = {}, None, None
     if d.flow.startswith("raft"):
         f = s.flow
