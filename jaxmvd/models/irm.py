@@ -175,7 +175,8 @@ class SolverStep(IRMStep):
     max_steps: int = 4
     rtol: float = 1e-4
     atol: float = 1e-6
-    prox: float = 1e-2
+    # 1.0: with 1e-2 the IFT's CG solve broke down in float32 (condition number ~1e4+, NaN).
+    prox: float = 1.0
     adjoint: str = "recursive"
 
     def update(self, h, d, m, lowres, w, problem):

@@ -99,7 +99,8 @@ def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.grad_clip), adam) if o.grad_clip > 0 else adam
 
 
-def _examples(ranges, d: DataSettings, cache_dir, progress, raft=None):
+def training_examples(ranges, d: DataSettings, cache_dir, progress, raft=None) -> dict:
+    """The triangulated keyframes (DRN inputs and GT) of frame ranges, cached in cache_dir."""
     return concatenate([triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
                                                num_views=d.num_views, flow=d.flow, normals=d.normals,
                                                cache_dir=cache_dir, raft=raft, progress=progress)
@@ -149,7 +150,7 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
         raise ValueError(f"the flow stage trains RAFT, but config.data.flow is {d.flow!r}: "
                          "use raft or raft_flip")
     t0 = time.perf_counter()
-    train = _examples(d.train, d, cache_dir, progress, raft)
+    train = training_examples(d.train, d, cache_dir, progress, raft)
     timings["data_s"] = time.perf_counter() - t0
     if lead:
         print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}, "

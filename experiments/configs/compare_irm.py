@@ -1,0 +1,40 @@
+"""compare_irm: every IRM variant trained and evaluated alike (`python experiments/compare_irm.py`).
+
+    python experiments/compare_irm.py --workdir runs/compare_irm
+
+The `tiny` DRN (0.74 M parameters) on DIS triangulations of embedded frames 0-139 at 96x128,
+evaluated on the held-out frames 150-199; every variant at K = 3, `surrogate` and `grad` also
+at K = 1 and 5; 2 seeds each; the same steps, batch, schedule and relative-error Laplace loss
+for all. Sized (resolution, width, steps) so that the whole comparison fits about 2 hours on
+this project's 2-core CPU; the measured time and results are in the README ("Comparing IRM
+variants").
+"""
+
+from ml_collections import config_dict
+
+from experiments.configs import default
+
+
+def get_config() -> config_dict.ConfigDict:
+    c = default.get_config()
+    c.name = "compare_irm"
+    c.data.size = (96, 128)
+    c.model.width = "tiny"
+    c.model.iterations = 3
+    c.optim.steps = 400
+    c.optim.learning_rate = 1e-3
+    c.optim.warmup_steps = 25
+    c.loop.checkpoint_every = 200
+    c.loop.progress = False
+    c.figures = False
+    c.compare = config_dict.ConfigDict(dict(
+        variants=("surrogate", "grad", "grad_fo", "solver", "solver_implicit", "none"),
+        ks=(3,),
+        extra_ks={"surrogate": (1, 5), "grad": (1, 5)},
+        seeds=(0, 1),
+        timing_ks=(1, 3, 5),  # every variant at K = 3; surrogate and grad at all of these
+        remat=(False, True),
+        timing_repeats=3,
+        gradient_batches=4,
+    ))
+    return c

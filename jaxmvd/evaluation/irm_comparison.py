@@ -1,0 +1,319 @@
+"""The IRM variant comparison behind `python experiments/compare_irm.py`.
+
+Every variant is trained with the same data, steps, seeds and DRN width (`run_experiment` with
+only the IRM changed), then evaluated on the same held-out frames. On top of the metric table:
+RMSE at every IRM step, the weighted LS cost C before and after each step, training-step time,
+peak memory and inference time against K (with and without remat), and the outer-loss
+gradients of `grad` vs `grad_fo` and of the solver's two adjoints on the same batches.
+
+Variants: the `jaxmvd.models.irm` registry names, with the solver split by adjoint:
+`solver` (RecursiveCheckpointAdjoint) and `solver_implicit` (ImplicitAdjoint). `none` has K = 0.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxmvd.metrics import depth_metrics
+
+TABLE_METRICS = ("rmse", "abs_rel", "delta_1.25", "ause")
+COST_METRICS = ("train_step_s", "peak_mib", "inference_s")
+
+
+def model_settings(variant: str) -> dict:
+    """The config.model entries of a comparison variant."""
+    if variant == "solver_implicit":
+        return {"irm": "solver", "solver_adjoint": "implicit"}
+    if variant == "solver":
+        return {"irm": "solver", "solver_adjoint": "recursive"}
+    return {"irm": variant}
+
+
+def runs_of(compare: dict) -> list[tuple[str, int]]:
+    """(variant, K) pairs: every variant at compare["ks"], plus compare["extra_ks"][variant]."""
+    out = []
+    for variant in compare["variants"]:
+        ks = (0,) if variant == "none" else tuple(compare["ks"]) + tuple(compare["extra_ks"].get(variant, ()))
+        out += [(variant, k) for k in sorted(set(ks))]
+    return out
+
+
+def _run_config(base: dict, variant: str, k: int, seed: int) -> dict:
+    c = copy.deepcopy(base)
+    c["model"].update(model_settings(variant), iterations=max(k, 1), eval_iterations=0)
+    c["seed"] = seed
+    c["data"]["eval"] = ""  # evaluated below, with the per-step outputs
+    c["figures"] = False
+    return c
+
+
+def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: int, log=print) -> dict:
+    """Train one (variant, K, seed) in WORKDIR/runs/NAME (resumable) and evaluate it on the
+    held-out ranges; the result is cached in NAME/compare.json."""
+    from jaxmvd.train.experiment import evaluate_ranges, load_trained, run_experiment
+    from jaxmvd.train.settings import settings_from_dict
+
+    name = f"{variant}_K{k}_seed{seed}"
+    run_dir = Path(workdir) / "runs" / name
+    done = run_dir / "compare.json"
+    if done.is_file():
+        log(f"[{name}] done before: {done}")
+        return json.loads(done.read_text())
+    c = _run_config(base, variant, k, seed)
+    settings = settings_from_dict(c)
+    t0 = time.perf_counter()
+    run_experiment(run_dir, settings, cache_dir=Path(workdir) / "cache")
+    train_s = time.perf_counter() - t0
+    model, variables, meta, raft = load_trained(run_dir)
+    eval_settings = settings_from_dict({**c, "data": {**c["data"], "eval": base["data"]["eval"]}})
+    summaries, results = evaluate_ranges(model, variables, meta, eval_settings.data.eval, eval_settings.data,
+                                         progress=False, raft=raft)
+    out = {"variant": variant, "K": k, "seed": seed, "train_wall_s": train_s,
+           "final_loss": _final_loss(run_dir), "sequences": {}}
+    for res in results:
+        s = summaries[res.name]
+        scored = (res.gt_depth > 0) & (res.tri_depth > 0)
+        steps = [depth_metrics(res.depth[:, j], res.gt_depth, scored)["rmse"] for j in range(res.depth.shape[1])]
+        cost = res.extra.get("irm_cost")
+        out["sequences"][res.name] = {
+            **{m: float(s["refined"][m]) for m in s["refined"]},
+            "ause": float(s["uncertainty"]["ause"]),
+            "triangulated_rmse": float(s["triangulated"]["rmse"]),
+            "rmse_per_step": [float(x) for x in steps],
+            "irm_cost": [] if cost is None or cost.size == 0 else np.mean(cost, axis=0).tolist(),  # [K, 2]
+            "converged_pct": (100.0 if cost is None or cost.size == 0
+                              else float(100 * np.mean(res.extra["irm_converged"]))),
+        }
+    done.write_text(json.dumps(out, indent=2) + "\n")
+    log(f"[{name}] " + ", ".join(f"{n}: rmse {v['rmse']:.3f} abs_rel {v['abs_rel']:.3f}"
+                                 for n, v in out["sequences"].items()))
+    return out
+
+
+def _final_loss(run_dir: Path) -> float:
+    from jaxmvd.train.logging import read_metrics
+
+    records = read_metrics(run_dir / "metrics.jsonl")
+    tail = [r["loss"] for r in records[-50:]]
+    return float(np.mean(tail)) if tail else float("nan")
+
+
+def aggregate(runs: list[dict]) -> dict:
+    """{variant: {K: {metric: mean over seeds and sequences, "spread": {metric: std over seeds},
+    "seeds": n, ...}}}."""
+    grouped: dict = {}
+    for r in runs:
+        grouped.setdefault(r["variant"], {}).setdefault(str(r["K"]), []).append(r)
+    out = {}
+    for variant, by_k in grouped.items():
+        out[variant] = {}
+        for k, rs in by_k.items():
+            per_seed = []
+            for r in rs:
+                seqs = list(r["sequences"].values())
+                per_seed.append({m: float(np.mean([s[m] for s in seqs])) for m in seqs[0]
+                                 if not isinstance(seqs[0][m], list)})
+                per_seed[-1]["final_loss"] = r["final_loss"]
+            metrics = {m: float(np.mean([p[m] for p in per_seed])) for m in per_seed[0]}
+            spread = {m: float(np.std([p[m] for p in per_seed])) for m in per_seed[0]}
+            seq0 = [list(r["sequences"].values())[0] for r in rs]
+            metrics["rmse_per_step"] = np.mean([s["rmse_per_step"] for s in seq0], axis=0).tolist()
+            metrics["irm_cost"] = (np.mean([s["irm_cost"] for s in seq0], axis=0).tolist()
+                                   if seq0[0]["irm_cost"] else [])
+            out[variant][k] = {**metrics, "spread": spread, "seeds": len(rs)}
+    return out
+
+
+# --- costs: step time, memory, inference ------------------------------------------------------------
+
+def _timed(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, repeats: int = 3) -> dict:
+    """Median train-step time (global batch of `batch`), XLA's peak temporaries of that step
+    (MiB) and the median inference time of one keyframe, for a variant at K."""
+    from jaxmvd.models import DRN
+    from jaxmvd.train.core import create_train_state, make_train_step
+    from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
+
+    m = model_settings(variant)
+    kwargs = {"solver_adjoint": m.get("solver_adjoint", "recursive")}
+    model = DRN(irm=m["irm"], iterations=max(k, 1), config=width, remat=remat, **kwargs)
+    x = {key: jnp.asarray(batch[key]) for key in ("image", "normals", "tri_depth", "confidence", "gt_depth")}
+    variables = jax.jit(model.init)(jax.random.key(0), x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
+                                    x["confidence"][:1])
+    optimizer = drn_optimizer(1e-4)
+    step = make_train_step(drn_loss_fn(model, "laplace", "relative"), optimizer, loss_reduction="sum",
+                           donate=False)
+    state = create_train_state(variables, optimizer)
+    compiled = step.lower(state, x).compile()
+    memory = compiled.memory_analysis()
+    train_s = _timed(lambda: compiled(state, x), repeats)
+    eval_model = model.clone(remat=False)
+    infer = jax.jit(eval_model.apply).lower(variables, x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
+                                            x["confidence"][:1]).compile()
+    inference_s = _timed(lambda: infer(variables, x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
+                                       x["confidence"][:1]), repeats)
+    return {"train_step_s": train_s, "peak_mib": memory.temp_size_in_bytes / 2**20, "inference_s": inference_s}
+
+
+# --- outer-loss gradients of variants that share parameters ------------------------------------------
+
+def gradient_agreement(variables, variant_a: str, variant_b: str, k: int, width: str, batches) -> dict:
+    """Cosine similarity and norm ratio |g_b| / |g_a| of the outer-loss gradients of two variants
+    with the same parameters (grad vs grad_fo; solver vs solver_implicit), per batch, and their
+    medians."""
+    from jaxmvd.models import DRN
+    from jaxmvd.train.drn import drn_loss_fn
+
+    grads = {}
+    for v in (variant_a, variant_b):
+        m = model_settings(v)
+        model = DRN(irm=m["irm"], iterations=k, config=width,
+                    solver_adjoint=m.get("solver_adjoint", "recursive"))
+        loss_fn = drn_loss_fn(model, "laplace", "relative")
+        fn = jax.jit(jax.grad(lambda p, b, bs: loss_fn(p, bs, b)[0]))
+        grads[v] = [fn(variables["params"], b, variables.get("batch_stats", {})) for b in batches]
+    cosines, ratios = [], []
+    for ga, gb in zip(grads[variant_a], grads[variant_b]):
+        a = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(ga)])
+        b = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(gb)])
+        cosines.append(float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-30)))
+        ratios.append(float(np.linalg.norm(b) / max(np.linalg.norm(a), 1e-30)))
+    return {"pair": [variant_a, variant_b], "cosine": cosines, "norm_ratio": ratios,
+            "cosine_median": statistics.median(cosines), "norm_ratio_median": statistics.median(ratios)}
+
+
+# --- reporting ------------------------------------------------------------------------------------
+
+def _fmt(entry: dict, metric: str) -> str:
+    value, spread = entry.get(metric), entry.get("spread", {}).get(metric)
+    if value is None:
+        return "-"
+    digits = 1 if metric.startswith("delta") else 3
+    return f"{value:.{digits}f}" + (f" ± {spread:.{digits}f}" if spread is not None and entry["seeds"] > 1 else "")
+
+
+def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> str:
+    lines = [header, "", "| variant | K | RMSE | abs_rel | δ<1.25 (%) | AUSE | final train loss | "
+             "C after / before (mean over steps) | solves converged (%) | seeds |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for variant, by_k in table.items():
+        for k in sorted(by_k, key=int):
+            e = by_k[k]
+            cost = e["irm_cost"]
+            ratio = (f"{np.mean([a / b for b, a in cost if b > 0]):.3f}" if cost else "-")
+            lines.append(f"| {variant} | {k} | {_fmt(e, 'rmse')} | {_fmt(e, 'abs_rel')} | {_fmt(e, 'delta_1.25')} | "
+                         f"{_fmt(e, 'ause')} | {_fmt(e, 'final_loss')} | {ratio} | {e.get('converged_pct', 100):.0f} | "
+                         f"{e['seeds']} |")
+    triangulated = [e["triangulated_rmse"] for by_k in table.values() for e in by_k.values()]
+    if triangulated:
+        lines.append(f"\nTriangulated (DIS) RMSE on the same pixels: {np.mean(triangulated):.3f}.")
+    lines += ["", "RMSE at every IRM step (k = 0 is the initial heads' output):", "",
+              "| variant | K | RMSE per step |", "|---|---|---|"]
+    for variant, by_k in table.items():
+        for k in sorted(by_k, key=int):
+            lines.append(f"| {variant} | {k} | {' → '.join(f'{x:.3f}' for x in by_k[k]['rmse_per_step'])} |")
+    if costs:
+        lines += ["", "| variant | K | remat | train step (s) | peak XLA temporaries (MiB) | inference (s) |",
+                  "|---|---|---|---|---|---|"]
+        for key in sorted(costs):
+            c = costs[key]
+            lines.append(f"| {c['variant']} | {c['K']} | {'yes' if c['remat'] else 'no'} | {c['train_step_s']:.3f} | "
+                         f"{c['peak_mib']:.0f} | {c['inference_s']:.3f} |")
+    for g in gradients:
+        lines.append(f"\nOuter-loss gradient, {g['pair'][1]} vs {g['pair'][0]} ({len(g['cosine'])} batches): "
+                     f"cosine similarity median {g['cosine_median']:.4f} (min {min(g['cosine']):.4f}), "
+                     f"norm ratio median {g['norm_ratio_median']:.3f}.")
+    return "\n".join(lines) + "\n"
+
+
+def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    paths = []
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    for ax, metric in zip(axes, TABLE_METRICS):
+        for variant, by_k in table.items():
+            ks = sorted(by_k, key=int)
+            ax.errorbar([int(k) for k in ks], [by_k[k][metric] for k in ks],
+                        yerr=[by_k[k]["spread"].get(metric, 0) for k in ks], marker="o", capsize=3, label=variant)
+        ax.set_xlabel("K (IRM steps)")
+        ax.set_title(f"held-out {metric}")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out_dir / "compare_irm_metrics.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    for variant, by_k in table.items():
+        for k in sorted(by_k, key=int):
+            if int(k) == 0:
+                continue
+            e = by_k[k]
+            axes[0].plot(range(len(e["rmse_per_step"])), e["rmse_per_step"], marker="o", label=f"{variant} K={k}")
+            if e["irm_cost"]:
+                cost = np.asarray(e["irm_cost"])
+                axes[1].plot(np.arange(len(cost)) + 1, cost[:, 1] / np.maximum(cost[:, 0], 1e-12), marker="o",
+                             label=f"{variant} K={k}")
+    axes[0].set_xlabel("IRM step k")
+    axes[0].set_title("held-out RMSE at every step")
+    axes[1].axhline(1.0, color="k", lw=0.8)
+    axes[1].set_xlabel("IRM step k")
+    axes[1].set_title("C after / C before the step (< 1: the step descends C)")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "compare_irm_steps.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+
+    if costs:
+        fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+        for ax, metric in zip(axes, COST_METRICS):
+            series: dict = {}
+            for c in costs.values():
+                series.setdefault((c["variant"], c["remat"]), []).append((c["K"], c[metric]))
+            for (variant, remat), points in sorted(series.items()):
+                points.sort()
+                ax.plot(*zip(*points), marker="o", ls="--" if remat else "-",
+                        label=f"{variant}{' remat' if remat else ''}")
+            ax.set_xlabel("K")
+            ax.set_title(metric)
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(out_dir / "compare_irm_costs.png")
+        fig.savefig(paths[-1], dpi=90)
+        plt.close(fig)
+    if gradients:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for i, g in enumerate(gradients):
+            ax.scatter(np.full(len(g["cosine"]), i), g["cosine"], label="cosine")
+            ax.scatter(np.full(len(g["norm_ratio"]), i + 0.2), g["norm_ratio"], marker="x", label="norm ratio")
+        ax.set_xticks(range(len(gradients)), [f"{g['pair'][1]}\nvs {g['pair'][0]}" for g in gradients])
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.set_title("outer-loss gradients on the same batches")
+        fig.tight_layout()
+        paths.append(out_dir / "compare_irm_gradients.png")
+        fig.savefig(paths[-1], dpi=90)
+        plt.close(fig)
+    return paths
