@@ -105,7 +105,8 @@ if __name__ == "__main__":
     from absl import app, flags
     from ml_collections import config_flags
 
-    _CONFIG = config_flags.DEFINE_config_file("config", str(CONFIGS / "compare_irm.py"), "config name or file")
+    _CONFIG = config_flags.DEFINE_config_file("config", str(CONFIGS / "compare_irm.py"),
+                                              "config name or file")
     _WORKDIR = flags.DEFINE_string("workdir", None, "work directory (default runs/NAME_compare_irm)")
     _COSTS = flags.DEFINE_bool("costs", True, "measure train-step time, memory and inference time")
     sys.argv = _resolve_config_argument(sys.argv)

@@ -81,7 +81,8 @@ def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: in
     for res in results:
         s = summaries[res.name]
         scored = (res.gt_depth > 0) & (res.tri_depth > 0)
-        steps = [depth_metrics(res.depth[:, j], res.gt_depth, scored)["rmse"] for j in range(res.depth.shape[1])]
+        steps = [depth_metrics(res.depth[:, j], res.gt_depth, scored)["rmse"]
+                 for j in range(res.depth.shape[1])]
         cost = res.extra.get("irm_cost")
         out["sequences"][res.name] = {
             **{m: float(s["refined"][m]) for m in s["refined"]},
@@ -169,7 +170,8 @@ def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, re
                                             x["confidence"][:1]).compile()
     inference_s = _timed(lambda: infer(variables, x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
                                        x["confidence"][:1]), repeats)
-    return {"train_step_s": train_s, "peak_mib": memory.temp_size_in_bytes / 2**20, "inference_s": inference_s}
+    return {"train_step_s": train_s, "peak_mib": memory.temp_size_in_bytes / 2**20,
+            "inference_s": inference_s}
 
 
 # --- outer-loss gradients of variants that share parameters ------------------------------------------
@@ -187,7 +189,7 @@ def gradient_agreement(variables, variant_a: str, variant_b: str, k: int, width:
         model = DRN(irm=m["irm"], iterations=k, config=width,
                     solver_adjoint=m.get("solver_adjoint", "recursive"))
         loss_fn = drn_loss_fn(model, "laplace", "relative")
-        fn = jax.jit(jax.grad(lambda p, b, bs: loss_fn(p, bs, b)[0]))
+        fn = jax.jit(jax.grad(lambda p, b, bs, loss_fn=loss_fn: loss_fn(p, bs, b)[0]))
         grads[v] = [fn(variables["params"], b, variables.get("batch_stats", {})) for b in batches]
     cosines, ratios = [], []
     for ga, gb in zip(grads[variant_a], grads[variant_b]):
@@ -206,7 +208,8 @@ def _fmt(entry: dict, metric: str) -> str:
     if value is None:
         return "-"
     digits = 1 if metric.startswith("delta") else 3
-    return f"{value:.{digits}f}" + (f" ± {spread:.{digits}f}" if spread is not None and entry["seeds"] > 1 else "")
+    with_spread = spread is not None and entry["seeds"] > 1
+    return f"{value:.{digits}f}" + (f" ± {spread:.{digits}f}" if with_spread else "")
 
 
 def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> str:
@@ -218,9 +221,9 @@ def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> st
             e = by_k[k]
             cost = e["irm_cost"]
             ratio = (f"{np.mean([a / b for b, a in cost if b > 0]):.3f}" if cost else "-")
-            lines.append(f"| {variant} | {k} | {_fmt(e, 'rmse')} | {_fmt(e, 'abs_rel')} | {_fmt(e, 'delta_1.25')} | "
-                         f"{_fmt(e, 'ause')} | {_fmt(e, 'final_loss')} | {ratio} | {e.get('converged_pct', 100):.0f} | "
-                         f"{e['seeds']} |")
+            cells = [_fmt(e, m) for m in ("rmse", "abs_rel", "delta_1.25", "ause", "final_loss")]
+            lines.append(f"| {variant} | {k} | {' | '.join(cells)} | {ratio} | "
+                         f"{e.get('converged_pct', 100):.0f} | {e['seeds']} |")
     triangulated = [e["triangulated_rmse"] for by_k in table.values() for e in by_k.values()]
     if triangulated:
         lines.append(f"\nTriangulated (DIS) RMSE on the same pixels: {np.mean(triangulated):.3f}.")
@@ -234,7 +237,8 @@ def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> st
                   "|---|---|---|---|---|---|"]
         for key in sorted(costs):
             c = costs[key]
-            lines.append(f"| {c['variant']} | {c['K']} | {'yes' if c['remat'] else 'no'} | {c['train_step_s']:.3f} | "
+            remat = "yes" if c["remat"] else "no"
+            lines.append(f"| {c['variant']} | {c['K']} | {remat} | {c['train_step_s']:.3f} | "
                          f"{c['peak_mib']:.0f} | {c['inference_s']:.3f} |")
     for g in gradients:
         lines.append(f"\nOuter-loss gradient, {g['pair'][1]} vs {g['pair'][0]} ({len(g['cosine'])} batches): "
@@ -256,7 +260,8 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
         for variant, by_k in table.items():
             ks = sorted(by_k, key=int)
             ax.errorbar([int(k) for k in ks], [by_k[k][metric] for k in ks],
-                        yerr=[by_k[k]["spread"].get(metric, 0) for k in ks], marker="o", capsize=3, label=variant)
+                        yerr=[by_k[k]["spread"].get(metric, 0) for k in ks], marker="o", capsize=3,
+                        label=variant)
         ax.set_xlabel("K (IRM steps)")
         ax.set_title(f"held-out {metric}")
     axes[0].legend(fontsize=8)
@@ -271,7 +276,8 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
             if int(k) == 0:
                 continue
             e = by_k[k]
-            axes[0].plot(range(len(e["rmse_per_step"])), e["rmse_per_step"], marker="o", label=f"{variant} K={k}")
+            axes[0].plot(range(len(e["rmse_per_step"])), e["rmse_per_step"], marker="o",
+                         label=f"{variant} K={k}")
             if e["irm_cost"]:
                 cost = np.asarray(e["irm_cost"])
                 axes[1].plot(np.arange(len(cost)) + 1, cost[:, 1] / np.maximum(cost[:, 0], 1e-12), marker="o",
