@@ -314,7 +314,8 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for i, g in enumerate(gradients):
             ax.scatter(np.full(len(g["cosine"]), i), g["cosine"], label="cosine")
-            ax.scatter(np.full(len(g["norm_ratio"]), i + 0.2), g["norm_ratio"], marker="x", label="norm ratio")
+            ax.scatter(np.full(len(g["norm_ratio"]), i + 0.2), g["norm_ratio"], marker="x",
+                       label="norm ratio")
         ax.set_xticks(range(len(gradients)), [f"{g['pair'][1]}\nvs {g['pair'][0]}" for g in gradients])
         ax.axhline(1.0, color="k", lw=0.8)
         ax.set_title("outer-loss gradients on the same batches")
