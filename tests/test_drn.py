@@ -316,3 +316,18 @@ def test_train_step_lowers_the_loss():
     assert metrics["loss_per_iteration"].shape == (3,)
     assert int(state.step) == 8 and np.all(np.isfinite(losses))
     assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_decoupled_laplace_loss_keeps_the_uncertainty_off_the_depth():
+    rng = np.random.default_rng(0)
+    depths = jnp.asarray(rng.uniform(0.5, 3, (2, 1, 4, 4, 1)), jnp.float32)
+    gt = jnp.asarray(rng.uniform(0.5, 3, (1, 4, 4)), jnp.float32).at[0, 0, 0].set(0.0)
+    for u_value in (-2.0, 0.0, 3.0):
+        u = jnp.full(depths.shape, u_value)
+        loss = lambda d, u: refinement_loss(d, u, gt, kind="laplace_decoupled")[0]  # noqa: E731
+        plain = lambda d: refinement_loss(d, u, gt, kind="l1")[0]  # noqa: E731
+        # The depth's gradient is the plain L1 one, whatever u is ...
+        np.testing.assert_allclose(jax.grad(loss)(depths, u), jax.grad(plain)(depths), rtol=1e-6)
+        # ... and u's gradient is the Laplace likelihood's.
+        laplace = lambda u: refinement_loss(depths, u, gt, kind="laplace")[0]  # noqa: E731
+        np.testing.assert_allclose(jax.grad(loss, argnums=1)(depths, u), jax.grad(laplace)(u), rtol=1e-6)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -12,6 +13,7 @@ def iteration_weights(num_outputs: int, gamma: float = 1.2):
 
 
 ERRORS = ("absolute", "relative")
+KINDS = ("laplace", "l1", "laplace_decoupled")
 
 
 def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float = 1.2,
@@ -25,10 +27,14 @@ def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float 
     error="relative" replaces |d_k - gt| by |d_k - gt| / gt (u is then the log of a relative
     scale: sigma in metres is e^u d); not the reference's, offered because the absolute error
     lets far pixels dominate and pulls depths towards the middle of the range.
+    kind="laplace_decoupled": |d_k - gt| + |sg(d_k) - gt| e^(-u_k) + u_k, with sg = stop_gradient:
+    the depth is trained by the plain error (not down-weighted where the net is unsure, which
+    lets it give up on hard pixels) and u by the Laplace likelihood of the depth's error, so
+    that the uncertainty only ranks errors and never changes the depth. Not the reference's.
     Returns (total, per-iteration L_k [K+1]).
     """
-    if kind not in ("laplace", "l1"):
-        raise ValueError(f"kind must be 'laplace' or 'l1', got {kind!r}")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     if error not in ERRORS:
         raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
     if gt.ndim == depths.ndim - 2:
@@ -41,11 +47,14 @@ def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float 
     if error == "relative":
         # Guard: gt is 0 off the mask; divide by 1 there (those pixels are masked out below).
         err = err / jnp.where(mask, gt[None], 1.0)
-    if kind == "laplace":
+    if kind in ("laplace", "laplace_decoupled"):
         # Guard: u of pixels without GT is replaced before exp, so that an extreme u there can
         # not turn into inf * 0 in the gradient.
         u = jnp.where(mask, log_scales, 0.0)
-        per_pixel = err * jnp.exp(-u) + u
+        if kind == "laplace":
+            per_pixel = err * jnp.exp(-u) + u
+        else:
+            per_pixel = err + jax.lax.stop_gradient(err) * jnp.exp(-u) + u
     else:
         per_pixel = err
     per_iter = jnp.sum(jnp.where(mask, per_pixel, 0.0), axis=(1, 2, 3, 4)) / (height * width)

@@ -71,7 +71,7 @@ class OptimSettings:
     schedule: str = "constant"  # constant (the reference) | cosine (with warm-up)
     warmup_steps: int = 0
     grad_clip: float = 0.0  # 0: none (the reference)
-    loss: str = "laplace"  # laplace | l1
+    loss: str = "laplace"  # laplace | l1 | laplace_decoupled (see jaxmvd.losses.refinement_loss)
     loss_error: str = "absolute"  # absolute (the reference) | relative
 
 
