@@ -325,7 +325,7 @@ def test_decoupled_laplace_loss_keeps_the_uncertainty_off_the_depth():
     for u_value in (-2.0, 0.0, 3.0):
         u = jnp.full(depths.shape, u_value)
         loss = lambda d, u: refinement_loss(d, u, gt, kind="laplace_decoupled")[0]  # noqa: E731
-        plain = lambda d: refinement_loss(d, u, gt, kind="l1")[0]  # noqa: E731
+        plain = lambda d, u=u: refinement_loss(d, u, gt, kind="l1")[0]  # noqa: E731
         # The depth's gradient is the plain L1 one, whatever u is ...
         np.testing.assert_allclose(jax.grad(loss)(depths, u), jax.grad(plain)(depths), rtol=1e-6)
         # ... and u's gradient is the Laplace likelihood's.
