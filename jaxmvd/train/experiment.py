@@ -129,6 +129,12 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     if lead:
         (workdir / "settings.json").write_text(json.dumps(_to_json(s), indent=2) + "\n")
     d = s.data
+    devices = s.loop.num_devices or jax.local_device_count()
+    if s.model.irm == "solver" and (devices > 1 or jax.process_count() > 1):
+        # optimistix's checkpointed while loop fails to trace under pmap ("Closure-converted
+        # function called with different dynamic arguments"), with or without our vmap.
+        raise ValueError("the 'solver' IRM variant trains on one device only (optimistix's solver "
+                         "loop does not trace under pmap); set config.loop.num_devices=1")
     cache_dir = (Path(cache_dir) if cache_dir else workdir / "cache") if d.cache else None
     timings, raft, raft_meta = {}, None, None
     if d.flow.startswith("raft"):
