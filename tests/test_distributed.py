@@ -22,9 +22,11 @@ def test_two_processes_equal_one(tmp_path):
     port = _free_port()
     two = [subprocess.Popen([sys.executable, str(WORKER), str(i), "2", str(port), str(tmp_path / "two.npz")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    # The single-process reference runs after the pair, not beside it: on a loaded 2-core
+    # machine a third process starved the pair's gloo rendezvous past its 30 s deadline.
+    outputs = [p.communicate(timeout=600)[0] for p in two]
     one = subprocess.run([sys.executable, str(WORKER), "0", "1", "0", str(tmp_path / "one.npz")],
                          capture_output=True, text=True, timeout=600)
-    outputs = [p.communicate(timeout=600)[0] for p in two]
     assert one.returncode == 0, one.stdout + one.stderr
     for p, text in zip(two, outputs):
         assert p.returncode == 0, text
