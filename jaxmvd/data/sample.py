@@ -105,22 +105,11 @@ def photometric_error(sample: dict, view: int = 0, invert_pose: bool = False) ->
     A sanity check of a pose convention: the right poses give a clearly lower error than the
     same poses inverted (`invert_pose=True`, i.e. read as world-to-camera).
     """
-    depth, K = sample["gt_depth"].astype(np.float64), sample["K"].astype(np.float64)
+    from jaxmvd.data.checks import photometric  # the pose check's warp (checks imports this module)
+
     cam = sample["cam_to_world"]
     if invert_pose:
         cam = np.linalg.inv(cam)
     rel = np.linalg.inv(cam[1 + view]) @ cam[0]
-    height, width = depth.shape
-    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    pts = (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])) * depth.ravel()
-    pts = rel[:3, :3] @ pts + rel[:3, 3:]
-    z = pts[2]
-    ok = (depth.ravel() > 0) & (z > 1e-6)
-    proj = K @ (pts / np.where(ok, z, 1.0))
-    pu, pv = proj[0].reshape(height, width), proj[1].reshape(height, width)
-    ok = ok.reshape(height, width) & (pu >= 0) & (pu <= width - 1) & (pv >= 0) & (pv <= height - 1)
-    if ok.sum() < 100:
-        return float("inf")
-    warped = cv2.remap(sample["images"][1 + view], pu.astype(np.float32), pv.astype(np.float32),
-                       cv2.INTER_LINEAR)
-    return float(np.mean(np.abs(warped[ok] - sample["images"][0][ok])))
+    return photometric(sample["images"][0], sample["images"][1 + view], sample["gt_depth"].astype(np.float64),
+                       sample["K"].astype(np.float64), rel)
