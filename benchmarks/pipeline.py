@@ -49,6 +49,7 @@ def main() -> None:
     import jax.numpy as jnp
     import numpy as np
     import torch
+    from torch.utils.flop_counter import FlopCounterMode
     from torch_drn_reference import ReferenceDRN, randomised
     from torchvision.models.optical_flow import raft_large
 
@@ -60,6 +61,8 @@ def main() -> None:
     from jaxmvd.pipeline import DEPTH_RANGE, RaftFlow
     from jaxmvd.pipeline.keyframe import make_keyframe_predictor
     from jaxmvd.pipeline.normals import keyframe_normals
+
+    from benchmarks.flops import count_flops
 
     threads = os.cpu_count()
     torch.set_num_threads(threads)
@@ -120,6 +123,12 @@ def main() -> None:
         # The two paths compute the same thing: their refined depths agree (float32 round-off
         # through 12 RAFT iterations, the triangulation and K DRN steps).
         agree = float(np.median(np.abs(ours_depth - theirs_depth)))
+        # Work done, counted alike on both sides (2 per multiply-add of every conv and matmul):
+        # the ratio of FLOPs is the time ratio that equal arithmetic speed would give.
+        ours_gflop = count_flops(predict.jitted, *jargs) / 1e9
+        with FlopCounterMode(display=False) as counter:
+            reference(flip)
+        theirs_gflop = counter.get_total_flops() / 1e9
         ours, theirs = [], []
         for _ in range(args.repeats):  # interleaved: drift in machine load hits both alike
             t = time.perf_counter()
@@ -134,6 +143,10 @@ def main() -> None:
             "peak_temp_mib": memory.temp_size_in_bytes / MIB,
             "args_outputs_mib": (memory.argument_size_in_bytes + memory.output_size_in_bytes) / MIB,
             "median_abs_depth_difference_m": agree,
+            "jaxmvd_gflop": ours_gflop, "reference_gflop": theirs_gflop,
+            "flop_ratio": ours_gflop / theirs_gflop,
+            "jaxmvd_gflop_per_s": ours_gflop / statistics.median(ours),
+            "reference_gflop_per_s": theirs_gflop / statistics.median(theirs),
         }
         print(f"{'flip' if flip else 'plain'}: {rows['flip' if flip else 'plain']}", flush=True)
 
@@ -141,11 +154,13 @@ def main() -> None:
     print(f"\nWhole keyframe, {len(images) - 1} views, {h}x{w}, RAFT-large {args.iters} iterations, "
           f"reference DRN K = {args.k}, {threads} threads, median of {args.repeats}")
     print("| flip TTA | jaxmvd (s) | reference path (s) | jaxmvd / reference | jaxmvd compile (s) | "
-          "peak XLA temporaries (MiB) |")
-    print("|---|---|---|---|---|---|")
+          "peak XLA temporaries (MiB) | GFLOP jaxmvd / reference (ratio) | GFLOP/s jaxmvd / reference |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, r in rows.items():
         print(f"| {'yes' if name == 'flip' else 'no'} | {r['jaxmvd_s']:.2f} | {r['reference_s']:.2f} | "
-              f"{r['ratio']:.2f} | {r['compile_s']:.1f} | {r['peak_temp_mib']:.0f} |")
+              f"{r['ratio']:.2f} | {r['compile_s']:.1f} | {r['peak_temp_mib']:.0f} | "
+              f"{r['jaxmvd_gflop']:.0f} / {r['reference_gflop']:.0f} ({r['flop_ratio']:.2f}) | "
+              f"{r['jaxmvd_gflop_per_s']:.0f} / {r['reference_gflop_per_s']:.0f} |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
 

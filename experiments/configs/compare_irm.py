@@ -2,8 +2,8 @@
 
     python experiments/compare_irm.py --workdir runs/compare_irm
 
-The `tiny` DRN (0.74 M parameters) on DIS triangulations of embedded frames 0-139 at 96x128,
-evaluated on the held-out frames 150-199; every variant at K = 3, `surrogate` and `grad` also
+The `tiny` DRN (0.74 M parameters) on DIS triangulations of embedded frames 0-139,
+evaluated on the held-out frames 150-199 at 64x96, 1,000 steps; every variant at K = 3, `surrogate` and `grad` also
 at K = 1 and 5; 2 seeds each; the same steps, batch, schedule and relative-error Laplace loss
 for all. Sized (resolution, width, steps) so that the whole comparison fits about 2 hours on
 this project's 2-core CPU; the measured time and results are in the README ("Comparing IRM
@@ -18,13 +18,13 @@ from experiments.configs import default
 def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
     c.name = "compare_irm"
-    c.data.size = (96, 128)
+    c.data.size = (64, 96)
     c.model.width = "tiny"
     c.model.iterations = 3
-    c.optim.steps = 400
+    c.optim.steps = 1000
     c.optim.learning_rate = 1e-3
-    c.optim.warmup_steps = 25
-    c.loop.checkpoint_every = 200
+    c.optim.warmup_steps = 50
+    c.loop.checkpoint_every = 250
     c.loop.progress = False
     c.figures = False
     c.compare = config_dict.ConfigDict(dict(
