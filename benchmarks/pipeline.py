@@ -53,6 +53,7 @@ def main() -> None:
     from torch_drn_reference import ReferenceDRN, randomised
     from torchvision.models.optical_flow import raft_large
 
+    from benchmarks.flops import count_flops
     from jaxmvd.data import EMBEDDED_SAMPLE, build_sample, open_sequence
     from jaxmvd.geometry import triangulate
     from jaxmvd.models import DRN, RAFT
@@ -61,8 +62,6 @@ def main() -> None:
     from jaxmvd.pipeline import DEPTH_RANGE, RaftFlow
     from jaxmvd.pipeline.keyframe import make_keyframe_predictor
     from jaxmvd.pipeline.normals import keyframe_normals
-
-    from benchmarks.flops import count_flops
 
     threads = os.cpu_count()
     torch.set_num_threads(threads)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmvd.models.layers import conv2d, fast_conv
+from jaxmvd.models.layers import conv2d, conv_tap_kernel_grad, fast_conv
 from jaxmvd.models.raft import ConvGRU
 
 
@@ -42,6 +42,33 @@ def test_fast_conv_equals_lax_conv_with_gradients(kernel, cout, stride, size):
                      argnums=(0, 1))(x, k)
     for a, b in zip(g_out, g_ref):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel,stride", [((3, 3), 1), ((7, 7), 2), ((1, 5), 1)])
+def test_per_tap_kernel_gradient_is_the_convolution_derivative(kernel, stride):
+    """float64: first and second order reverse mode, forward mode, one argument at a time."""
+    with jax.enable_x64(True):
+        kx, kk = jax.random.split(jax.random.key(1))
+        x = jax.random.normal(kx, (2, 9, 11, 4), jnp.float64)
+        k = jax.random.normal(kk, (*kernel, 4, 6), jnp.float64)
+        pad = ((kernel[0] // 2,) * 2, (kernel[1] // 2,) * 2)
+        ours = lambda x, k: conv_tap_kernel_grad(x, k, (stride, stride), pad)  # noqa: E731
+        plain = lambda x, k: _lax_conv(x, k, stride, pad)  # noqa: E731
+        np.testing.assert_array_equal(ours(x, k), plain(x, k))  # the forward pass is XLA's
+        for f_argnums in ((0, 1), 0, 1):
+            def cost(f):
+                return lambda x, k: jnp.sum(jnp.sin(f(x, k)))
+            for a, b in zip(jax.tree.leaves(jax.grad(cost(ours), f_argnums)(x, k)),
+                            jax.tree.leaves(jax.grad(cost(plain), f_argnums)(x, k))):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+        def second(f):  # the outer gradient through an inner kernel gradient (the `grad` IRM's shape)
+            return lambda x, k: jnp.sum(jax.grad(lambda k: jnp.sum(jnp.sin(f(x, k))))(k) ** 2)
+
+        for a, b in zip(jax.grad(second(ours), (0, 1))(x, k), jax.grad(second(plain), (0, 1))(x, k)):
+            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
+        t_ours = jax.jvp(ours, (x, k), (x, k))[1]
+        np.testing.assert_allclose(t_ours, jax.jvp(plain, (x, k), (x, k))[1], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("kernel", [(1, 5), (5, 1), (3, 3)])

@@ -22,12 +22,69 @@ def _torch_bias_init(fan_in: int) -> nn.initializers.Initializer:
     return init
 
 
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+# Output pixels per image up to which the kernel gradient is taken as one matrix product per
+# kernel tap (`_tap_conv`) rather than by XLA:CPU's transposed convolution. Measured here
+# (benchmarks/conv_grad.py): XLA's kernel gradient of a 3x3 conv at 15x20 runs at ~3 GFLOP/s
+# (40x slower than its forward pass) and at 60x80 still ~4x slower; the per-tap products win
+# up to about 60x80 and lose at 120x160 and above, where they copy the input nine times.
+TAP_GRAD_MAX_PIXELS = 60 * 80
+
+
+def _lax_conv(lhs, rhs, strides, padding):
+    return jax.lax.conv_general_dilated(lhs, rhs, strides, padding, dimension_numbers=_NHWC)
+
+
+def _tap_conv(lhs, rhs, strides, padding):
+    """The same NHWC x HWIO convolution as a sum of one matrix product per kernel tap: linear in
+    the kernel, so its transpose (the kernel gradient) is one [Cin, N] x [N, Cout] product per tap."""
+    kh, kw = rhs.shape[:2]
+    sy, sx = strides
+    x = jnp.pad(lhs, ((0, 0), *padding, (0, 0)))
+    ho, wo = (x.shape[1] - kh) // sy + 1, (x.shape[2] - kw) // sx + 1
+    out = None
+    for i in range(kh):
+        for j in range(kw):
+            taps = jax.lax.slice(x, (0, i, j, 0), (x.shape[0], i + sy * (ho - 1) + 1, j + sx * (wo - 1) + 1,
+                                                   x.shape[3]), (1, sy, sx, 1))
+            term = jnp.einsum("bhwc,co->bhwo", taps, rhs[i, j])
+            out = term if out is None else out + term
+    return out
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def conv_tap_kernel_grad(lhs, rhs, strides, padding):
+    """`lax.conv_general_dilated` (NHWC x HWIO) whose derivative in the kernel is `_tap_conv`.
+
+    A custom JVP, not a custom VJP: forward mode (jvp, lineax's operators) and every order of
+    reverse mode keep working; reverse mode transposes the kernel tangent's per-tap products
+    into per-tap kernel gradients. The forward value is XLA's convolution, unchanged."""
+    return _lax_conv(lhs, rhs, strides, padding)
+
+
+@functools.partial(conv_tap_kernel_grad.defjvp, symbolic_zeros=True)
+def _conv_tap_kernel_grad_jvp(strides, padding, primals, tangents):
+    lhs, rhs = primals
+    dlhs, drhs = tangents
+    y = _lax_conv(lhs, rhs, strides, padding)
+    terms = []
+    # Symbolic zeros (an input image, frozen weights) cost nothing: no convolution of zeros.
+    if not isinstance(dlhs, jax.custom_derivatives.SymbolicZero):
+        terms.append(_lax_conv(dlhs, rhs, strides, padding))
+    if not isinstance(drhs, jax.custom_derivatives.SymbolicZero):
+        terms.append(_tap_conv(lhs, drhs, strides, padding))
+    dy = sum(terms[1:], terms[0]) if terms else jnp.zeros_like(y)
+    return y, dy
+
+
 def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
               dimension_numbers=None, feature_group_count=1, precision=None):
-    """`lax.conv_general_dilated` for NHWC x HWIO, with two exact rewrites that XLA:CPU runs
-    faster (benchmarks/raft.py): a 1x1 convolution is a matrix product (on the strided
-    pixels), and an output count above 16 that is not a multiple of 16 is computed as the next
-    multiple with zero filters and sliced (256 -> 126 at 30x40: 7.1 -> 5.8 ms)."""
+    """`lax.conv_general_dilated` for NHWC x HWIO, with exact rewrites that XLA:CPU runs
+    faster (benchmarks/raft.py, benchmarks/conv_grad.py): a 1x1 convolution is a matrix
+    product (on the strided pixels); an output count above 16 that is not a multiple of 16 is
+    computed as the next multiple with zero filters and sliced (256 -> 126 at 30x40: 7.1 -> 5.8
+    ms); and at low resolution the kernel gradient is taken per tap (`conv_tap_kernel_grad`)."""
     kh, kw, _, co = rhs.shape
     plain = feature_group_count == 1 and all(
         d is None or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
@@ -37,10 +94,22 @@ def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation
     extra = -co % 16 if plain and co > 16 else 0  # grouped convs need co divisible by groups
     if extra:
         rhs = jnp.pad(rhs, ((0, 0), (0, 0), (0, 0), (0, extra)))
-    y = jax.lax.conv_general_dilated(
-        lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
-        dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
-        precision=precision)
+    nhwc = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers) == \
+        jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC)
+    if plain and nhwc and precision is None and not isinstance(padding, str):
+        pads = tuple((int(a), int(b)) for a, b in padding)
+        strides = tuple(int(s) for s in window_strides)
+        ho = (lhs.shape[1] + sum(pads[0]) - kh) // strides[0] + 1
+        wo = (lhs.shape[2] + sum(pads[1]) - kw) // strides[1] + 1
+        if ho * wo <= TAP_GRAD_MAX_PIXELS:
+            y = conv_tap_kernel_grad(lhs, rhs, strides, pads)
+        else:  # XLA's own kernel gradient is the faster one here
+            y = _lax_conv(lhs, rhs, strides, pads)
+    else:
+        y = jax.lax.conv_general_dilated(
+            lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation, rhs_dilation=rhs_dilation,
+            dimension_numbers=dimension_numbers, feature_group_count=feature_group_count,
+            precision=precision)
     return y[..., :co] if extra else y
 
 
