@@ -57,7 +57,8 @@ def main(argv) -> None:
     runs = []
     for seed in compare["seeds"]:
         for variant, k in pairs:
-            runs.append(cmp.train_and_evaluate(workdir, config, variant, k, seed))
+            runs.append(cmp.train_and_evaluate(workdir, config, variant, k, seed,
+                                               checkpoints=compare.get("checkpoint_curve", False)))
     table = cmp.aggregate(runs)
 
     # Costs and gradients on training batches of the same data.
@@ -65,26 +66,35 @@ def main(argv) -> None:
     examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
     batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
     width = config["model"]["width"]
+    # Costs and gradients are cached in WORKDIR like the runs: a re-run measures only what is missing.
+    costs_file, gradients_file = workdir / "costs.json", workdir / "gradients.json"
+    cached = json.loads(costs_file.read_text()) if costs_file.is_file() else {}
     costs = {}
     for variant in compare["variants"] if _COSTS.value else ():
         ks = (0,) if variant == "none" else (
             compare["timing_ks"] if variant in ("surrogate", "grad") else tuple(compare["ks"]))
         for k in ks:
             for remat in ([False] if variant == "none" else compare["remat"]):
-                c = cmp.measure_costs(variant, k, batches(0), width, remat, compare["timing_repeats"])
-                costs[f"{variant}_K{k}_{'remat' if remat else 'plain'}"] = {"variant": variant, "K": k,
-                                                                            "remat": remat, **c}
-                print(f"cost {variant} K={k} remat={remat}: {c}", flush=True)
+                key = f"{variant}_K{k}_{'remat' if remat else 'plain'}"
+                if key in cached:
+                    c = {m: cached[key][m] for m in cmp.COST_METRICS}
+                else:
+                    c = cmp.measure_costs(variant, k, batches(0), width, remat, compare["timing_repeats"])
+                    print(f"cost {variant} K={k} remat={remat}: {c}", flush=True)
+                costs[key] = {"variant": variant, "K": k, "remat": remat, **c}
+                costs_file.write_text(json.dumps({**cached, **costs}, indent=2) + "\n")
                 entry = table.get(variant, {}).get(str(k))
                 if entry is not None and not remat:
                     entry.update(c)
-    grad_batches = [batches(i) for i in range(compare["gradient_batches"])]
-    gradients = []
-    k0 = compare["ks"][0]
-    for a, b in (("grad", "grad_fo"), ("solver", "solver_implicit")):
-        if a in compare["variants"] and b in compare["variants"]:
-            _, variables, _, _ = load_trained(workdir / "runs" / f"{a}_K{k0}_seed{compare['seeds'][0]}")
-            gradients.append(cmp.gradient_agreement(variables, a, b, k0, width, grad_batches))
+    gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
+    if not gradients:
+        grad_batches = [batches(i) for i in range(compare["gradient_batches"])]
+        k0 = compare["ks"][0]
+        for a, b in (("grad", "grad_fo"), ("solver", "solver_implicit")):
+            if a in compare["variants"] and b in compare["variants"]:
+                _, variables, _, _ = load_trained(workdir / "runs" / f"{a}_K{k0}_seed{compare['seeds'][0]}")
+                gradients.append(cmp.gradient_agreement(variables, a, b, k0, width, grad_batches))
+        gradients_file.write_text(json.dumps(gradients, indent=2, default=float) + "\n")
     elapsed = time.perf_counter() - t_start
     header = (f"IRM variants: {width} DRN at {config['data']['size'][0]}x{config['data']['size'][1]}, "
               f"{config['optim']['steps']} steps of batch {config['optim']['batch_size']}, "

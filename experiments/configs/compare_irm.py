@@ -36,5 +36,6 @@ def get_config() -> config_dict.ConfigDict:
         remat=(False, True),
         timing_repeats=3,
         gradient_batches=4,
+        checkpoint_curve=True,  # held-out RMSE at every kept checkpoint: had it stopped moving?
     ))
     return c

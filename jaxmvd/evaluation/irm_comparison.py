@@ -55,27 +55,58 @@ def _run_config(base: dict, variant: str, k: int, seed: int) -> dict:
     return c
 
 
-def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: int, log=print) -> dict:
+def _held_out(run_dir: Path, c: dict, base: dict, step: int | None = None):
+    """(summaries, results) of the checkpoint `step` (default: the last) on the held-out ranges."""
+    from jaxmvd.train.experiment import evaluate_ranges, load_trained
+    from jaxmvd.train.settings import settings_from_dict
+
+    model, variables, meta, raft = load_trained(run_dir, step)
+    eval_settings = settings_from_dict({**c, "data": {**c["data"], "eval": base["data"]["eval"]}})
+    return evaluate_ranges(model, variables, meta, eval_settings.data.eval, eval_settings.data,
+                           progress=False, raft=raft)
+
+
+def _rmse_during_training(run_dir: Path, c: dict, base: dict, final: dict) -> dict:
+    """{step: held-out RMSE (mean over sequences)} of every checkpoint the run kept: whether the
+    held-out error had stopped moving when training ended (the training loss alone cannot say:
+    its log-sigma term keeps falling as the network grows confident)."""
+    from jaxmvd.train.checkpoint import Checkpointer
+
+    ckpt = Checkpointer(run_dir / "checkpoints")
+    steps = sorted(ckpt.manager.all_steps())
+    ckpt.close()
+    out = {}
+    for step in steps[:-1]:
+        summaries, _ = _held_out(run_dir, c, base, step)
+        out[str(step)] = float(np.mean([s["refined"]["rmse"] for s in summaries.values()]))
+    out[str(steps[-1])] = float(np.mean([s["rmse"] for s in final.values()]))
+    return out
+
+
+def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: int, log=print,
+                       checkpoints: bool = False) -> dict:
     """Train one (variant, K, seed) in WORKDIR/runs/NAME (resumable) and evaluate it on the
-    held-out ranges; the result is cached in NAME/compare.json."""
-    from jaxmvd.train.experiment import evaluate_ranges, load_trained, run_experiment
+    held-out ranges (with `checkpoints`, also at every kept checkpoint); the result is cached in
+    NAME/compare.json."""
+    from jaxmvd.train.experiment import run_experiment
     from jaxmvd.train.settings import settings_from_dict
 
     name = f"{variant}_K{k}_seed{seed}"
     run_dir = Path(workdir) / "runs" / name
     done = run_dir / "compare.json"
-    if done.is_file():
-        log(f"[{name}] done before: {done}")
-        return json.loads(done.read_text())
     c = _run_config(base, variant, k, seed)
+    if done.is_file():
+        out = json.loads(done.read_text())
+        if checkpoints and "rmse_at_step" not in out:  # cached without them: add them
+            out["rmse_at_step"] = _rmse_during_training(run_dir, c, base, out["sequences"])
+            done.write_text(json.dumps(out, indent=2) + "\n")
+        log(f"[{name}] done before: {done}")
+        return out
     settings = settings_from_dict(c)
     t0 = time.perf_counter()
     run_experiment(run_dir, settings, cache_dir=Path(workdir) / "cache")
     train_s = time.perf_counter() - t0
-    model, variables, meta, raft = load_trained(run_dir)
-    eval_settings = settings_from_dict({**c, "data": {**c["data"], "eval": base["data"]["eval"]}})
-    summaries, results = evaluate_ranges(model, variables, meta, eval_settings.data.eval, eval_settings.data,
-                                         progress=False, raft=raft)
+    summaries, results = _held_out(run_dir, c, base)
     out = {"variant": variant, "K": k, "seed": seed, "train_wall_s": train_s,
            "final_loss": _final_loss(run_dir), "sequences": {}}
     for res in results:
@@ -93,6 +124,8 @@ def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: in
             "converged_pct": (100.0 if cost is None or cost.size == 0
                               else float(100 * np.mean(res.extra["irm_converged"]))),
         }
+    if checkpoints:
+        out["rmse_at_step"] = _rmse_during_training(run_dir, c, base, out["sequences"])
     done.write_text(json.dumps(out, indent=2) + "\n")
     log(f"[{name}] " + ", ".join(f"{n}: rmse {v['rmse']:.3f} abs_rel {v['abs_rel']:.3f}"
                                  for n, v in out["sequences"].items()))
@@ -129,6 +162,9 @@ def aggregate(runs: list[dict]) -> dict:
             metrics["rmse_per_step"] = np.mean([s["rmse_per_step"] for s in seq0], axis=0).tolist()
             metrics["irm_cost"] = (np.mean([s["irm_cost"] for s in seq0], axis=0).tolist()
                                    if seq0[0]["irm_cost"] else [])
+            at_step = [r.get("rmse_at_step", {}) for r in rs]
+            common = sorted(set.intersection(*(set(a) for a in at_step)), key=int)
+            metrics["rmse_at_step"] = {st: float(np.mean([a[st] for a in at_step])) for st in common}
             out[variant][k] = {**metrics, "spread": spread, "seeds": len(rs)}
     return out
 
@@ -232,6 +268,19 @@ def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> st
     for variant, by_k in table.items():
         for k in sorted(by_k, key=int):
             lines.append(f"| {variant} | {k} | {' → '.join(f'{x:.3f}' for x in by_k[k]['rmse_per_step'])} |")
+    at_steps = sorted({st for by_k in table.values() for e in by_k.values()
+                       for st in e.get("rmse_at_step", {})}, key=int)
+    if at_steps:
+        lines += ["", "Held-out RMSE at the kept checkpoints (mean over seeds): had it stopped moving?", "",
+                  "| variant | K | " + " | ".join(f"step {st}" for st in at_steps) + " | last change |",
+                  "|---|---|" + "---|" * (len(at_steps) + 1)]
+        for variant, by_k in table.items():
+            for k in sorted(by_k, key=int):
+                r = by_k[k].get("rmse_at_step", {})
+                cells = [f"{r[st]:.3f}" if st in r else "-" for st in at_steps]
+                have = [r[st] for st in at_steps if st in r]
+                change = f"{have[-1] - have[-2]:+.3f}" if len(have) > 1 else "-"
+                lines.append(f"| {variant} | {k} | {' | '.join(cells)} | {change} |")
     if costs:
         lines += ["", "| variant | K | remat | train step (s) | peak XLA temporaries (MiB) | inference (s) |",
                   "|---|---|---|---|---|---|"]

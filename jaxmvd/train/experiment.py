@@ -222,11 +222,12 @@ def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, 
     return summaries, results
 
 
-def load_trained(workdir: Path):
-    """(DRN for evaluation, variables, meta, RaftFlow or None) of the latest checkpoint in
-    WORKDIR/checkpoints; the RAFT is the one the DRN was trained with, if its flow was RAFT's."""
+def load_trained(workdir: Path, step: int | None = None):
+    """(DRN for evaluation, variables, meta, RaftFlow or None) of the checkpoint `step` (default:
+    the latest) in WORKDIR/checkpoints; the RAFT is the one the DRN was trained with, if its
+    flow was RAFT's."""
     ckpt = Checkpointer(Path(workdir) / "checkpoints")
-    variables, meta = ckpt.restore_variables()
+    variables, meta = ckpt.restore_variables(step)
     ckpt.close()
     raft = None
     r = meta["data"].get("raft")
