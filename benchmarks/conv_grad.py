@@ -1,12 +1,13 @@
-"""A 3x3 convolution's kernel gradient: XLA:CPU's transposed convolution against one matrix
-product per kernel tap (`jaxmvd.models.layers.conv_tap_kernel_grad`), across resolutions.
+"""Training steps with and without per-tap kernel gradients (`layers.conv_tap_kernel_grad`).
 
-    python benchmarks/conv_grad.py [--repeats 10]
+    python benchmarks/conv_grad.py [--repeats 3] [--sizes 120x160 240x320] [--drn]
 
-For each shape (batch, H, W, Cin -> Cout; the RAFT update block's and the DRN's levels), the
-median time of the forward pass, of XLA's kernel gradient and of the per-tap one, and their
-GFLOP/s (the kernel gradient does as many multiply-adds as the forward pass). Chooses
-`TAP_GRAD_MAX_PIXELS`: the per-tap gradient is used up to that many output pixels per image.
+RAFT-small's gradient (forward and backward; batch 4, 6 iterations, mean |flow| of every
+iteration as the loss) with XLA:CPU's own kernel gradients everywhere (`TAP_GRAD_MAX_PIXELS =
+0`) and with RAFT's default (per tap up to 60x80 output pixels, XLA's above). With --drn, the
+DRN's whole training step (K = 5, batch 2, 240x320, Adam) with its default (XLA's) and with
+per-tap gradients forced on (`TAP_GRAD_DEFAULT`), which is why the DRN leaves them off.
+Medians; both settings compiled in the same process and timed interleaved.
 """
 
 from __future__ import annotations
@@ -23,50 +24,90 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxmvd.models.layers import _lax_conv, conv_tap_kernel_grad  # noqa: E402
+import jaxmvd.models.layers as layers  # noqa: E402
+from jaxmvd.models import RAFT  # noqa: E402
 
-SHAPES = [  # (batch, H, W, Cin, Cout)
-    (4, 15, 20, 82, 96), (4, 15, 20, 128, 96), (4, 30, 40, 256, 192), (2, 30, 40, 256, 256),
-    (2, 60, 80, 128, 128), (2, 60, 80, 64, 64), (2, 120, 160, 64, 64), (2, 240, 320, 32, 32),
-]
+DEFAULT = layers.TAP_GRAD_MAX_PIXELS
 
 
-def median_time(fn, *args, repeats):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
+def raft_step(size):
+    model = RAFT("small")
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 255, (4, *size, 3)), jnp.float32)
+    variables = jax.jit(lambda key: model.init(key, x[:1], x[:1], iters=1))(jax.random.key(0))
+    stats = {k: v for k, v in variables.items() if k != "params"}
+
+    def loss(params):
+        flows, _ = model.apply({"params": params, **stats}, x, x[::-1], iters=6, train=True,
+                               mutable=["batch_stats"])
+        return jnp.mean(jnp.abs(flows))
+
+    return jax.jit(jax.grad(loss)), (variables["params"],)
+
+
+def drn_step():
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from drn import inputs
+
+    from jaxmvd.models import DRN
+    from jaxmvd.train import create_train_state, drn_optimizer, make_drn_train_step
+
+    model = DRN(irm="surrogate", iterations=5)
+    image, normals, depth, confidence = inputs((240, 320), 2)
+    gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (2, 240, 320)), jnp.float32)
+    batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": confidence, "gt_depth": gt}
+    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, confidence)
+    optimizer = drn_optimizer()
+    step = make_drn_train_step(model, optimizer, donate=False)
+    return step, (create_train_state(variables, optimizer), batch)
+
+
+def compiled_with(limit, make, force=False):
+    """Trace and compile with TAP_GRAD_MAX_PIXELS = limit (and, with `force`, per-tap gradients
+    for every network's convolutions); both are read when fast_conv is traced."""
+    layers.TAP_GRAD_MAX_PIXELS, layers.TAP_GRAD_DEFAULT = limit, force
+    try:
+        fn, args = make()
         t = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        return compiled, args, time.perf_counter() - t
+    finally:
+        layers.TAP_GRAD_MAX_PIXELS, layers.TAP_GRAD_DEFAULT = DEFAULT, False
+
+
+def timed_pair(name, runs, repeats):
+    """Interleaved medians of two compiled steps; one markdown row."""
+    times = {k: [] for k in runs}
+    for fn, args, _ in runs.values():
         jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    for _ in range(repeats):
+        for k, (fn, args, _) in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[k].append(time.perf_counter() - t)
+    (a, ta), (b, tb) = [(k, statistics.median(v)) for k, v in times.items()]
+    print(f"| {name} | {ta:.2f} | {tb:.2f} | {ta / tb:.2f} | {runs[a][2]:.0f} / {runs[b][2]:.0f} |",
+          flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sizes", nargs="+", default=["120x160", "240x320"])
+    parser.add_argument("--drn", action="store_true")
     args = parser.parse_args()
-    pad, strides = ((1, 1), (1, 1)), (1, 1)
-    print("| batch x H x W, Cin -> Cout | forward (ms) | XLA kernel grad (ms) | per-tap kernel grad (ms) "
-          "| XLA / per-tap |")
+    print(f"per-tap limit: {DEFAULT} output pixels; {jax.devices()[0].platform}, median of {args.repeats}\n")
+    print("| training step | XLA kernel gradients (s) | per-tap (s) | XLA / per-tap | compile (s) |")
     print("|---|---|---|---|---|")
-    rng = np.random.default_rng(0)
-    for b, h, w, ci, co in SHAPES:
-        x = jnp.asarray(rng.standard_normal((b, h, w, ci)), jnp.float32)
-        k = jnp.asarray(rng.standard_normal((3, 3, ci, co)), jnp.float32)
-        dy = jnp.asarray(rng.standard_normal((b, h, w, co)), jnp.float32)
-        forward = jax.jit(lambda x, k: _lax_conv(x, k, strides, pad))
-        xla = jax.jit(lambda x, k, dy: jax.vjp(lambda k: _lax_conv(x, k, strides, pad), k)[1](dy)[0])
-        taps = jax.jit(lambda x, k, dy: jax.vjp(lambda k: conv_tap_kernel_grad(x, k, strides, pad), k)[1](
-            dy)[0])
-        diff = float(jnp.max(jnp.abs(xla(x, k, dy) - taps(x, k, dy))) / jnp.max(jnp.abs(xla(x, k, dy))))
-        assert diff < 1e-5, diff  # the same gradient, up to float32 summation order
-        t_f, t_x, t_t = (median_time(forward, x, k, repeats=args.repeats),
-                         median_time(xla, x, k, dy, repeats=args.repeats),
-                         median_time(taps, x, k, dy, repeats=args.repeats))
-        gflop = 2 * b * h * w * 9 * ci * co / 1e9
-        print(f"| {b}x{h}x{w}, {ci} -> {co} | {1e3 * t_f:.1f} ({gflop / t_f:.0f} GFLOP/s) | "
-              f"{1e3 * t_x:.1f} ({gflop / t_x:.0f}) | {1e3 * t_t:.1f} ({gflop / t_t:.0f}) | "
-              f"{t_x / t_t:.2f} |", flush=True)
+    for text in args.sizes:
+        size = tuple(int(v) for v in text.split("x"))
+        make = lambda size=size: raft_step(size)  # noqa: E731
+        timed_pair(f"RAFT-small, batch 4, {size[0]}x{size[1]}, 6 iterations",
+                   {"XLA": compiled_with(0, make), "per tap": compiled_with(DEFAULT, make)}, args.repeats)
+    if args.drn:
+        timed_pair("DRN (reference width), K = 5, batch 2, 240x320; per tap forced on",
+                   {"XLA": compiled_with(DEFAULT, drn_step),
+                    "per tap": compiled_with(DEFAULT, drn_step, True)},
+                   args.repeats)
 
 
 if __name__ == "__main__":

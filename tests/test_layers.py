@@ -22,13 +22,15 @@ def _lax_conv(x, k, stride, pad):
     ((1, 5), 32, 1, (6, 8)),
     ((3, 3), 20, 2, (7, 9)),
 ])
-def test_fast_conv_equals_lax_conv_with_gradients(kernel, cout, stride, size):
+@pytest.mark.parametrize("tap_grad", [False, True])
+def test_fast_conv_equals_lax_conv_with_gradients(kernel, cout, stride, size, tap_grad):
     kx, kk, kg = jax.random.split(jax.random.key(0), 3)
     x = jax.random.normal(kx, (2, *size, 5))
     k = jax.random.normal(kk, (*kernel, 5, cout))
     pad = ((kernel[0] // 2,) * 2, (kernel[1] // 2,) * 2)
     ref = _lax_conv(x, k, stride, pad)
-    out = fast_conv(x, k, (stride, stride), pad, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    out = fast_conv(x, k, (stride, stride), pad, dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                    tap_grad=tap_grad)
     assert out.shape == ref.shape
     np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
     probe = jax.random.normal(kg, ref.shape)
@@ -37,7 +39,7 @@ def test_fast_conv_equals_lax_conv_with_gradients(kernel, cout, stride, size):
         return lambda x, k: jnp.sum(probe * f(x, k))
 
     g_ref = jax.grad(loss(lambda x, k: _lax_conv(x, k, stride, pad)), argnums=(0, 1))(x, k)
-    g_out = jax.grad(loss(lambda x, k: fast_conv(x, k, (stride, stride), pad,
+    g_out = jax.grad(loss(lambda x, k: fast_conv(x, k, (stride, stride), pad, tap_grad=tap_grad,
                                                  dimension_numbers=("NHWC", "HWIO", "NHWC"))),
                      argnums=(0, 1))(x, k)
     for a, b in zip(g_out, g_ref):

@@ -24,12 +24,14 @@ def _torch_bias_init(fan_in: int) -> nn.initializers.Initializer:
 
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
-# Output pixels per image up to which the kernel gradient is taken as one matrix product per
-# kernel tap (`_tap_conv`) rather than by XLA:CPU's transposed convolution. Measured here
-# (benchmarks/conv_grad.py): XLA's kernel gradient of a 3x3 conv at 15x20 runs at ~3 GFLOP/s
-# (40x slower than its forward pass) and at 60x80 still ~4x slower; the per-tap products win
-# up to about 60x80 and lose at 120x160 and above, where they copy the input nine times.
+# With `tap_grad`, output pixels per image up to which the kernel gradient is taken as one
+# matrix product per kernel tap (`_tap_conv`) rather than by XLA:CPU. Measured here
+# (benchmarks/conv_grad.py): inside RAFT's scanned update block XLA's kernel gradient ran at
+# ~3 GFLOP/s at 15x20, 40x slower than its forward pass (RAFT-small's train step at 120x160:
+# 6.5 s -> 1.5 s with per-tap gradients); the DRN's convolutions go to XLA's YNNPACK fusions,
+# whose kernel gradients are fast, and there the per-tap products are slower (off by default).
 TAP_GRAD_MAX_PIXELS = 60 * 80
+TAP_GRAD_DEFAULT = False  # for convolutions that do not choose (tap_grad=None); read when traced
 
 
 def _lax_conv(lhs, rhs, strides, padding):
@@ -79,12 +81,13 @@ def _conv_tap_kernel_grad_jvp(strides, padding, primals, tangents):
 
 
 def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
-              dimension_numbers=None, feature_group_count=1, precision=None):
+              dimension_numbers=None, feature_group_count=1, precision=None, tap_grad: bool | None = None):
     """`lax.conv_general_dilated` for NHWC x HWIO, with exact rewrites that XLA:CPU runs
     faster (benchmarks/raft.py, benchmarks/conv_grad.py): a 1x1 convolution is a matrix
     product (on the strided pixels); an output count above 16 that is not a multiple of 16 is
     computed as the next multiple with zero filters and sliced (256 -> 126 at 30x40: 7.1 -> 5.8
-    ms); and at low resolution the kernel gradient is taken per tap (`conv_tap_kernel_grad`)."""
+    ms); with `tap_grad`, the kernel gradient at low resolution is taken per tap
+    (`conv_tap_kernel_grad`)."""
     kh, kw, _, co = rhs.shape
     plain = feature_group_count == 1 and all(
         d is None or tuple(d) == (1, 1) for d in (lhs_dilation, rhs_dilation))
@@ -96,7 +99,9 @@ def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation
         rhs = jnp.pad(rhs, ((0, 0), (0, 0), (0, 0), (0, extra)))
     nhwc = jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers) == \
         jax.lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC)
-    if plain and nhwc and precision is None and not isinstance(padding, str):
+    if tap_grad is None:
+        tap_grad = TAP_GRAD_DEFAULT
+    if tap_grad and plain and nhwc and precision is None and not isinstance(padding, str):
         pads = tuple((int(a), int(b)) for a, b in padding)
         strides = tuple(int(s) for s in window_strides)
         ho = (lhs.shape[1] + sum(pads[0]) - kh) // strides[0] + 1
@@ -113,12 +118,13 @@ def fast_conv(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation
     return y[..., :co] if extra else y
 
 
-def conv2d(x, kernel, bias=None, stride: int = 1, padding: tuple[int, int] | None = None):
+def conv2d(x, kernel, bias=None, stride: int = 1, padding: tuple[int, int] | None = None,
+           tap_grad: bool | None = None):
     """Functional NHWC convolution with PyTorch's symmetric padding (k // 2 by default)."""
     kh, kw = kernel.shape[:2]
     ph, pw = (kh // 2, kw // 2) if padding is None else padding
     y = fast_conv(x, kernel, (stride, stride), ((ph, ph), (pw, pw)),
-                  dimension_numbers=("NHWC", "HWIO", "NHWC"))
+                  dimension_numbers=("NHWC", "HWIO", "NHWC"), tap_grad=tap_grad)
     return y if bias is None else y + bias.reshape(1, 1, 1, -1)
 
 
@@ -153,6 +159,7 @@ class Conv(nn.Module):
     padding: int | tuple[int, int] | None = None
     use_bias: bool = True
     kernel_init: nn.initializers.Initializer = _torch_default
+    tap_grad: bool | None = None  # the kernel gradient per tap at low resolution (see fast_conv)
 
     @nn.compact
     def __call__(self, x):
@@ -164,7 +171,8 @@ class Conv(nn.Module):
         return nn.Conv(
             self.features, (kh, kw), strides=self.stride, padding=((ph, ph), (pw, pw)),
             use_bias=self.use_bias, kernel_init=self.kernel_init,
-            bias_init=_torch_bias_init(kh * kw * x.shape[-1]), conv_general_dilated=fast_conv,
+            bias_init=_torch_bias_init(kh * kw * x.shape[-1]),
+            conv_general_dilated=functools.partial(fast_conv, tap_grad=self.tap_grad),
         )(x)
 
 

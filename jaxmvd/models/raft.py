@@ -17,17 +17,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmvd.models import layers
 from jaxmvd.models.correlation import correlation_pyramid, lookup, pad_pyramid
 from jaxmvd.models.layers import (
-    Conv,
     ConvWeights,
-    conv2d,
     convex_upsample,
     instance_norm,
     norm_partial,
     resize_align_corners,
 )
 from jaxmvd.models.weights import import_state_dict
+
+# RAFT's convolutions take their kernel gradient per tap at low resolution: XLA:CPU's own is
+# 40x slower than the forward pass in the scanned update block (layers.TAP_GRAD_MAX_PIXELS).
+Conv = functools.partial(layers.Conv, tap_grad=True)
+conv2d = functools.partial(layers.conv2d, tap_grad=True)
 
 
 @dataclass(frozen=True)
