@@ -296,6 +296,19 @@ def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> st
     return "\n".join(lines) + "\n"
 
 
+def _smoothed_losses(run_dirs: list[Path], window: int = 50) -> np.ndarray | None:
+    """The seed-mean training loss of runs, as a moving average over `window` steps."""
+    from jaxmvd.train.logging import read_metrics
+
+    curves = [[r["loss"] for r in read_metrics(d / "metrics.jsonl")] for d in run_dirs
+              if (d / "metrics.jsonl").is_file()]
+    n = min((len(c) for c in curves), default=0)
+    if n < window:
+        return None
+    mean = np.mean([c[:n] for c in curves], axis=0)
+    return np.convolve(mean, np.ones(window) / window, mode="valid")
+
+
 def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> list[Path]:
     import matplotlib
 
@@ -304,6 +317,13 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
 
     out_dir = Path(out_dir)
     paths = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        paths.append(out_dir / name)
+        fig.savefig(paths[-1], dpi=90)
+        plt.close(fig)
+
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     for ax, metric in zip(axes, TABLE_METRICS):
         for variant, by_k in table.items():
@@ -314,10 +334,7 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
         ax.set_xlabel("K (IRM steps)")
         ax.set_title(f"held-out {metric}")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out_dir / "compare_irm_metrics.png")
-    fig.savefig(paths[-1], dpi=90)
-    plt.close(fig)
+    save(fig, "compare_irm_metrics.png")
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
     for variant, by_k in table.items():
@@ -337,10 +354,28 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
     axes[1].set_xlabel("IRM step k")
     axes[1].set_title("C after / C before the step (< 1: the step descends C)")
     axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out_dir / "compare_irm_steps.png")
-    fig.savefig(paths[-1], dpi=90)
-    plt.close(fig)
+    save(fig, "compare_irm_steps.png")
+
+    # Training: had the curves flattened? The smoothed training loss and the held-out RMSE at
+    # every kept checkpoint, seed means.
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    for variant, by_k in table.items():
+        for k in sorted(by_k, key=int):
+            dirs = sorted((out_dir / "runs").glob(f"{variant}_K{k}_seed*"))
+            curve = _smoothed_losses(dirs)
+            if curve is not None:
+                axes[0].plot(np.arange(len(curve)) + 50, curve, label=f"{variant} K={k}", lw=1)
+            at = by_k[k].get("rmse_at_step", {})
+            if at:
+                steps = sorted(at, key=int)
+                axes[1].plot([int(st) for st in steps], [at[st] for st in steps], marker="o",
+                             label=f"{variant} K={k}")
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training loss (50-step moving average, seed mean)")
+    axes[1].set_xlabel("step")
+    axes[1].set_title("held-out RMSE at the kept checkpoints")
+    axes[1].legend(fontsize=7)
+    save(fig, "compare_irm_training.png")
 
     if costs:
         fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
@@ -355,10 +390,7 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
             ax.set_xlabel("K")
             ax.set_title(metric)
         axes[0].legend(fontsize=7)
-        fig.tight_layout()
-        paths.append(out_dir / "compare_irm_costs.png")
-        fig.savefig(paths[-1], dpi=90)
-        plt.close(fig)
+        save(fig, "compare_irm_costs.png")
     if gradients:
         fig, ax = plt.subplots(figsize=(6, 3.5))
         for i, g in enumerate(gradients):
@@ -368,8 +400,5 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
         ax.set_xticks(range(len(gradients)), [f"{g['pair'][1]}\nvs {g['pair'][0]}" for g in gradients])
         ax.axhline(1.0, color="k", lw=0.8)
         ax.set_title("outer-loss gradients on the same batches")
-        fig.tight_layout()
-        paths.append(out_dir / "compare_irm_gradients.png")
-        fig.savefig(paths[-1], dpi=90)
-        plt.close(fig)
+        save(fig, "compare_irm_gradients.png")
     return paths
