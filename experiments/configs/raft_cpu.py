@@ -23,7 +23,7 @@ def get_config() -> config_dict.ConfigDict:
     c.data.flow = "raft"
     c.flow.enabled = True
     c.flow.variant = "small"
-    c.flow.synthetic_steps = 150
-    c.flow.real_steps = 100
+    c.flow.synthetic_steps = 100
+    c.flow.real_steps = 60
     c.optim.steps = 300
     return c
