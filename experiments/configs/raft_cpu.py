@@ -9,7 +9,9 @@ evaluated on the held-out frames 150-199 like the default. The evaluation's "tri
 is the RAFT-trained-here triangulation, to set against the default run's DIS row. No pretrained
 RAFT exists here; what a few CPU minutes of RAFT training give is the question.
 
-Hardware: this project's 2-core CPU. Time and what it reaches: see the README ("Which flow").
+Hardware: this project's 2-core CPU. Measured: flow stage 17 min, DRN 5 min (other jobs sharing
+the CPU for the first 19 min); its triangulation is twice as wrong as DIS's (held-out RMSE 1.651
+against 0.811): see the README ("Which flow the CPU configs use, and why").
 """
 
 from ml_collections import config_dict
