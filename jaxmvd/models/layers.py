@@ -27,9 +27,10 @@ _NHWC = ("NHWC", "HWIO", "NHWC")
 # With `tap_grad`, output pixels per image up to which the kernel gradient is taken as one
 # matrix product per kernel tap (`_tap_conv`) rather than by XLA:CPU. Measured here
 # (benchmarks/conv_grad.py): inside RAFT's scanned update block XLA's kernel gradient ran at
-# ~3 GFLOP/s at 15x20, 40x slower than its forward pass (RAFT-small's train step at 120x160:
-# 6.5 s -> 1.5 s with per-tap gradients); the DRN's convolutions go to XLA's YNNPACK fusions,
-# whose kernel gradients are fast, and there the per-tap products are slower (off by default).
+# ~3 GFLOP/s at 15x20, 40x slower than its forward pass (RAFT-small's gradient, batch 4:
+# 4.3 -> 0.8 s at 120x160, 32 -> 3.2 s at 240x320 with per-tap gradients); the DRN's
+# convolutions go to XLA's YNNPACK fusions, whose kernel gradients are fast, and there the
+# per-tap products did not pay reliably (1.09x and 0.74x in two runs): off by default.
 TAP_GRAD_MAX_PIXELS = 60 * 80
 TAP_GRAD_DEFAULT = False  # for convolutions that do not choose (tap_grad=None); read when traced
 
