@@ -46,19 +46,9 @@ def raft_step(size):
 
 def drn_step():
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from drn import inputs
+    from drn import train_step_setup
 
-    from jaxmvd.models import DRN
-    from jaxmvd.train import create_train_state, drn_optimizer, make_drn_train_step
-
-    model = DRN(irm="surrogate", iterations=5)
-    image, normals, depth, confidence = inputs((240, 320), 2)
-    gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (2, 240, 320)), jnp.float32)
-    batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": confidence, "gt_depth": gt}
-    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, confidence)
-    optimizer = drn_optimizer()
-    step = make_drn_train_step(model, optimizer, donate=False)
-    return step, (create_train_state(variables, optimizer), batch)
+    return train_step_setup("surrogate", (240, 320), 5, batch_size=2)
 
 
 def compiled_with(limit, make, force=False):

@@ -64,7 +64,9 @@ def bench_inference(irm, size, k, repeats):
     return compile_s, timed(compiled, variables, *args, repeats=repeats)
 
 
-def bench_train(irm, size, k, remat, repeats, batch_size=1):
+def train_step_setup(irm, size, k, remat=False, batch_size=1):
+    """(jitted DRN train step, (train state, batch)) on random inputs; the state is not donated,
+    so that it can be reused across repeats."""
     model = DRN(irm=irm, iterations=k, remat=remat)
     image, normals, depth, confidence = inputs(size, batch_size)
     gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (batch_size, *size)), jnp.float32)
@@ -72,8 +74,12 @@ def bench_train(irm, size, k, remat, repeats, batch_size=1):
              "gt_depth": gt}
     variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, confidence)
     optimizer = drn_optimizer()
-    state = create_train_state(variables, optimizer)
-    step = make_drn_train_step(model, optimizer, donate=False)  # state reused across repeats
+    step = make_drn_train_step(model, optimizer, donate=False)
+    return step, (create_train_state(variables, optimizer), batch)
+
+
+def bench_train(irm, size, k, remat, repeats, batch_size=1):
+    step, (state, batch) = train_step_setup(irm, size, k, remat, batch_size)
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t
