@@ -61,3 +61,30 @@ def test_train_step_lowers_loss(loss):
         losses.append(float(metrics["loss"]))
     assert all(np.isfinite(losses)) and losses[-1] < losses[0]
     assert int(state.step) == 6
+
+
+def test_joint_loss_reaches_raft_through_the_triangulation():
+    """With l_o off, the DRN loss alone gives RAFT a finite, non-zero gradient (through the
+    triangulated depth and its confidences), also when one view has zero parallax."""
+    from jaxmvd.models import DRN
+    from jaxmvd.train.joint import joint_loss_fn, joint_variables
+
+    batch, _ = _triangulation_batch()
+    # A third view at the keyframe's own pose: zero parallax everywhere.
+    batch["images"] = jnp.concatenate([batch["images"], batch["images"][:, :1]], axis=1)
+    batch["rel_poses"] = jnp.concatenate([batch["rel_poses"], jnp.eye(4)[None, None]], axis=1)
+    raft, drn = RAFT("small"), DRN(irm="grad", iterations=2, config="tiny")
+    im = batch["images"][:, 0]
+    h, w = im.shape[1:3]
+    raft_vars = raft.init(jax.random.key(0), im, im, iters=1)
+    drn_vars = drn.init(jax.random.key(1), im / 255.0, jnp.zeros((1, h, w, 3)), jnp.ones((1, h, w, 1)),
+                        jnp.ones((1, h, w, 2)))
+    v = joint_variables(raft_vars, drn_vars)
+    loss_fn = joint_loss_fn(raft, drn, iters=2, flow_weight=0.0)
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    (loss, (_, metrics)), grads = grad_fn(v["params"], v["batch_stats"], batch)
+    assert np.isfinite(float(loss)) and float(loss) == pytest.approx(float(metrics["drn_loss"]))
+    for part in ("raft", "drn"):
+        leaves = jax.tree.leaves(grads[part])
+        assert all(bool(jnp.isfinite(g).all()) for g in leaves), part
+        assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0, part

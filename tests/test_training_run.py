@@ -125,17 +125,32 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     assert (tmp_path / "figures" / "panel_embedded.png").is_file()
 
 
-def test_flow_stage_trains_raft_for_the_drn(tmp_path):
-    """RAFT trained here (synthetic GT flow, then l_o on the posed frames) feeds the DRN."""
+def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
+    """RAFT trained here (synthetic GT flow, then l_o on the posed frames) feeds the DRN; the
+    joint stage then fine-tunes both, and load_trained returns the jointly tuned pair."""
+    from jaxmvd.train.experiment import load_trained
+
     c = _settings(num_devices=1)
     c["data"].update(flow="raft", eval="")
     c["optim"]["steps"] = 2
     c["flow"] = dict(enabled=True, variant="small", synthetic_steps=1, synthetic_scenes=1, real_steps=1,
                      batch_size=2, iters=2, eval_iters=2)
+    c["joint"] = dict(enabled=True, steps=2, batch_size=2, iters=2)
     run_experiment(tmp_path, settings_from_dict(c))
-    for name in ("checkpoints_flow_synthetic", "checkpoints_flow", "checkpoints"):
+    for name in ("checkpoints_flow_synthetic", "checkpoints_flow", "checkpoints", "checkpoints_joint"):
         assert Checkpointer(tmp_path / name).latest_step() is not None, name
-    stages = {r["stage"] for r in read_metrics(tmp_path / "metrics.jsonl")}
-    assert stages == {"flow_synthetic", "flow", "drn"}
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    assert {r["stage"] for r in records} == {"flow_synthetic", "flow", "drn", "joint"}
+    joint = [r for r in records if r["stage"] == "joint"]
+    assert [r["step"] for r in joint] == [1, 2]
+    assert all(r["loss"] == pytest.approx(r["drn_loss"] + r["flow_loss"], rel=1e-5) for r in joint)
     meta = Checkpointer(tmp_path / "checkpoints").restore_meta()
     assert meta["data"]["raft"]["from_checkpoint"] and meta["data"]["flow"] == "raft"
+
+    _, drn_variables, meta, raft = load_trained(tmp_path)
+    assert meta["joint"]["steps"] == 2
+    flow_variables, _ = Checkpointer(tmp_path / "checkpoints_flow").restore_variables()
+    drn_separate = _params(tmp_path)
+    for before, after in ((flow_variables, raft.variables), (drn_separate, drn_variables)):
+        moved = jax.tree.map(lambda x, y: float(np.abs(x - y).max()), before["params"], after["params"])
+        assert max(jax.tree.leaves(moved)) > 0

@@ -39,6 +39,11 @@ def get_config() -> config_dict.ConfigDict:
     c.flow = config_dict.ConfigDict(dict(enabled=False, variant="small", init="", synthetic_steps=0,
                                          synthetic_scenes=16, real_steps=0, batch_size=4, views=2,
                                          learning_rate=4e-4, iters=6, eval_iters=12))
+    # The joint stage (RAFT and the DRN fine-tuned together through the triangulation, after
+    # both stages; needs data.flow raft or raft_flip): off. See jaxmvd.train.joint.
+    c.joint = config_dict.ConfigDict(dict(enabled=False, steps=0, batch_size=2, raft_learning_rate=2e-5,
+                                          drn_learning_rate=5e-5, flow_weight=1.0, iters=6,
+                                          evaluate_before=True))
     c.baseline_windows = (3, 5, 7, 11)  # the classical baseline's windows, chosen on training frames
     c.figures = True
     return c

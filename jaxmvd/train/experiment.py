@@ -10,7 +10,10 @@ settings made from its config. WORKDIR then holds:
 | `metrics.jsonl`             | one JSON object per step: step, stage, loss, grad_norm, L_k, time |
 | `tensorboard/`              | TensorBoard events                                                |
 | `loss_drn.png`              | the loss curve                                                    |
+| `checkpoints_flow*/`        | the flow stage's RAFT (when config.flow is on)                    |
+| `checkpoints_joint/`        | the joint stage's RAFT and DRN (when config.joint is on)           |
 | `eval.json`, `eval.md`      | held-out evaluation (`evaluate.py --json` schema) and its tables |
+| `eval_before_joint.*`       | the same of the separately trained stages (joint runs)            |
 | `panel_*.png`, `sparsification.png` | the paper-style panel per sequence and the sparsification curves |
 """
 
@@ -32,9 +35,10 @@ from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.models import DRN
 from jaxmvd.pipeline import choose_baseline, make_refiner
 from jaxmvd.train.checkpoint import Checkpointer
-from jaxmvd.train.data import DRNBatches, FrameRange, concatenate, triangulated_keyframes
+from jaxmvd.train.data import Batches, DRNBatches, FrameRange, concatenate, triangulated_keyframes
 from jaxmvd.train.drn import drn_loss_fn
-from jaxmvd.train.flow_stage import FlowSettings, flow_checkpoint, train_flow
+from jaxmvd.train.flow_stage import FlowSettings, flow_checkpoint, posed_keyframes, train_flow
+from jaxmvd.train.joint import JointSettings, joint_loss_fn, joint_optimizer, joint_variables, split_variables
 from jaxmvd.train.loop import LoopSettings, fit
 
 
@@ -82,6 +86,7 @@ class RunSettings:
     optim: OptimSettings = field(default_factory=OptimSettings)
     loop: LoopSettings = field(default_factory=lambda: LoopSettings(steps=0))
     flow: FlowSettings = field(default_factory=FlowSettings)
+    joint: JointSettings = field(default_factory=JointSettings)
     seed: int = 0
     baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
     figures: bool = True
@@ -155,6 +160,10 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     elif s.flow.enabled:
         raise ValueError(f"the flow stage trains RAFT, but config.data.flow is {d.flow!r}: "
                          "use raft or raft_flip")
+    joint = s.joint.enabled and s.joint.steps > 0
+    if joint and raft is None:
+        raise ValueError(f"the joint stage fine-tunes RAFT with the DRN, but config.data.flow is {d.flow!r}: "
+                         "use raft or raft_flip (with the flow stage or config.flow.init)")
     t0 = time.perf_counter()
     train = training_examples(d.train, d, cache_dir, progress, raft)
     timings["data_s"] = time.perf_counter() - t0
@@ -186,23 +195,61 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
                              checkpoint_dir=workdir / "checkpoints")
     timings["train_s"] = time.perf_counter() - t0
+    if joint:
+        # (A resumed run evaluated the separate stages already.)
+        if s.joint.evaluate_before and lead and d.eval and not (workdir / "eval_before_joint.json").exists():
+            t0 = time.perf_counter()
+            _evaluate_and_write(workdir, "eval_before_joint", meta, variables, d, raft, baseline, progress)
+            timings["eval_before_joint_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        variables, raft = _train_joint(workdir, s, meta, variables, raft, progress)
+        timings["joint_s"] = time.perf_counter() - t0
     if not lead or not d.eval:
         return {}
     t0 = time.perf_counter()
-    model = drn_model(meta, evaluation=True)
-    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress, raft)
+    out, summaries, results = _evaluate_and_write(workdir, "eval", meta, variables, d, raft, baseline,
+                                                  progress)
     timings["eval_s"] = time.perf_counter() - t0
-    report = format_tables(summaries, d.size, baseline)
-    print(report)
-    out = json_summary(summaries)
-    (workdir / "eval.json").write_text(json.dumps(out, indent=2) + "\n")
-    (workdir / "eval.md").write_text(report + "\n")
     (workdir / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
     if s.figures:
         for res in results:
             refinement_panel(res, workdir / f"panel_{res.name}.png")
         sparsification_plot(summaries, workdir / "sparsification.png")
     return out
+
+
+def _evaluate_and_write(workdir: Path, name: str, meta: dict, variables, d: DataSettings, raft, baseline,
+                        progress: bool):
+    """Evaluate on d.eval, print the tables and write WORKDIR/NAME.json and NAME.md."""
+    model = drn_model(meta, evaluation=True)
+    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress, raft)
+    report = format_tables(summaries, d.size, baseline)
+    print(report)
+    out = json_summary(summaries)
+    (workdir / f"{name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    (workdir / f"{name}.md").write_text(report + "\n")
+    return out, summaries, results
+
+
+def _train_joint(workdir: Path, s: RunSettings, meta: dict, drn_variables, raft, progress: bool):
+    """The joint stage (`jaxmvd.train.joint`): (DRN variables, RaftFlow) after fine-tuning both."""
+    d, j = s.data, s.joint
+    examples = posed_keyframes(d.train, size=d.size, policy=d.policy, offsets=d.offsets,
+                               num_views=d.num_views, views=None, progress=progress, desc="joint keyframes")
+    batches = Batches(examples, j.batch_size, s.seed, False, jax.process_index(), jax.process_count())
+    model = drn_model(meta, evaluation=False)
+    settings = dataclasses.replace(s.loop, steps=j.steps)
+
+    def loss_fn_for(axis_name):
+        return joint_loss_fn(raft.model.clone(axis_name=axis_name), model.clone(axis_name=axis_name),
+                             iters=j.iters, normal_source=d.normals, kind=s.optim.loss,
+                             error=s.optim.loss_error, flow_weight=j.flow_weight)
+
+    start = joint_variables(raft.variables, drn_variables)
+    variables, _ = fit("joint", loss_fn_for, joint_optimizer(j), start, batches, workdir, settings,
+                       loss_reduction="sum", meta={**meta, "joint": _to_json(j)})
+    raft_variables, drn_variables = split_variables(variables)
+    return drn_variables, dataclasses.replace(raft, variables=raft_variables, _apply={})
 
 
 def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, progress: bool = True,
@@ -224,23 +271,28 @@ def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, 
 
 def load_trained(workdir: Path, step: int | None = None):
     """(DRN for evaluation, variables, meta, RaftFlow or None) of the checkpoint `step` (default:
-    the latest) in WORKDIR/checkpoints; the RAFT is the one the DRN was trained with, if its
-    flow was RAFT's."""
-    ckpt = Checkpointer(Path(workdir) / "checkpoints")
+    the latest) in WORKDIR/checkpoints_joint when the run had a joint stage, else in
+    WORKDIR/checkpoints; the RAFT is the one the DRN was trained with, if its flow was RAFT's
+    (the joint checkpoint holds both)."""
+    joint_dir = Path(workdir) / "checkpoints_joint"
+    joint = joint_dir.is_dir() and Checkpointer(joint_dir).latest_step() is not None
+    ckpt = Checkpointer(joint_dir if joint else Path(workdir) / "checkpoints")
     variables, meta = ckpt.restore_variables(step)
     ckpt.close()
-    raft = None
     r = meta["data"].get("raft")
-    if r:
-        from jaxmvd.models import RAFT
-        from jaxmvd.models.raft import load_orbax_variables
-        from jaxmvd.pipeline import RaftFlow
+    if not r:
+        return drn_model(meta, evaluation=True), variables, meta, None
+    from jaxmvd.models import RAFT
+    from jaxmvd.models.raft import load_orbax_variables
+    from jaxmvd.pipeline import RaftFlow
 
-        if r["from_checkpoint"]:
-            flow_ckpt = Checkpointer(Path(r["weights"]))
-            raft_variables, _ = flow_ckpt.restore_variables()
-            flow_ckpt.close()
-        else:
-            raft_variables = load_orbax_variables(r["weights"], r["variant"])
-        raft = RaftFlow(RAFT(r["variant"]), raft_variables, r["eval_iters"])
+    if joint:
+        raft_variables, variables = split_variables(variables)
+    elif r["from_checkpoint"]:
+        flow_ckpt = Checkpointer(Path(r["weights"]))
+        raft_variables, _ = flow_ckpt.restore_variables()
+        flow_ckpt.close()
+    else:
+        raft_variables = load_orbax_variables(r["weights"], r["variant"])
+    raft = RaftFlow(RAFT(r["variant"]), raft_variables, r["eval_iters"])
     return drn_model(meta, evaluation=True), variables, meta, raft

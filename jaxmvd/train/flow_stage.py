@@ -57,18 +57,20 @@ def synthetic_pairs(num_scenes: int, size, seed: int, frames: int = 6, progress:
     return {k: np.stack(v).astype(np.float32) for k, v in out.items()}
 
 
-def posed_keyframes(ranges, *, size, policy, offsets, num_views, views: int, progress: bool = True) -> dict:
-    """l_o examples: images [N, views+1, H, W, 3] (keyframe first), gt_depth, K, rel_poses."""
+def posed_keyframes(ranges, *, size, policy, offsets, num_views, views: int | None, progress: bool = True,
+                    desc: str = "l_o keyframes") -> dict:
+    """Posed keyframes (l_o and joint examples): images [N, views+1, H, W, 3] (keyframe first),
+    gt_depth, K, rel_poses. views=None keeps all num_views views; else the nearest, the first
+    and the last of them, in that order (one short and one wide baseline first)."""
     out = {"images": [], "gt_depth": [], "K": [], "rel_poses": []}
     for r in ranges:
         path, default_offsets = resolve_sequence(r.sequence)
         seq = open_sequence(path)
         offsets = tuple(offsets) or default_offsets
         pairs = select_keyframes(seq.cam_to_world, r, policy, offsets, num_views, str(path))
-        for ref, all_views in tqdm(pairs, desc=f"{path.name} l_o keyframes", disable=not progress,
-                                   leave=False):
-            # The nearest and the farthest view: one short and one wide baseline.
-            chosen = [all_views[len(all_views) // 2], all_views[0], all_views[-1]][:views]
+        for ref, all_views in tqdm(pairs, desc=f"{path.name} {desc}", disable=not progress, leave=False):
+            chosen = all_views if views is None else \
+                [all_views[len(all_views) // 2], all_views[0], all_views[-1]][:views]
             sample = build_sample(seq, ref, chosen, tuple(size))
             for k in out:
                 out[k].append(sample[k])

@@ -111,6 +111,9 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
             scalars = {"loss": metrics["loss"], "grad_norm": metrics["grad_norm"], "step_time_s": toc - tic}
             for i, v in enumerate(np.ravel(metrics.get("loss_per_iteration", []))):
                 scalars[f"loss_k{i}"] = v
+            # A loss function's other scalar metrics (e.g. the joint stage's two terms).
+            scalars.update({k: v for k, v in metrics.items()
+                            if k not in ("loss", "grad_norm", "finite") and np.ndim(v) == 0})
             log.write(step + 1, scalars)
             bar.set_postfix(loss=f"{float(metrics['loss']):.4f}")
             tic = toc

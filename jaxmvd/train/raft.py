@@ -29,10 +29,9 @@ def raft_optimizer(learning_rate: float = 1e-4, total_steps: int = 100_100, weig
                        optax.adamw(schedule, eps=1e-8, weight_decay=weight_decay))
 
 
-def raft_loss_fn(model: RAFT, loss: str = "sequence", iters: int = 12, gamma: float = 0.8):
-    """RAFT's `loss_fn(params, batch_stats, batch)` for the train core (all iterations' flows)."""
-    if loss not in RAFT_LOSSES:
-        raise ValueError(f"loss must be one of {RAFT_LOSSES}, got {loss!r}")
+def apply_raft(model: RAFT, iters: int):
+    """RAFT in training mode: (params, batch_stats, image1, image2) -> (flows of every iteration
+    [M, B, H, W, 2], new batch_stats); batch_stats is {} for the variants without BatchNorm."""
 
     def run(params, batch_stats, image1, image2):
         variables = {"params": params}
@@ -43,16 +42,35 @@ def raft_loss_fn(model: RAFT, loss: str = "sequence", iters: int = 12, gamma: fl
             return flows, updates["batch_stats"]
         return model.apply(variables, image1, image2, iters=iters, train=True), batch_stats
 
-    def loss_fn(params, batch_stats, batch):
-        if loss == "sequence":
-            flows, new_stats = run(params, batch_stats, batch["image1"], batch["image2"])
-            return sequence_loss(flows, batch["flow"], batch["valid"], gamma), (new_stats, {})
-        images = batch["images"]
+    return run
+
+
+def keyframe_flows(model: RAFT, iters: int):
+    """(params, batch_stats, images [B, V+1, H, W, 3], keyframe first) -> (flows [M, B, V, H, W, 2]
+    keyframe -> each view at every iteration, new batch_stats): the B V pairs as one RAFT batch."""
+    run = apply_raft(model, iters)
+
+    def flows_of(params, batch_stats, images):
         b, n = images.shape[:2]
         ref = jnp.broadcast_to(images[:, :1], (b, n - 1) + images.shape[2:])
         flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
         flows, new_stats = run(params, batch_stats, flat(ref), flat(images[:, 1:]))
-        flows = flows.reshape((flows.shape[0], b, n - 1) + flows.shape[2:])
+        return flows.reshape((flows.shape[0], b, n - 1) + flows.shape[2:]), new_stats
+
+    return flows_of
+
+
+def raft_loss_fn(model: RAFT, loss: str = "sequence", iters: int = 12, gamma: float = 0.8):
+    """RAFT's `loss_fn(params, batch_stats, batch)` for the train core (all iterations' flows)."""
+    if loss not in RAFT_LOSSES:
+        raise ValueError(f"loss must be one of {RAFT_LOSSES}, got {loss!r}")
+    run, flows_of = apply_raft(model, iters), keyframe_flows(model, iters)
+
+    def loss_fn(params, batch_stats, batch):
+        if loss == "sequence":
+            flows, new_stats = run(params, batch_stats, batch["image1"], batch["image2"])
+            return sequence_loss(flows, batch["flow"], batch["valid"], gamma), (new_stats, {})
+        flows, new_stats = flows_of(params, batch_stats, batch["images"])
         value = triangulation_loss(flows, batch["gt_depth"], batch["K"], batch["rel_poses"], gamma)
         return value, (new_stats, {})
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from jaxmvd.train.data import FrameRange
 from jaxmvd.train.experiment import DataSettings, ModelSettings, OptimSettings, RunSettings
 from jaxmvd.train.flow_stage import FlowSettings
+from jaxmvd.train.joint import JointSettings
 from jaxmvd.train.loop import LoopSettings
 
 
@@ -22,7 +23,8 @@ def parse_ranges(spec: str) -> tuple[FrameRange, ...]:
 
 def settings_from_dict(c: dict) -> RunSettings:
     """RunSettings of a config dict with sections data, model, optim, loop (see experiments/configs)."""
-    known = {"name", "seed", "data", "model", "optim", "loop", "flow", "baseline_windows", "figures"}
+    known = {"name", "seed", "data", "model", "optim", "loop", "flow", "joint", "baseline_windows",
+             "figures"}
     unknown = set(c) - known
     if unknown:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
@@ -41,5 +43,6 @@ def settings_from_dict(c: dict) -> RunSettings:
     extra = {k: (tuple(c[k]) if k == "baseline_windows" else c[k]) for k in ("baseline_windows", "figures")
              if k in c}
     flow = FlowSettings(**c.get("flow", {}))
-    return RunSettings(DataSettings(**data), ModelSettings(**c.get("model", {})), optim, loop, flow,
+    joint = JointSettings(**c.get("joint", {}))
+    return RunSettings(DataSettings(**data), ModelSettings(**c.get("model", {})), optim, loop, flow, joint,
                        c.get("seed", 0), **extra)

@@ -1,0 +1,113 @@
+"""The joint stage: RAFT and the DRN fine-tuned together, end to end through the triangulation.
+
+    images -> RAFT flows -> triangulate (closed form, differentiable) -> DRN -> refined depth
+
+The loss is the DRN's refinement loss of the refined depth plus `flow_weight` times the paper's
+l_o of the flows (the triangulation residual at GT depth). The DRN loss alone would let RAFT
+drift to any flow whose triangulation the DRN happens to refine well; l_o keeps the flows
+matches. Gradients reach RAFT through the triangulated depth and its two confidence channels
+(residual, sqrt Hessian); the normals of the triangulated depth enter the DRN as a feature
+only (stop-gradient: their 1/|n| normalisation is undefined where the depth is flat or
+missing, and they are not a path we want to teach the flow through).
+
+Not in the reference, which trains the two stages separately (REFERENCE §5). The stage starts
+from the flow stage's RAFT and the DRN stage's weights, uses the same train core and loop as
+every stage (pmap, resume, non-finite guard), and writes WORKDIR/checkpoints_joint, whose
+variables are {"params": {"raft", "drn"}, "batch_stats": {"raft", "drn"}}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import optax
+
+from jaxmvd.geometry import triangulate
+from jaxmvd.losses import refinement_loss, triangulation_loss
+from jaxmvd.models.drn import DRN
+from jaxmvd.models.raft import RAFT
+from jaxmvd.pipeline.keyframe import DEPTH_RANGE, drn_inputs
+from jaxmvd.pipeline.normals import keyframe_normals
+from jaxmvd.train.raft import keyframe_flows, raft_optimizer
+
+PARTS = ("raft", "drn")
+
+
+@dataclass(frozen=True)
+class JointSettings:
+    enabled: bool = False
+    steps: int = 0
+    batch_size: int = 2  # keyframes per global batch (each with all data.num_views views)
+    raft_learning_rate: float = 2e-5  # peak of RAFT's one-cycle schedule (REFERENCE §5.1's optimiser)
+    drn_learning_rate: float = 5e-5  # Adam, cosine decay from this
+    flow_weight: float = 1.0  # weight of l_o beside the DRN loss
+    iters: int = 6  # RAFT iterations in the joint step (evaluation uses flow.eval_iters)
+    evaluate_before: bool = True  # also evaluate the stages before joint fine-tuning (eval_before_joint.*)
+
+
+def joint_variables(raft_variables: dict, drn_variables: dict) -> dict:
+    """One variables dict of both networks, as the train core and the checkpoint hold it."""
+    return {"params": {"raft": raft_variables["params"], "drn": drn_variables["params"]},
+            "batch_stats": {"raft": raft_variables.get("batch_stats", {}),
+                            "drn": drn_variables.get("batch_stats", {})}}
+
+
+def split_variables(variables: dict) -> tuple[dict, dict]:
+    """(RAFT variables, DRN variables) of `joint_variables`' dict."""
+    out = []
+    for part in PARTS:
+        v = {"params": variables["params"][part]}
+        stats = variables.get("batch_stats", {}).get(part, {})
+        if stats:
+            v["batch_stats"] = stats
+        out.append(v)
+    return tuple(out)
+
+
+def joint_optimizer(j: JointSettings) -> optax.GradientTransformation:
+    """RAFT: the reference's fine-tuning optimiser (AdamW, one-cycle, clipping 1.0) at a low peak;
+    the DRN: Adam with cosine decay. Each network's gradient is clipped or not on its own."""
+    drn = optax.adam(optax.cosine_decay_schedule(j.drn_learning_rate, max(j.steps, 1)))
+    raft = raft_optimizer(j.raft_learning_rate, max(j.steps, 2))
+
+    def labels(params):
+        return {part: jax.tree.map(lambda _, p=part: p, params[part]) for part in PARTS}
+
+    return optax.multi_transform({"raft": raft, "drn": drn}, labels)
+
+
+def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri_depth",
+                  kind: str = "laplace", error: str = "absolute", flow_weight: float = 1.0,
+                  gamma: float = 0.8):
+    """The joint `loss_fn(params, batch_stats, batch)` for the train core.
+
+    batch: images [B, V+1, H, W, 3] in [0, 255] (keyframe first), gt_depth [B, H, W], K [B, 3, 3],
+    rel_poses [B, V, 4, 4]. Both terms are sums over the batch normalised by H W (as the DRN
+    loss and l_o each are), so device shares are summed. Metrics: the DRN's per-iteration
+    losses L_k and the two terms (drn_loss, flow_loss).
+    """
+    if normal_source == "network":
+        raise ValueError("the joint stage takes normals of the triangulated depth, GT depth or a constant")
+    flows_of = keyframe_flows(raft, iters)
+
+    def loss_fn(params, batch_stats, batch):
+        images, gt = batch["images"], batch["gt_depth"]
+        flows, raft_stats = flows_of(params["raft"], batch_stats["raft"], images)
+        flow_loss = triangulation_loss(flows, gt, batch["K"], batch["rel_poses"], gamma)
+        tri = triangulate(flows[-1], batch["K"], batch["rel_poses"], DEPTH_RANGE)
+        normals = jax.lax.stop_gradient(
+            keyframe_normals(normal_source, images[:, 0] / 255.0, tri.depth, batch["K"], gt))
+        x = drn_inputs({"images": images}, tri, normals)
+        out, updates = drn.apply({"params": params["drn"], "batch_stats": batch_stats["drn"]}, x["image"],
+                                 x["normals"], x["tri_depth"], x["confidence"], train=True,
+                                 mutable=["batch_stats"])
+        drn_loss, per_iter = refinement_loss(out["depth"], out["log_scale"], gt, kind=kind, error=error)
+        metrics = {"loss_per_iteration": per_iter, "flow_loss": flow_loss, "drn_loss": drn_loss}
+        return drn_loss + flow_weight * flow_loss, ({"raft": raft_stats, "drn": updates["batch_stats"]},
+                                                   metrics)
+
+    return loss_fn
+
+
+__all__ = ["JointSettings", "joint_loss_fn", "joint_optimizer", "joint_variables", "split_variables"]
