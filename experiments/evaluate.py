@@ -63,7 +63,10 @@ def main() -> None:
         from jaxmvd.train.experiment import load_trained
 
         model, variables, meta, raft = load_trained(args.checkpoint)
-        refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
+        from jaxmvd.train.normals import load_normal_network
+
+        refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"],
+                               normal_network=load_normal_network(meta))
         baseline, relative = meta["baseline"], meta["optim"]["loss_error"] == "relative"
     flow = args.flow or (meta["data"]["flow"] if meta else "dis")
     if args.raft_weights is not None or (flow.startswith("raft") and raft is None):

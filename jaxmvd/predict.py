@@ -32,6 +32,7 @@ from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
 from jaxmvd.pipeline.keyframe import STEP_KEYS, make_keyframe_predictor, make_refiner
+from jaxmvd.train.normals import load_normal_network
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
 
@@ -86,17 +87,19 @@ class Predictor:
     def __init__(self, model, variables, meta: dict, raft, flow: str):
         self.meta, self.flow, self.raft = meta, flow, raft
         normal_source = meta["data"]["normals"]
+        normals = load_normal_network(meta)  # the normal net, for the "network" source
         self.relative = meta["optim"].get("loss_error") == "relative"
         if flow.startswith("raft"):
             if raft is None:
                 raise ValueError(f"flow {flow!r} needs RAFT weights: a checkpoint trained with RAFT "
                                  "flow, or --raft-weights (an orbax folder from `jaxmvd convert`)")
             self._keyframe = make_keyframe_predictor(model, variables, raft, flip=flow == "raft_flip",
-                                                     normal_source=normal_source)
+                                                     normal_source=normal_source, normal_network=normals)
             self._args = lambda s: (variables, raft.variables, s["images"], s["K"], s["rel_poses"])
             self._fn = self._keyframe.jitted
         else:
-            self._fn = make_refiner(model, variables, normal_source=normal_source).jitted
+            self._fn = make_refiner(model, variables, normal_source=normal_source,
+                                    normal_network=normals).jitted
             self._args = None
             self._variables = variables
         self._compiled = None

@@ -154,3 +154,25 @@ def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
     for before, after in ((flow_variables, raft.variables), (drn_separate, drn_variables)):
         moved = jax.tree.map(lambda x, y: float(np.abs(x - y).max()), before["params"], after["params"])
         assert max(jax.tree.leaves(moved)) > 0
+
+
+def test_normal_net_stage_feeds_the_drn(tmp_path):
+    """config.data.normals="network": the normals stage trains the normal net (checkpointed),
+    the DRN trains on its normals, and the held-out evaluation runs it again from the checkpoint."""
+    from jaxmvd.train.normals import load_normal_network
+
+    c = _settings(num_devices=1)
+    c["data"].update(normals="network", eval="embedded:40:46:2")
+    c["optim"]["steps"] = 2
+    c["normal_net"] = dict(steps=2, batch_size=2)
+    c["figures"] = False
+    out = run_experiment(tmp_path, settings_from_dict(c))
+    assert Checkpointer(tmp_path / "checkpoints_normals").latest_step() == 2
+    assert {r["stage"] for r in read_metrics(tmp_path / "metrics.jsonl")} == {"normals", "drn"}
+    meta = Checkpointer(tmp_path / "checkpoints").restore_meta()
+    model, variables = load_normal_network(meta)
+    image = np.zeros((1, 96, 128, 3), np.float32)
+    normals = np.asarray(model.apply(variables, image))
+    assert np.allclose(np.linalg.norm(normals, axis=-1), 1, atol=1e-4)
+    (row,) = out.values()
+    assert all(np.isfinite(v) for v in row["refined"].values())

@@ -44,6 +44,9 @@ def get_config() -> config_dict.ConfigDict:
     c.joint = config_dict.ConfigDict(dict(enabled=False, steps=0, batch_size=2, raft_learning_rate=2e-5,
                                           drn_learning_rate=5e-5, flow_weight=1.0, iters=6,
                                           evaluate_before=True))
+    # The normals stage (the small RGB -> normal net on GT-depth normals of the training frames),
+    # run when data.normals is "network".
+    c.normal_net = config_dict.ConfigDict(dict(steps=400, batch_size=4, learning_rate=1e-3))
     c.baseline_windows = (3, 5, 7, 11)  # the classical baseline's windows, chosen on training frames
     c.figures = True
     return c

@@ -11,6 +11,7 @@ settings made from its config. WORKDIR then holds:
 | `tensorboard/`              | TensorBoard events                                                |
 | `loss_drn.png`              | the loss curve                                                    |
 | `checkpoints_flow*/`        | the flow stage's RAFT (when config.flow is on)                    |
+| `checkpoints_normals/`      | the normal net (when config.data.normals is "network")            |
 | `checkpoints_joint/`        | the joint stage's RAFT and DRN (when config.joint is on)           |
 | `eval.json`, `eval.md`      | held-out evaluation (`evaluate.py --json` schema) and its tables |
 | `eval_before_joint.*`       | the same of the separately trained stages (joint runs)            |
@@ -40,6 +41,8 @@ from jaxmvd.train.drn import drn_loss_fn
 from jaxmvd.train.flow_stage import FlowSettings, flow_checkpoint, posed_keyframes, train_flow
 from jaxmvd.train.joint import JointSettings, joint_loss_fn, joint_optimizer, joint_variables, split_variables
 from jaxmvd.train.loop import LoopSettings, fit
+from jaxmvd.train.normals import STAGE as NORMAL_STAGE
+from jaxmvd.train.normals import NormalSettings, load_normal_network, train_normal_stage
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,7 @@ class RunSettings:
     loop: LoopSettings = field(default_factory=lambda: LoopSettings(steps=0))
     flow: FlowSettings = field(default_factory=FlowSettings)
     joint: JointSettings = field(default_factory=JointSettings)
+    normal_net: NormalSettings = field(default_factory=NormalSettings)
     seed: int = 0
     baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
     figures: bool = True
@@ -104,11 +108,12 @@ def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.grad_clip), adam) if o.grad_clip > 0 else adam
 
 
-def training_examples(ranges, d: DataSettings, cache_dir, progress, raft=None) -> dict:
+def training_examples(ranges, d: DataSettings, cache_dir, progress, raft=None, normal_network=None) -> dict:
     """The triangulated keyframes (DRN inputs and GT) of frame ranges, cached in cache_dir."""
     return concatenate([triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
                                                num_views=d.num_views, flow=d.flow, normals=d.normals,
-                                               cache_dir=cache_dir, raft=raft, progress=progress)
+                                               cache_dir=cache_dir, raft=raft, normal_network=normal_network,
+                                               progress=progress)
                         for r in ranges])
 
 
@@ -164,8 +169,14 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     if joint and raft is None:
         raise ValueError(f"the joint stage fine-tunes RAFT with the DRN, but config.data.flow is {d.flow!r}: "
                          "use raft or raft_flip (with the flow stage or config.flow.init)")
+    normal_network, normal_meta = None, None
+    if d.normals == "network":
+        t0 = time.perf_counter()
+        normal_network = train_normal_stage(workdir, s.normal_net, d.train, d.size, s.loop, s.seed, progress)
+        timings["normals_s"] = time.perf_counter() - t0
+        normal_meta = {"weights": str((workdir / f"checkpoints_{NORMAL_STAGE}").resolve())}
     t0 = time.perf_counter()
-    train = training_examples(d.train, d, cache_dir, progress, raft)
+    train = training_examples(d.train, d, cache_dir, progress, raft, normal_network)
     timings["data_s"] = time.perf_counter() - t0
     if lead:
         print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}, "
@@ -178,7 +189,8 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     baseline = {"window": choice["window"], "weighting": choice["weighting"]}
 
     meta = {"model": _to_json(s.model), "optim": _to_json(s.optim),
-            "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size), "raft": raft_meta},
+            "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size), "raft": raft_meta,
+                     "normal_net": normal_meta},
             "baseline": baseline}
     model = drn_model(meta, evaluation=False)
     x = {k: jnp.asarray(train[k][:1]) for k in ("image", "normals", "tri_depth", "confidence")}
@@ -222,7 +234,8 @@ def _evaluate_and_write(workdir: Path, name: str, meta: dict, variables, d: Data
                         progress: bool):
     """Evaluate on d.eval, print the tables and write WORKDIR/NAME.json and NAME.md."""
     model = drn_model(meta, evaluation=True)
-    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress, raft)
+    summaries, results = evaluate_ranges(model, variables, meta, d.eval, d, progress, raft,
+                                         load_normal_network(meta))
     report = format_tables(summaries, d.size, baseline)
     print(report)
     out = json_summary(summaries)
@@ -242,7 +255,8 @@ def _train_joint(workdir: Path, s: RunSettings, meta: dict, drn_variables, raft,
 
     def loss_fn_for(axis_name):
         return joint_loss_fn(raft.model.clone(axis_name=axis_name), model.clone(axis_name=axis_name),
-                             iters=j.iters, normal_source=d.normals, kind=s.optim.loss,
+                             iters=j.iters, normal_source=d.normals, normal_network=load_normal_network(meta),
+                             kind=s.optim.loss,
                              error=s.optim.loss_error, flow_weight=j.flow_weight)
 
     start = joint_variables(raft.variables, drn_variables)
@@ -253,9 +267,11 @@ def _train_joint(workdir: Path, s: RunSettings, meta: dict, drn_variables, raft,
 
 
 def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, progress: bool = True,
-                    raft=None):
-    """(summaries {name: summary}, results) of a trained DRN on frame ranges of sequences."""
-    refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
+                    raft=None, normal_network=None):
+    """(summaries {name: summary}, results) of a trained DRN on frame ranges of sequences
+    (normal_network: (model, variables) of the normal net, for the "network" normal source)."""
+    refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"],
+                           normal_network=normal_network)
     relative = meta["optim"]["loss_error"] == "relative"
     summaries, results = {}, []
     for r in ranges:

@@ -6,9 +6,9 @@ The loss is the DRN's refinement loss of the refined depth plus `flow_weight` ti
 l_o of the flows (the triangulation residual at GT depth). The DRN loss alone would let RAFT
 drift to any flow whose triangulation the DRN happens to refine well; l_o keeps the flows
 matches. Gradients reach RAFT through the triangulated depth and its two confidence channels
-(residual, sqrt Hessian); the normals of the triangulated depth enter the DRN as a feature
-only (stop-gradient: their 1/|n| normalisation is undefined where the depth is flat or
-missing, and they are not a path we want to teach the flow through).
+(residual, sqrt Hessian); the normals (of the triangulated depth, or of the normal net, held
+fixed) enter the DRN as a feature only (stop-gradient: their 1/|n| normalisation is undefined
+where the depth is flat or missing, and they are not a path we want to teach the flow through).
 
 Not in the reference, which trains the two stages separately (REFERENCE §5). The stage starts
 from the flow stage's RAFT and the DRN stage's weights, uses the same train core and loop as
@@ -77,7 +77,7 @@ def joint_optimizer(j: JointSettings) -> optax.GradientTransformation:
     return optax.multi_transform({"raft": raft, "drn": drn}, labels)
 
 
-def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri_depth",
+def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri_depth", normal_network=None,
                   kind: str = "laplace", error: str = "absolute", flow_weight: float = 1.0,
                   gamma: float = 0.8):
     """The joint `loss_fn(params, batch_stats, batch)` for the train core.
@@ -87,8 +87,6 @@ def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri
     loss and l_o each are), so device shares are summed. Metrics: the DRN's per-iteration
     losses L_k and the two terms (drn_loss, flow_loss).
     """
-    if normal_source == "network":
-        raise ValueError("the joint stage takes normals of the triangulated depth, GT depth or a constant")
     flows_of = keyframe_flows(raft, iters)
 
     def loss_fn(params, batch_stats, batch):
@@ -97,7 +95,7 @@ def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri
         flow_loss = triangulation_loss(flows, gt, batch["K"], batch["rel_poses"], gamma)
         tri = triangulate(flows[-1], batch["K"], batch["rel_poses"], DEPTH_RANGE)
         normals = jax.lax.stop_gradient(
-            keyframe_normals(normal_source, images[:, 0] / 255.0, tri.depth, batch["K"], gt))
+            keyframe_normals(normal_source, images[:, 0] / 255.0, tri.depth, batch["K"], gt, normal_network))
         x = drn_inputs({"images": images}, tri, normals)
         out, updates = drn.apply({"params": params["drn"], "batch_stats": batch_stats["drn"]}, x["image"],
                                  x["normals"], x["tri_depth"], x["confidence"], train=True,

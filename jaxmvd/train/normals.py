@@ -1,6 +1,16 @@
-"""Training the small RGB -> normal network on normals of ground-truth depth."""
+"""Training the small RGB -> normal network on normals of ground-truth depth.
+
+`train_normal_stage` is the `normals` stage of a training run (config.normal_net, used when
+config.data.normals is "network"): the same train core and loop as every stage (checkpointed
+in WORKDIR/checkpoints_normals, resumable, pmap), on every frame of the training ranges, with
+random horizontal flips. `train_normal_net` is the plain in-memory loop of
+experiments/train_normals.py.
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -8,9 +18,24 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from jaxmvd.data import open_sequence
+from jaxmvd.data.catalog import resolve_sequence
+from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import normals_from_depth
 from jaxmvd.models.normal_net import NormalNet, angular_error_deg, normal_loss
+from jaxmvd.train.checkpoint import Checkpointer
 from jaxmvd.train.core import check_finite, create_train_state, make_train_step, variables_of
+from jaxmvd.train.data import Batches
+from jaxmvd.train.loop import LoopSettings, fit
+
+STAGE = "normals"
+
+
+@dataclass(frozen=True)
+class NormalSettings:
+    steps: int = 400
+    batch_size: int = 4
+    learning_rate: float = 1e-3  # Adam, cosine decay from this
 
 
 def normal_loss_fn(model: NormalNet):
@@ -72,4 +97,53 @@ def evaluate_normals(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
             **{f"<{t}": float(100 * np.mean(err < t)) for t in (11.25, 22.5, 30.0)}}
 
 
-__all__ = ["evaluate_normals", "normal_loss_fn", "normal_targets", "train_normal_net"]
+def normal_examples(ranges, size, progress: bool = True) -> dict[str, np.ndarray]:
+    """image [N, H, W, 3] in [0, 1] and target normals (of GT depth) of every frame of the ranges."""
+    images, targets = [], []
+    for r in ranges:
+        path, _ = resolve_sequence(r.sequence)
+        seq = open_sequence(path)
+        stop = len(seq) if r.stop < 0 else min(r.stop, len(seq))
+        for i in tqdm(range(max(r.start, 0), stop, r.stride), desc=f"{Path(path).name} normal targets",
+                      disable=not progress, leave=False):
+            image, K, depth = prepare_frame(seq[i], tuple(size))
+            if depth is None:
+                raise ValueError(f"{path}: frame {i} has no depth; the normal net trains on GT-depth normals")
+            images.append(image / 255.0)
+            targets.append(normal_targets(depth, K))
+    return {"image": np.stack(images).astype(np.float32), "normals": np.stack(targets).astype(np.float32)}
+
+
+def train_normal_stage(workdir: Path, n: NormalSettings, ranges, size, loop: LoopSettings, seed: int,
+                       progress: bool = True) -> tuple[NormalNet, dict]:
+    """The normals stage of a run: (model, variables) after n.steps steps (resumed if checkpointed)."""
+    h, w = size
+    if h % 16 or w % 16:
+        raise ValueError(f"the normal net needs a size divisible by 16, got {h}x{w}")
+    examples = normal_examples(ranges, size, progress)
+    model = NormalNet()
+    init = jax.jit(lambda key: model.init(key, jnp.zeros((1, h, w, 3), jnp.float32)))
+    variables = init(jax.random.key(seed))
+    batches = Batches(examples, n.batch_size, seed, True, jax.process_index(), jax.process_count())
+    optimizer = optax.adam(optax.cosine_decay_schedule(n.learning_rate, max(n.steps, 1)))
+    settings = LoopSettings(steps=n.steps, checkpoint_every=loop.checkpoint_every,
+                            keep_checkpoints=loop.keep_checkpoints, num_devices=loop.num_devices,
+                            progress=loop.progress)
+    variables, _ = fit(STAGE, lambda axis: normal_loss_fn(model.clone(axis_name=axis)), optimizer, variables,
+                       batches, workdir, settings, loss_reduction="mean", meta={"widths": list(model.widths)})
+    return model, variables
+
+
+def load_normal_network(meta: dict) -> tuple[NormalNet, dict] | None:
+    """(model, variables) of the normal net a DRN checkpoint's meta names, or None if it has none."""
+    info = meta.get("data", {}).get("normal_net")
+    if not info:
+        return None
+    ckpt = Checkpointer(Path(info["weights"]))
+    variables, saved = ckpt.restore_variables()
+    ckpt.close()
+    return NormalNet(widths=tuple(saved["widths"])), variables
+
+
+__all__ = ["NormalSettings", "evaluate_normals", "load_normal_network", "normal_examples", "normal_loss_fn",
+           "normal_targets", "train_normal_net", "train_normal_stage"]

@@ -7,6 +7,7 @@ from jaxmvd.train.experiment import DataSettings, ModelSettings, OptimSettings, 
 from jaxmvd.train.flow_stage import FlowSettings
 from jaxmvd.train.joint import JointSettings
 from jaxmvd.train.loop import LoopSettings
+from jaxmvd.train.normals import NormalSettings
 
 
 def parse_ranges(spec: str) -> tuple[FrameRange, ...]:
@@ -23,8 +24,8 @@ def parse_ranges(spec: str) -> tuple[FrameRange, ...]:
 
 def settings_from_dict(c: dict) -> RunSettings:
     """RunSettings of a config dict with sections data, model, optim, loop (see experiments/configs)."""
-    known = {"name", "seed", "data", "model", "optim", "loop", "flow", "joint", "baseline_windows",
-             "figures"}
+    known = {"name", "seed", "data", "model", "optim", "loop", "flow", "joint", "normal_net",
+             "baseline_windows", "figures"}
     unknown = set(c) - known
     if unknown:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
@@ -32,9 +33,6 @@ def settings_from_dict(c: dict) -> RunSettings:
     data["train"], data["eval"] = parse_ranges(data["train"]), parse_ranges(data["eval"])
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
-    if data.get("normals") == "network":
-        raise ValueError("normal source 'network' needs a trained normal net, which train.py does not train "
-                         "yet (experiments/train_normals.py does); use tri_depth, constant or gt_depth")
     for key in ("size", "offsets"):
         if key in data:
             data[key] = tuple(data[key])
@@ -44,5 +42,6 @@ def settings_from_dict(c: dict) -> RunSettings:
              if k in c}
     flow = FlowSettings(**c.get("flow", {}))
     joint = JointSettings(**c.get("joint", {}))
+    normal_net = NormalSettings(**c.get("normal_net", {}))
     return RunSettings(DataSettings(**data), ModelSettings(**c.get("model", {})), optim, loop, flow, joint,
-                       c.get("seed", 0), **extra)
+                       normal_net, c.get("seed", 0), **extra)
