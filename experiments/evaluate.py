@@ -26,6 +26,9 @@ def _keyframes(text: str | None, num_frames: int, margin: int):
 
     if text is None:
         return spread_keyframes(num_frames, 12, margin)
+    if ":" in text:  # START:STOP[:STRIDE], clipped to the frames that have their fixed views
+        start, stop, *stride = (int(x) for x in text.split(":"))
+        return list(range(max(start, margin), min(stop, num_frames - margin), *stride))
     if "," in text or not text.isdigit():
         return [int(k) for k in text.split(",") if k]
     return spread_keyframes(num_frames, int(text), margin)
@@ -37,7 +40,8 @@ def main() -> None:
     parser.add_argument("sequences", nargs="+", help="sequence folders or catalogue names")
     parser.add_argument("--checkpoint", type=Path, help="a training WORKDIR (its checkpoints/)")
     parser.add_argument("--format", default="auto", choices=("auto", *FORMATS))
-    parser.add_argument("--keyframes", help="a count spread over the sequence (default 12), or 10,20,30")
+    parser.add_argument("--keyframes", help="a count spread over the sequence (default 12), a list "
+                        "10,20,30, or a range START:STOP[:STRIDE]")
     parser.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
     parser.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
     parser.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))

@@ -345,3 +345,12 @@ def test_pose_convention_and_intrinsics_overrides(dvmvs_copy, synthetic):
     np.testing.assert_allclose(open_sequence(dvmvs_copy, intrinsics=dvmvs_copy / "myK.txt")[0].K, K)
     with pytest.raises(ValueError, match="pose convention"):
         open_sequence(dvmvs_copy, pose_convention="camera_to_world")
+
+
+def test_evaluate_keyframe_argument_forms():
+    from experiments.evaluate import _keyframes
+
+    assert _keyframes("60,120", 200, 2) == [60, 120]
+    assert _keyframes("0:12:3", 200, 2) == [2, 5, 8, 11]  # clipped to frames with their views
+    assert _keyframes("190:200", 200, 2) == list(range(190, 198))
+    assert len(_keyframes("5", 200, 2)) == 5
