@@ -13,7 +13,8 @@ where the depth is flat or missing, and they are not a path we want to teach the
 Not in the reference, which trains the two stages separately (REFERENCE §5). The stage starts
 from the flow stage's RAFT and the DRN stage's weights, uses the same train core and loop as
 every stage (pmap, resume, non-finite guard), and writes WORKDIR/checkpoints_joint, whose
-variables are {"params": {"raft", "drn"}, "batch_stats": {"raft", "drn"}}.
+variables are {"params": {"raft", "drn"}, "batch_stats": {"raft", "drn"}}. Its batches are
+not flipped: mirroring a keyframe would need its views mirrored and its poses conjugated too.
 """
 
 from __future__ import annotations
