@@ -42,7 +42,7 @@ def get_config() -> config_dict.ConfigDict:
     # The joint stage (RAFT and the DRN fine-tuned together through the triangulation, after
     # both stages; needs data.flow raft or raft_flip): off. See jaxmvd.train.joint.
     c.joint = config_dict.ConfigDict(dict(enabled=False, steps=0, batch_size=2, raft_learning_rate=2e-5,
-                                          drn_learning_rate=5e-5, flow_weight=1.0, iters=6,
+                                          drn_learning_rate=5e-5, flow_weight=1.0, iters=0,
                                           evaluate_before=True))
     # The normals stage (the small RGB -> normal net on GT-depth normals of the training frames),
     # run when data.normals is "network".

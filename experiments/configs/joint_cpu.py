@@ -24,7 +24,7 @@ def get_config() -> config_dict.ConfigDict:
     c.joint.enabled = True
     c.joint.steps = 60
     c.joint.batch_size = 2
-    c.joint.raft_learning_rate = 1e-4
-    c.joint.drn_learning_rate = 1e-4
+    c.joint.raft_learning_rate = 2e-5
+    c.joint.drn_learning_rate = 2e-5
     c.loop.checkpoint_every = 20
     return c

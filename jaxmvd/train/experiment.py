@@ -255,8 +255,8 @@ def _train_joint(workdir: Path, s: RunSettings, meta: dict, drn_variables, raft,
 
     def loss_fn_for(axis_name):
         return joint_loss_fn(raft.model.clone(axis_name=axis_name), model.clone(axis_name=axis_name),
-                             iters=j.iters, normal_source=d.normals, normal_network=load_normal_network(meta),
-                             kind=s.optim.loss,
+                             iters=j.iters or raft.iters, normal_source=d.normals,
+                             normal_network=load_normal_network(meta), kind=s.optim.loss,
                              error=s.optim.loss_error, flow_weight=j.flow_weight)
 
     start = joint_variables(raft.variables, drn_variables)

@@ -43,7 +43,9 @@ class JointSettings:
     raft_learning_rate: float = 2e-5  # peak of RAFT's one-cycle schedule (REFERENCE §5.1's optimiser)
     drn_learning_rate: float = 5e-5  # Adam, cosine decay from this
     flow_weight: float = 1.0  # weight of l_o beside the DRN loss
-    iters: int = 6  # RAFT iterations in the joint step (evaluation uses flow.eval_iters)
+    # RAFT iterations in the joint step; 0: flow.eval_iters, the flows the DRN was trained on and
+    # is evaluated with (a first run at 6 against the DRN's 12 made both worse; see the README).
+    iters: int = 0
     evaluate_before: bool = True  # also evaluate the stages before joint fine-tuning (eval_before_joint.*)
 
 
