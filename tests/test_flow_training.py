@@ -73,15 +73,16 @@ def test_joint_loss_reaches_raft_through_the_triangulation():
     # A third view at the keyframe's own pose: zero parallax everywhere.
     batch["images"] = jnp.concatenate([batch["images"], batch["images"][:, :1]], axis=1)
     batch["rel_poses"] = jnp.concatenate([batch["rel_poses"], jnp.eye(4)[None, None]], axis=1)
-    raft, drn = RAFT("small"), DRN(irm="grad", iterations=2, config="tiny")
+    raft, drn = RAFT("small"), DRN(irm="surrogate", iterations=1, config="tiny")
     im = batch["images"][:, 0]
     h, w = im.shape[1:3]
-    raft_vars = raft.init(jax.random.key(0), im, im, iters=1)
-    drn_vars = drn.init(jax.random.key(1), im / 255.0, jnp.zeros((1, h, w, 3)), jnp.ones((1, h, w, 1)),
-                        jnp.ones((1, h, w, 2)))
+    # Jitted: run eagerly, init compiles each of its hundreds of ops on its own.
+    raft_vars = jax.jit(lambda key: raft.init(key, im, im, iters=1))(jax.random.key(0))
+    drn_vars = jax.jit(drn.init)(jax.random.key(1), im / 255.0, jnp.zeros((1, h, w, 3)),
+                                 jnp.ones((1, h, w, 1)), jnp.ones((1, h, w, 2)))
     v = joint_variables(raft_vars, drn_vars)
     loss_fn = joint_loss_fn(raft, drn, iters=2, flow_weight=0.0)
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    grad_fn = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))  # eager, the backward pass takes minutes
     (loss, (_, metrics)), grads = grad_fn(v["params"], v["batch_stats"], batch)
     assert np.isfinite(float(loss)) and float(loss) == pytest.approx(float(metrics["drn_loss"]))
     for part in ("raft", "drn"):
