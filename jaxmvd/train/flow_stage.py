@@ -99,9 +99,7 @@ def train_flow(workdir: Path, f: FlowSettings, train_ranges: tuple[FrameRange, .
                                                progress=progress)))
     for name, loss, steps, examples in phases:
         batches = Batches(examples(), f.batch_size, seed, False, jax.process_index(), jax.process_count())
-        settings = LoopSettings(steps=steps, checkpoint_every=loop.checkpoint_every,
-                                keep_checkpoints=loop.keep_checkpoints, num_devices=loop.num_devices,
-                                progress=loop.progress)
+        settings = loop.for_stage(steps)
         def loss_fn_for(axis, loss=loss):
             return raft_loss_fn(model.clone(axis_name=axis), loss, f.iters)
 

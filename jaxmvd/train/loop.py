@@ -46,6 +46,12 @@ class LoopSettings:
     kill_at_step: int = -1  # the process exits abruptly after this step, as if killed
     nan_at_step: int = -1  # this step's batch is made NaN
 
+    def for_stage(self, steps: int) -> LoopSettings:
+        """These settings for another stage of `steps` steps, without the fault injection."""
+        return LoopSettings(steps=steps, checkpoint_every=self.checkpoint_every,
+                            keep_checkpoints=self.keep_checkpoints, num_devices=self.num_devices,
+                            progress=self.progress)
+
 
 def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: optax.GradientTransformation,
         variables: dict, batches: Callable[[int], dict], workdir: Path, settings: LoopSettings, *,

@@ -126,9 +126,7 @@ def train_normal_stage(workdir: Path, n: NormalSettings, ranges, size, loop: Loo
     variables = init(jax.random.key(seed))
     batches = Batches(examples, n.batch_size, seed, True, jax.process_index(), jax.process_count())
     optimizer = optax.adam(optax.cosine_decay_schedule(n.learning_rate, max(n.steps, 1)))
-    settings = LoopSettings(steps=n.steps, checkpoint_every=loop.checkpoint_every,
-                            keep_checkpoints=loop.keep_checkpoints, num_devices=loop.num_devices,
-                            progress=loop.progress)
+    settings = loop.for_stage(n.steps)
     variables, _ = fit(STAGE, lambda axis: normal_loss_fn(model.clone(axis_name=axis)), optimizer, variables,
                        batches, workdir, settings, loss_reduction="mean", meta={"widths": list(model.widths)})
     return model, variables
