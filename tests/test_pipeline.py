@@ -137,3 +137,21 @@ def test_batch_order_is_a_pure_function_of_the_step():
     np.testing.assert_array_equal(out["normals"][0, ..., 0], -1.0)
     np.testing.assert_array_equal(out["tri_depth"][0, :, :, 0], batch["tri_depth"][0, :, ::-1, 0])
     np.testing.assert_array_equal(out["tri_depth"][1], batch["tri_depth"][1])
+
+
+def test_balanced_epochs_draw_every_range_equally_often():
+    groups = np.array([0] * 3 + [1] * 9)  # a short range and a long one
+    # One balanced epoch: 2 ranges x 9 = 18 draws = 3 steps of 6.
+    picks = np.concatenate([batch_indices(s, 6, 12, seed=1, groups=groups)[0] for s in range(3)])
+    counts = np.bincount(groups[picks], minlength=2)
+    assert counts.tolist() == [9, 9]
+    # The long range is visited once per epoch, the short one three times, each time reshuffled.
+    assert sorted(picks[groups[picks] == 1]) == list(range(3, 12))
+    assert np.bincount(picks[groups[picks] == 0]).tolist() == [3, 3, 3]
+    # Pure function of the step; without groups the order is the plain permutation.
+    again = np.concatenate([batch_indices(s, 6, 12, seed=1, groups=groups)[0] for s in range(3)])
+    np.testing.assert_array_equal(picks, again)
+    np.testing.assert_array_equal(batch_indices(2, 4, 10, seed=0)[0],
+                                  batch_indices(2, 4, 10, seed=0, groups=None)[0])
+    with pytest.raises(ValueError, match="group labels"):
+        batch_indices(0, 4, 10, seed=0, groups=groups)

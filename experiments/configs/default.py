@@ -25,6 +25,9 @@ def get_config() -> config_dict.ConfigDict:
         eval="embedded:150:200",
         size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
         flip=True, cache=True,
+        # none: each keyframe equally often; range: each training range equally often (epochs
+        # repeat the smaller ranges), so that a long sequence does not dominate.
+        balance="none",
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).

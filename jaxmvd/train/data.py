@@ -117,15 +117,37 @@ def concatenate(parts: list[dict]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def batch_indices(step: int, global_batch: int, num_examples: int, seed: int):
-    """(example indices [B], horizontal flips [B]) of step `step` (0-based): a pure function."""
+def epoch_order(seed: int, epoch: int, num_examples: int, groups: np.ndarray | None = None) -> np.ndarray:
+    """The example order of one epoch: a permutation of all examples, or with `groups` (one
+    label per example, e.g. its training sequence) a balanced epoch: every group drawn as often
+    as the largest one (smaller groups repeat, each repeat reshuffled), all of it shuffled."""
+    rng = np.random.default_rng([seed, int(epoch)])
+    if groups is None:
+        return rng.permutation(num_examples)
+    members = [np.flatnonzero(groups == g) for g in np.unique(groups)]
+    size = max(len(m) for m in members)
+    picks = [np.concatenate([rng.permutation(m) for _ in range(-(-size // len(m)))])[:size] for m in members]
+    return rng.permutation(np.concatenate(picks))
+
+
+def batch_indices(step: int, global_batch: int, num_examples: int, seed: int,
+                  groups: np.ndarray | None = None):
+    """(example indices [B], horizontal flips [B]) of step `step` (0-based): a pure function.
+    `groups`: balance the epochs over these example labels (`epoch_order`)."""
+    if groups is not None:
+        groups = np.asarray(groups)
+        if len(groups) != num_examples:
+            raise ValueError(f"{len(groups)} group labels for {num_examples} examples")
+        epoch_length = len(np.unique(groups)) * np.bincount(np.unique(groups, return_inverse=True)[1]).max()
+    else:
+        epoch_length = num_examples
     positions = step * global_batch + np.arange(global_batch)
-    epochs = positions // num_examples
+    epochs = positions // epoch_length
     indices = np.empty(global_batch, np.int64)
     for epoch in np.unique(epochs):
-        perm = np.random.default_rng([seed, int(epoch)]).permutation(num_examples)
+        order = epoch_order(seed, int(epoch), num_examples, groups)
         sel = epochs == epoch
-        indices[sel] = perm[positions[sel] % num_examples]
+        indices[sel] = order[positions[sel] % epoch_length]
     flips = np.random.default_rng([seed, 1 << 30, step]).random(global_batch) < 0.5
     return indices, flips
 
@@ -146,23 +168,25 @@ class Batches:
     examples' `keys`), optionally with random horizontal flips (DRN inputs only)."""
 
     def __init__(self, examples: dict, global_batch: int, seed: int, flip: bool = False,
-                 process_index: int = 0, process_count: int = 1, keys=None):
+                 process_index: int = 0, process_count: int = 1, keys=None, groups: np.ndarray | None = None):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} does not split over {process_count} processes")
         self.examples = {k: examples[k] for k in (keys or examples)}
         self.num_examples = len(next(iter(self.examples.values())))
         self.global_batch, self.seed, self.flip = global_batch, seed, flip
+        self.groups = None if groups is None else np.asarray(groups)  # balanced epochs (`epoch_order`)
         share = global_batch // process_count
         self.local = slice(process_index * share, (process_index + 1) * share)
 
     def __call__(self, step: int) -> dict:
-        indices, flips = batch_indices(step, self.global_batch, self.num_examples, self.seed)
+        indices, flips = batch_indices(step, self.global_batch, self.num_examples, self.seed, self.groups)
         indices, flips = indices[self.local], flips[self.local]
         batch = {k: v[indices] for k, v in self.examples.items()}
         return flip_horizontally(batch, flips) if self.flip else batch
 
 
 def DRNBatches(examples: dict, global_batch: int, seed: int, flip: bool = True, process_index: int = 0,
-               process_count: int = 1) -> Batches:
-    """Batches of DRN inputs (`DRN_KEYS`), flipped at random when `flip`."""
-    return Batches(examples, global_batch, seed, flip, process_index, process_count, DRN_KEYS)
+               process_count: int = 1, groups: np.ndarray | None = None) -> Batches:
+    """Batches of DRN inputs (`DRN_KEYS`), flipped at random when `flip`, epochs balanced over
+    `groups` when given."""
+    return Batches(examples, global_batch, seed, flip, process_index, process_count, DRN_KEYS, groups)

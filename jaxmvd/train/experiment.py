@@ -57,6 +57,11 @@ class DataSettings:
     normals: str = "tri_depth"
     flip: bool = True
     cache: bool = True
+    balance: str = "none"  # none: every keyframe equally often | range: every training range equally often
+
+    def __post_init__(self):
+        if self.balance not in ("none", "range"):
+            raise ValueError(f"config.data.balance={self.balance!r}; use 'none' or 'range'")
 
 
 @dataclass(frozen=True)
@@ -109,12 +114,16 @@ def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
 
 
 def training_examples(ranges, d: DataSettings, cache_dir, progress, raft=None, normal_network=None) -> dict:
-    """The triangulated keyframes (DRN inputs and GT) of frame ranges, cached in cache_dir."""
-    return concatenate([triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
-                                               num_views=d.num_views, flow=d.flow, normals=d.normals,
-                                               cache_dir=cache_dir, raft=raft, normal_network=normal_network,
-                                               progress=progress)
-                        for r in ranges])
+    """The triangulated keyframes (DRN inputs and GT) of frame ranges, cached in cache_dir;
+    "range" holds each keyframe's index into `ranges`."""
+    parts = [triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
+                                    num_views=d.num_views, flow=d.flow, normals=d.normals,
+                                    cache_dir=cache_dir, raft=raft, normal_network=normal_network,
+                                    progress=progress)
+             for r in ranges]
+    for i, part in enumerate(parts):
+        part["range"] = np.full(len(part["image"]), i)
+    return concatenate(parts)
 
 
 def _to_json(x):
@@ -197,7 +206,9 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     # Jitted: run eagerly, init would compile each of its hundreds of ops on its own.
     variables = jax.jit(model.init)(jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
                                     x["confidence"])
-    batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count())
+    groups = train["range"] if d.balance == "range" else None
+    batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count(),
+                         groups)
 
     def loss_fn_for(axis_name):
         return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error)
