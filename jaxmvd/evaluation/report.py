@@ -9,9 +9,49 @@ import numpy as np
 PANEL_LIMITS = {"depth": 5.0, "error": 2.0}  # metres, as the reference's figures (REFERENCE §6)
 
 
+def _keyframe_panels(image, normals, tri_depth, depth, sigma, gt_depth=None) -> list[tuple]:
+    """(image, title, colormap, vmax) of one keyframe's panel: RGB, normals, triangulated,
+    refined, (GT,) sigma(, |error|) — GT and error only where the keyframe has GT depth."""
+    dmax, emax = PANEL_LIMITS["depth"], PANEL_LIMITS["error"]
+    normals = np.zeros_like(image) if normals is None else np.clip(0.5 - 0.5 * normals, 0, 1)
+    has_gt = gt_depth is not None and (gt_depth > 0).any()
+    panels = [(image, "RGB", None, None), (normals, "normals", None, None),
+              (np.where(tri_depth > 0, tri_depth, np.nan), "triangulated (m)", "viridis", dmax),
+              (depth, "refined (m)", "viridis", dmax)]
+    if has_gt:
+        panels.append((np.where(gt_depth > 0, gt_depth, np.nan), "GT (m)", "viridis", dmax))
+    panels.append((sigma, "uncertainty sigma (m)", "magma", emax))
+    if has_gt:
+        error = np.where(gt_depth > 0, np.abs(depth - gt_depth), np.nan)
+        panels.append((error, "|error| (m)", "magma", emax))
+    return panels
+
+
+def _draw_row(fig, axes, panels, rgb_title: str = "RGB"):
+    for ax, (img, title, cmap, vmax) in zip(axes, panels):
+        im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)
+        ax.set_title(rgb_title if title == "RGB" else title, fontsize=9)
+        ax.axis("off")
+        if cmap:
+            fig.colorbar(im, ax=ax, fraction=0.035)
+    for ax in axes[len(panels):]:  # a row without GT has fewer panels
+        ax.axis("off")
+
+
+def _save(fig, path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return path
+
+
 def refinement_panel(res, path: Path, rows: int = 3) -> Path:
-    """The paper's qualitative panel, one keyframe per row: RGB, normals, triangulated depth,
-    refined depth, GT depth, predicted uncertainty (sigma, m) and |refined - GT| (m)."""
+    """The paper's qualitative panel, one evaluated keyframe per row: RGB, normals, triangulated
+    depth, refined depth, GT depth, predicted uncertainty (sigma, m) and |refined - GT| (m)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -20,29 +60,12 @@ def refinement_panel(res, path: Path, rows: int = 3) -> Path:
     n = len(res.keyframes)
     picks = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(rows, n))})
     fig, axes = plt.subplots(len(picks), 7, figsize=(21, 2.7 * len(picks)), squeeze=False)
-    dmax, emax = PANEL_LIMITS["depth"], PANEL_LIMITS["error"]
     for row, i in zip(axes, picks):
-        gt = res.gt_depth[i]
-        refined = res.depth[i, -1]
-        err = np.where(gt > 0, np.abs(refined - gt), np.nan)
-        normals = (np.zeros_like(res.image[i]) if res.normals is None
-                   else np.clip(0.5 - 0.5 * res.normals[i], 0, 1))
-        tri = np.where(res.tri_depth[i] > 0, res.tri_depth[i], np.nan)
-        panels = [(res.image[i], "RGB", None, None), (normals, "normals", None, None),
-                  (tri, "triangulated (m)", "viridis", dmax), (refined, "refined (m)", "viridis", dmax),
-                  (np.where(gt > 0, gt, np.nan), "GT (m)", "viridis", dmax),
-                  (res.sigma[i], "uncertainty sigma (m)", "magma", emax), (err, "|error| (m)", "magma", emax)]
-        for ax, (img, title, cmap, vmax) in zip(row, panels):
-            im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)
-            ax.set_title(f"{title}, kf {res.keyframes[i]}" if title == "RGB" else title, fontsize=9)
-            ax.axis("off")
-            if cmap:
-                fig.colorbar(im, ax=ax, fraction=0.035)
+        panels = _keyframe_panels(res.image[i], None if res.normals is None else res.normals[i],
+                                  res.tri_depth[i], res.depth[i, -1], res.sigma[i], res.gt_depth[i])
+        _draw_row(fig, row, panels, f"RGB, kf {res.keyframes[i]}")
     fig.suptitle(f"{res.name}: {res.gt_depth.shape[1]}x{res.gt_depth.shape[2]}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=70)
-    plt.close(fig)
-    return Path(path)
+    return _save(fig, path)
 
 
 def sparsification_plot(summaries: dict, path: Path) -> Path:
@@ -73,34 +96,14 @@ def sparsification_plot(summaries: dict, path: Path) -> Path:
 
 def keyframe_panel(path: Path, image, normals, tri_depth, depth, sigma, gt_depth=None,
                    title: str = "") -> Path:
-    """One keyframe as the paper's panel: RGB, normals, triangulated, refined, (GT,) sigma
-    (, |error|) — GT and error only when the sequence has depth."""
+    """One keyframe as the paper's panel (`_keyframe_panels`), e.g. for `jaxmvd predict`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    dmax, emax = PANEL_LIMITS["depth"], PANEL_LIMITS["error"]
-    panels = [(image, "RGB", None, None), (np.clip(0.5 - 0.5 * normals, 0, 1), "normals", None, None),
-              (np.where(tri_depth > 0, tri_depth, np.nan), "triangulated (m)", "viridis", dmax),
-              (depth, "refined (m)", "viridis", dmax)]
-    if gt_depth is not None and (gt_depth > 0).any():
-        panels.append((np.where(gt_depth > 0, gt_depth, np.nan), "GT (m)", "viridis", dmax))
-    panels.append((sigma, "uncertainty sigma (m)", "magma", emax))
-    if gt_depth is not None and (gt_depth > 0).any():
-        error = np.where(gt_depth > 0, np.abs(depth - gt_depth), np.nan)
-        panels.append((error, "|error| (m)", "magma", emax))
+    panels = _keyframe_panels(image, normals, tri_depth, depth, sigma, gt_depth)
     fig, axes = plt.subplots(1, len(panels), figsize=(3 * len(panels), 2.8), squeeze=False)
-    for ax, (img, name, cmap, vmax) in zip(axes[0], panels):
-        im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)
-        ax.set_title(name, fontsize=9)
-        ax.axis("off")
-        if cmap:
-            fig.colorbar(im, ax=ax, fraction=0.035)
+    _draw_row(fig, axes[0], panels)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=70)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
