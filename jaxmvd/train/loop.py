@@ -9,6 +9,7 @@ uninterrupted run would have seen.
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 from collections.abc import Callable
@@ -18,6 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import optax
+from orbax.checkpoint import multihost
 from tqdm.auto import tqdm
 
 from jaxmvd.train.checkpoint import Checkpointer
@@ -33,6 +35,7 @@ from jaxmvd.train.core import (
 from jaxmvd.train.logging import MetricsLog, loss_curve, read_metrics
 
 AXIS = "batch"
+_BARRIERS = itertools.count()  # barrier keys must be unique per process and run
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,24 @@ class LoopSettings:
         return LoopSettings(steps=steps, checkpoint_every=self.checkpoint_every,
                             keep_checkpoints=self.keep_checkpoints, num_devices=self.num_devices,
                             progress=self.progress)
+
+
+def _compile_then_meet(step_fn, state, batch, devices, name: str):
+    """Multi-host: compile the pmapped step, then wait for every process at a coordination-service
+    barrier. Gloo builds its communicator at the first collective (orbax's directory sync, then
+    the step) and gives up after a fixed 30 s, so processes whose compiles end far apart (unequal
+    load) must meet first; this barrier waits up to 30 min. Returns the compiled step, called
+    like the pmapped one (process-local inputs become the global arrays it was compiled for)."""
+    compiled = step_fn.lower(replicate(jax.device_get(state), devices), shard(batch, len(devices))).compile()
+    multihost.get_barrier_sync_fn()(key=f"jaxmvd_fit_{name}_{next(_BARRIERS)}", timeout_ms=30 * 60 * 1000)
+    shardings = compiled.input_shardings[0]
+
+    def to_global(x, sharding):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return x  # an output of the step: already global
+        return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+
+    return lambda *args: compiled(*jax.tree.map(to_global, args, tuple(shardings)))
 
 
 def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: optax.GradientTransformation,
@@ -79,6 +100,8 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
                               devices=devices if parallel and settings.num_devices else None)
 
     state = create_train_state(variables, optimizer)
+    if jax.process_count() > 1:
+        step_fn = _compile_then_meet(step_fn, state, batches(0), devices, name)
     ckpt = Checkpointer(checkpoint_dir or workdir / f"checkpoints_{name}", settings.keep_checkpoints)
     start = 0
     restored = ckpt.restore(state)
