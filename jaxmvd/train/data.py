@@ -138,7 +138,8 @@ def batch_indices(step: int, global_batch: int, num_examples: int, seed: int,
         groups = np.asarray(groups)
         if len(groups) != num_examples:
             raise ValueError(f"{len(groups)} group labels for {num_examples} examples")
-        epoch_length = len(np.unique(groups)) * np.bincount(np.unique(groups, return_inverse=True)[1]).max()
+        counts = np.unique(groups, return_counts=True)[1]
+        epoch_length = len(counts) * counts.max()  # `epoch_order`'s length
     else:
         epoch_length = num_examples
     positions = step * global_batch + np.arange(global_batch)
