@@ -145,13 +145,13 @@ def test_balanced_epochs_draw_every_range_equally_often():
     picks = np.concatenate([batch_indices(s, 6, 12, seed=1, groups=groups)[0] for s in range(3)])
     counts = np.bincount(groups[picks], minlength=2)
     assert counts.tolist() == [9, 9]
-    # The long range is visited once per epoch, the short one three times, each time reshuffled.
+    # The long range is visited once per epoch, the short one three times.
     assert sorted(picks[groups[picks] == 1]) == list(range(3, 12))
     assert np.bincount(picks[groups[picks] == 0]).tolist() == [3, 3, 3]
     # Pure function of the step; without groups the order is the plain permutation.
     again = np.concatenate([batch_indices(s, 6, 12, seed=1, groups=groups)[0] for s in range(3)])
     np.testing.assert_array_equal(picks, again)
-    np.testing.assert_array_equal(batch_indices(2, 4, 10, seed=0)[0],
-                                  batch_indices(2, 4, 10, seed=0, groups=None)[0])
+    plain = np.concatenate([batch_indices(s, 5, 10, seed=0)[0] for s in range(2)])  # one epoch
+    np.testing.assert_array_equal(plain, np.random.default_rng([0, 0]).permutation(10))
     with pytest.raises(ValueError, match="group labels"):
         batch_indices(0, 4, 10, seed=0, groups=groups)
