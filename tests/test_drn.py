@@ -245,6 +245,52 @@ def test_finite_gradients_through_five_steps_at_degenerate_depth(irm):
         assert np.abs(np.asarray(kernel)).max() > 0
 
 
+@pytest.mark.parametrize("relative", [False, True])
+def test_median_depth_scale_makes_the_network_scale_equivariant(relative):
+    """depth_scale="median": scaling the scene (depth and residual, in metres) by c scales the
+    refined depth by c at every IRM step; the log-scale shifts by log c (metres) or not at all
+    (relative error). Without it, the same network is not equivariant."""
+    image, normals, depth, conf = _inputs(2, (64, 64))
+    model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median",
+                relative_log_scale=relative)
+    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf)
+    apply = jax.jit(model.apply)
+    c = 3.7
+    # The residual is in metres, the sqrt Hessian dimensionless.
+    scaled_conf = conf * jnp.asarray([c, 1.0]).reshape(1, 1, 1, 2)
+    base = apply(variables, image, normals, depth, conf)
+    scaled = apply(variables, image, normals, c * depth, scaled_conf)
+    np.testing.assert_allclose(scaled["depth"], c * base["depth"], rtol=1e-4, atol=1e-5)
+    shift = 0.0 if relative else np.log(c)
+    np.testing.assert_allclose(scaled["log_scale"], base["log_scale"] + shift, atol=1e-4)
+    metric = DRN(irm="surrogate", iterations=2, config="tiny")
+    plain = jax.jit(metric.apply)
+    gap = np.abs(plain(variables, image, normals, c * depth, scaled_conf)["depth"]
+                 - c * plain(variables, image, normals, depth, conf)["depth"]).max()
+    assert gap > 1e-2
+
+
+def test_median_depth_scale_is_finite_without_any_triangulated_pixel():
+    """A keyframe with no triangulated depth (zero parallax) keeps metric units: finite
+    outputs and gradients (nanmedian of an empty set is NaN)."""
+    image, normals, _, conf = _inputs(1, (64, 64))
+    depth = jnp.zeros((1, 64, 64, 1), jnp.float32)
+    model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median")
+    variables = model.init(jax.random.key(0), image, normals, depth, conf)
+    np.testing.assert_array_equal(drn_lib.median_depth_scale(depth), np.ones((1, 1, 1, 1)))
+
+    def loss(params, depth):
+        out = model.apply({**variables, "params": params}, image, normals, depth, conf)
+        return jnp.sum(out["depth"]) + jnp.sum(out["log_scale"])
+
+    value, (g_params, g_depth) = jax.value_and_grad(loss, argnums=(0, 1))(variables["params"], depth)
+    assert np.isfinite(value)
+    assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(g_params))
+    assert np.all(np.isfinite(g_depth))
+    with pytest.raises(ValueError, match="depth_scale"):
+        DRN(config="tiny", depth_scale="mean").init(jax.random.key(0), image, normals, depth, conf)
+
+
 def test_grad_fo_stops_the_second_order_term():
     # Same forward pass and loss as "grad"; the gradients differ only through the inner
     # gradient's dependence on the depth decoder's parameters.

@@ -31,8 +31,11 @@ def get_config() -> config_dict.ConfigDict:
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).
+    # depth_scale: none (metric inputs, the reference) | median (inputs in units of each
+    # keyframe's median triangulated depth, outputs scaled back; see jaxmvd.models.DRN).
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
-                                          remat=False, solver_steps=4, solver_adjoint="recursive"))
+                                          remat=False, solver_steps=4, solver_adjoint="recursive",
+                                          depth_scale="none"))
     c.optim = config_dict.ConfigDict(dict(steps=600, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative"))

@@ -58,6 +58,20 @@ def lowres_triangulation(depth, confidence):
     return jax.lax.stop_gradient(jnp.concatenate([d, c], axis=-1))
 
 
+DEPTH_SCALES = ("none", "median")
+
+
+def median_depth_scale(depth):
+    """Per-sample median of the valid (> 0) triangulated depths, [B, 1, 1, 1], held constant
+    (stop_gradient): the scene scale that `DRN(depth_scale="median")` divides out."""
+    flat = depth.reshape(depth.shape[0], -1)
+    valid = flat > 0
+    median = jnp.nanmedian(jnp.where(valid, flat, jnp.nan), axis=1)
+    # No triangulated pixel (zero parallax everywhere): nanmedian is NaN; keep metric units.
+    median = jnp.where(jnp.any(valid, axis=1), median, 1.0)
+    return jax.lax.stop_gradient(median).reshape(-1, 1, 1, 1)
+
+
 class ConvBNReLU(nn.Module):
     features: int
     kernel: int = 1
@@ -108,6 +122,13 @@ class DRN(nn.Module):
     LS cost per valid pixel before and after each step, `irm_converged` [K, B] (False where the
     `solver` variant's solve ran out of steps; True for the learned variants). K = 0 for irm="none".
     With train=True pass mutable=["batch_stats"].
+
+    `depth_scale="median"` (not the reference) makes the network equivariant to the scene's
+    scale: each sample's triangulated depth and residual (both metres; sqrt Hessian is
+    dimensionless) are divided by the median triangulated depth s, the network works in those
+    units, and its depths are multiplied by s again (log-scales shifted by log s, unless
+    `relative_log_scale`, where they model |d - d*| / d*, which s does not change). A network
+    trained on one room then cannot carry that room's metric depths over to another.
     """
 
     irm: str = "surrogate"
@@ -125,6 +146,8 @@ class DRN(nn.Module):
     # the checkpointing (K = 5 peak temporaries: 294 / 302 MiB unrolled without / with remat,
     # 236 MiB rolled with remat). True = unrolled, an int n = n steps per rolled iteration.
     unroll: bool | int | None = None
+    depth_scale: str = "none"  # none (the reference: metric inputs) | median (see above)
+    relative_log_scale: bool = False  # log_scale models the relative error (no log s shift)
 
     @nn.compact
     def __call__(self, image, normals, depth, confidence, train: bool = False):
@@ -132,6 +155,12 @@ class DRN(nn.Module):
         if self.irm not in VARIANTS:
             raise ValueError(f"unknown IRM variant {self.irm!r}; expected one of {VARIANTS}")
         _check_inputs(image, normals, depth, confidence)
+        if self.depth_scale not in DEPTH_SCALES:
+            raise ValueError(f"unknown depth_scale {self.depth_scale!r}; expected one of {DEPTH_SCALES}")
+        scale = median_depth_scale(depth) if self.depth_scale == "median" else None
+        if scale is not None:
+            depth = depth / scale
+            confidence = jnp.concatenate([confidence[..., :1] / scale, confidence[..., 1:]], axis=-1)
         norm = norm_partial(self.axis_name)  # every BatchNorm syncs over axis_name under pmap
         encoders = [
             ResNetPyramid(cfg.widths, norm, name=f"resnet_{kind}")(x, train)
@@ -170,7 +199,12 @@ class DRN(nn.Module):
         split = lambda x: x.reshape((k + 1, b) + x.shape[1:])  # noqa: E731
         depths = convex_upsample(merge(ds), merge(ms), UPSAMPLE)
         log_scales = UncertaintyHead(cfg.head, name="depth_output_uncertainty")(merge(hs), image.shape[1:3])
-        return {"depth": split(depths), "log_scale": split(log_scales), "irm_cost": costs,
+        depths, log_scales = split(depths), split(log_scales)
+        if scale is not None:  # back to metres
+            depths = depths * scale[None]  # scale [B, 1, 1, 1]; outputs [K+1, B, H, W, 1]
+            if not self.relative_log_scale:
+                log_scales = log_scales + jnp.log(scale)[None]
+        return {"depth": depths, "log_scale": log_scales, "irm_cost": costs,
                 "irm_converged": converged}
 
 

@@ -34,6 +34,7 @@ import optax
 from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.models import DRN
+from jaxmvd.models.drn import DEPTH_SCALES
 from jaxmvd.pipeline import choose_baseline, make_refiner
 from jaxmvd.train.checkpoint import Checkpointer
 from jaxmvd.train.data import Batches, DRNBatches, FrameRange, concatenate, triangulated_keyframes
@@ -73,6 +74,13 @@ class ModelSettings:
     remat: bool = False
     solver_steps: int = 4  # the `solver` IRM: optimistix steps per IRM step, and its adjoint
     solver_adjoint: str = "recursive"  # recursive (unrolled) | implicit (IFT)
+    # none: metric inputs (the reference) | median: inputs in units of each keyframe's median
+    # triangulated depth, outputs scaled back (see jaxmvd.models.DRN)
+    depth_scale: str = "none"
+
+    def __post_init__(self):
+        if self.depth_scale not in DEPTH_SCALES:
+            raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
 
 
 @dataclass(frozen=True)
@@ -134,7 +142,9 @@ def drn_model(meta: dict, evaluation: bool) -> DRN:
     m = meta["model"]
     k = m["eval_iterations"] if evaluation and m["eval_iterations"] else m["iterations"]
     return DRN(irm=m["irm"], iterations=k, config=m["width"], remat=m["remat"] and not evaluation,
-               solver_steps=m.get("solver_steps", 4), solver_adjoint=m.get("solver_adjoint", "recursive"))
+               solver_steps=m.get("solver_steps", 4), solver_adjoint=m.get("solver_adjoint", "recursive"),
+               depth_scale=m.get("depth_scale", "none"),
+               relative_log_scale=meta["optim"]["loss_error"] == "relative")
 
 
 def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> dict:
