@@ -176,3 +176,12 @@ def test_normal_net_stage_feeds_the_drn(tmp_path):
     assert np.allclose(np.linalg.norm(normals, axis=-1), 1, atol=1e-4)
     (row,) = out.values()
     assert all(np.isfinite(v) for v in row["refined"].values())
+
+
+@pytest.mark.parametrize("section, key", [("model", "depth_scale"), ("data", "balance")])
+def test_config_rejects_unknown_choices(section, key):
+    """A misspelt choice in a config fails when the settings are built, naming the entry."""
+    c = smoke.get_config().to_dict()
+    c[section][key] = "mean"
+    with pytest.raises(ValueError, match=f"config.{section}.{key}"):
+        settings_from_dict(c)
