@@ -34,6 +34,18 @@ def _keyframes(text: str | None, num_frames: int, margin: int):
     return spread_keyframes(num_frames, int(text), margin)
 
 
+def _intrinsics(text: str | None):
+    """None, 'scaled', (fx, fy, cx, cy) from "fx,fy,cx,cy", or a K file's path."""
+    if text is None or text == "scaled":
+        return text
+    if "," in text:
+        values = tuple(float(x) for x in text.split(","))
+        if len(values) != 4:
+            raise SystemExit(f"error: intrinsics {text!r}: give four numbers fx,fy,cx,cy")
+        return values
+    return Path(text)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -49,13 +61,16 @@ def main() -> None:
                         help="flow source (default: the checkpoint's, else dis)")
     parser.add_argument("--raft-weights", type=Path, help="RAFT weights for --flow raft: an orbax folder")
     parser.add_argument("--raft-variant", default="large", choices=("large", "small"))
+    parser.add_argument("--intrinsics", help="the images' K for every sequence: a 3x3 K file or "
+                        "fx,fy,cx,cy at the full image size (default: the layout's or catalogue's)")
+    parser.add_argument("--depth-intrinsics", help="the depth maps' K: a file, fx,fy,cx,cy, or "
+                        "'scaled' (depth registered to colour at another size)")
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
 
-    from jaxmvd.data import open_sequence
-    from jaxmvd.data.catalog import resolve_sequence
+    from jaxmvd.data.catalog import open_named
     from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
     from jaxmvd.pipeline import make_refiner
@@ -82,16 +97,18 @@ def main() -> None:
 
         raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant))
 
+    calibration = {"intrinsics": _intrinsics(args.intrinsics),
+                   "depth_intrinsics": _intrinsics(args.depth_intrinsics)}
     summaries, results = {}, []
     for name in args.sequences:
-        path, default_offsets = resolve_sequence(name)
+        seq, default_offsets = open_named(name, args.format, **calibration)
         offsets = tuple(args.offsets) if args.offsets else default_offsets
-        seq = open_sequence(path, args.format)
         margin = max(abs(o) for o in offsets) if args.policy == "fixed" else 0
         keyframes = _keyframes(args.keyframes, len(seq), margin)
         res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
                             num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
-                            sigma_relative=relative, keyframes=keyframes, format=args.format)
+                            sigma_relative=relative, keyframes=keyframes, format=args.format,
+                            calibration=calibration)
         summaries[res.name] = summarize(res)
         results.append(res)
     views = (f"{args.views} views" if args.policy == "adaptive"

@@ -18,8 +18,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmvd.data import build_sample, open_sequence
-from jaxmvd.data.catalog import resolve_sequence, shared_data_dir
+from jaxmvd.data import build_sample
+from jaxmvd.data.catalog import open_named, shared_data_dir
 from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import normals_from_depth, select_frames
 from jaxmvd.pipeline import compute_flows, triangulate_sample
@@ -27,8 +27,7 @@ from jaxmvd.train.normals import evaluate_normals, normal_targets, train_normal_
 
 
 def load(name: str, size, stride: int):
-    path, offsets = resolve_sequence(name)
-    seq = open_sequence(path)
+    seq, offsets = open_named(name)
     split = int(0.75 * len(seq))
     train, test = [], []
     for i in range(0, len(seq), stride):

@@ -41,10 +41,8 @@ def _add_sequence_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _open(args):
-    from jaxmvd.data import open_sequence
-    from jaxmvd.data.catalog import resolve_sequence
+    from jaxmvd.data.catalog import open_named
 
-    path, default_offsets = resolve_sequence(args.sequence)
     intrinsics = args.intrinsics
     given = [getattr(args, n) for n in ("fx", "fy", "cx", "cy")]
     if any(v is not None for v in given):
@@ -53,9 +51,10 @@ def _open(args):
         if intrinsics is not None:
             raise SystemExit("error: give --intrinsics FILE or --fx --fy --cx --cy, not both")
         intrinsics = tuple(given)
-    seq = open_sequence(path, args.format, intrinsics=intrinsics, pose_convention=args.pose_convention,
-                        depth_scale=args.depth_scale, depth_intrinsics=args.depth_intrinsics)
-    return seq, default_offsets
+    # A catalogue name brings its own calibration (7-Scenes' colour K); given values replace it.
+    return open_named(args.sequence, args.format, intrinsics=intrinsics,
+                      pose_convention=args.pose_convention, depth_scale=args.depth_scale,
+                      depth_intrinsics=args.depth_intrinsics)
 
 
 def _run_check(seq, offsets, strict: bool) -> bool:

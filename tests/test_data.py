@@ -1,6 +1,7 @@
 """Readers on the real samples and on written fixtures, the sample builder, bad input."""
 
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,7 +16,9 @@ from jaxmvd.data import (
     open_sequence,
     photometric_error,
 )
+from jaxmvd.data.catalog import open_named
 from jaxmvd.geometry import select_frames
+from jaxmvd.train.data import FrameRange, triangulated_keyframes
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +65,43 @@ def test_7scenes_masks_65535():
                  if (cv2.imread(str(path), cv2.IMREAD_UNCHANGED) == 65535).any())
     depth = seq[index].depth
     assert 0 < depth.max() < 10.0  # 65535 mm would read as 65.5 m
+
+
+def test_catalogue_opens_7scenes_with_the_colour_camera():
+    """The kitchen's camera-intrinsics.txt is the depth camera's (fx 585). The colour images fit
+    the Kinect colour camera's nominal 525: GT depth then warps neighbour colours onto the
+    keyframe clearly better."""
+    path = shared_sequence("7scenes_redkitchen")
+    seq, offsets = open_named("7scenes_redkitchen")
+    assert offsets == (-6, -3, 3, 6)
+    assert seq[0].K[0, 0] == 525 and seq[0].depth_K[0, 0] == 585
+    as_file = open_sequence(path)
+    pairs = [(50, 53), (100, 105), (300, 306), (420, 425), (480, 484)]
+    ours = [photometric_error(build_sample(seq, r, [v], (240, 320))) for r, v in pairs]
+    theirs = [photometric_error(build_sample(as_file, r, [v], (240, 320))) for r, v in pairs]
+    assert np.median(ours) < 0.85 * np.median(theirs), (ours, theirs)
+    # The depth camera sees less than the colour camera: the resampled GT has an empty border.
+    gt = build_sample(seq, 50, [53], (240, 320))["gt_depth"]
+    assert not gt[:, :10].any() and not gt[:, -10:].any() and (gt[:, 40:280] > 0).mean() > 0.5
+    # Given intrinsics replace the catalogue's.
+    given, _ = open_named("7scenes_redkitchen", intrinsics=path / "camera-intrinsics.txt")
+    assert given[0].K[0, 0] == 585
+
+
+def test_triangulation_cache_is_keyed_by_calibration(tmp_path, synthetic):
+    root = synthetic.write_7scenes(tmp_path / "seq")
+    cache = tmp_path / "cache"
+    kwargs = dict(size=(48, 64), policy="fixed", offsets=(-1, 1), num_views=2, flow="gt",
+                  normals="tri_depth", cache_dir=cache, progress=False)
+    first = triangulated_keyframes(FrameRange(str(root), 0, 4), **kwargs)
+    K = synthetic.K.copy()
+    K[0, 0] *= 1.1
+    np.savetxt(root / "camera-intrinsics.txt", K)
+    second = triangulated_keyframes(FrameRange(str(root), 0, 4), **kwargs)
+    assert len(list(cache.iterdir())) == 2  # a stale triangulation is never reused
+    assert not np.allclose(first["K"], second["K"])
+    again = triangulated_keyframes(FrameRange(str(root), 0, 4), **kwargs)
+    np.testing.assert_array_equal(again["tri_depth"], second["tri_depth"])
 
 
 def test_7scenes_split_subfolders(tmp_path):
@@ -354,3 +394,13 @@ def test_evaluate_keyframe_argument_forms():
     assert _keyframes("0:12:3", 200, 2) == [2, 5, 8, 11]  # clipped to frames with their views
     assert _keyframes("190:200", 200, 2) == list(range(190, 198))
     assert len(_keyframes("5", 200, 2)) == 5
+
+
+def test_evaluate_intrinsics_argument_forms(tmp_path):
+    from experiments.evaluate import _intrinsics
+
+    assert _intrinsics(None) is None and _intrinsics("scaled") == "scaled"
+    assert _intrinsics("525,525,320,240") == (525.0, 525.0, 320.0, 240.0)
+    assert _intrinsics("K.txt") == Path("K.txt")
+    with pytest.raises(SystemExit, match="four numbers"):
+        _intrinsics("525,525,320")

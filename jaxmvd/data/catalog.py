@@ -1,9 +1,16 @@
 """Named sequences: the embedded sample and the real samples beside the project in ../shared/data.
 
-A name resolves to (folder, default neighbour offsets in file indices); anything else is taken
-as a sequence folder. The HoloLens files are already ~8 cm apart; the 7-Scenes files are every
-2nd Kinect frame (so -6 is -12 original frames, ~0.4 s). `JAXMVD_SHARED_DATA` overrides where
-the shared samples are looked for.
+A name resolves to (folder, default neighbour offsets in file indices, calibration overrides);
+anything else is taken as a sequence folder. The HoloLens files are already ~8 cm apart; the
+7-Scenes files are every 2nd Kinect frame (so -6 is -12 original frames, ~0.4 s).
+`JAXMVD_SHARED_DATA` overrides where the shared samples are looked for.
+
+7-Scenes' colour and depth come from the two Kinect v1 cameras, which 7-Scenes does not register
+to each other. The sample's camera-intrinsics.txt (fx = fy = 585) is the depth camera's, the K
+KinectFusion tracked with; the colour camera's nominal focal length is 525 px. Triangulating the
+colour images with 585 biases every depth low, so the catalogue opens the sample with the colour
+K 525 and the file's K for the depth maps, which are then resampled into the colour camera
+(`jaxmvd.data.sample.depth_to_camera`; the ~2.5 cm offset between the cameras is ignored).
 """
 
 from __future__ import annotations
@@ -12,8 +19,11 @@ import os
 from pathlib import Path
 
 from jaxmvd.data import EMBEDDED_SAMPLE
+from jaxmvd.data.sequence import Sequence
 
 DEFAULT_OFFSETS = (-2, -1, 1, 2)
+# Kinect v1 colour camera, nominal (fx, fy, cx, cy) at 640x480; see the module docstring.
+KINECT_V1_COLOR_INTRINSICS = (525.0, 525.0, 320.0, 240.0)
 
 
 def shared_data_dir() -> Path:
@@ -22,30 +32,50 @@ def shared_data_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
-def _catalog() -> dict[str, tuple[Path, tuple[int, ...]]]:
+def _catalog() -> dict[str, tuple[Path, tuple[int, ...], dict]]:
     shared = shared_data_dir()
+    kitchen = shared / "7scenes_redkitchen"
     return {
-        "embedded": (EMBEDDED_SAMPLE, (-2, -1, 1, 2)),
-        "hololens_dvmvs": (shared / "hololens_dvmvs", (-2, -1, 1, 2)),
-        "7scenes_redkitchen": (shared / "7scenes_redkitchen", (-6, -3, 3, 6)),
-        "scannet_scene0707_00": (shared / "scannet_scene0707_00", (-4, -2, 2, 4)),
+        "embedded": (EMBEDDED_SAMPLE, (-2, -1, 1, 2), {}),
+        "hololens_dvmvs": (shared / "hololens_dvmvs", (-2, -1, 1, 2), {}),
+        "7scenes_redkitchen": (kitchen, (-6, -3, 3, 6), {
+            "intrinsics": KINECT_V1_COLOR_INTRINSICS,
+            "depth_intrinsics": kitchen / "camera-intrinsics.txt"}),
+        "scannet_scene0707_00": (shared / "scannet_scene0707_00", (-4, -2, 2, 4), {}),
     }
 
 
 SEQUENCE_NAMES = tuple(_catalog())
 
 
-def resolve_sequence(name_or_path: str | os.PathLike) -> tuple[Path, tuple[int, ...]]:
-    """(folder, default offsets) of a catalogue name or a sequence folder."""
+def _resolve(name_or_path) -> tuple[Path, tuple[int, ...], dict]:
     catalog = _catalog()
     key = str(name_or_path)
     if key in catalog:
-        path, offsets = catalog[key]
+        path, offsets, calibration = catalog[key]
         if not path.is_dir():
             raise FileNotFoundError(f"sequence {key!r} is expected at {path}, which does not exist "
                                     "(set JAXMVD_SHARED_DATA to the folder holding the shared samples)")
-        return path, offsets
+        return path, offsets, calibration
     path = Path(key).expanduser()
     if not path.is_dir():
         raise FileNotFoundError(f"{key!r} is neither a sequence folder nor one of {sorted(catalog)}")
-    return path, DEFAULT_OFFSETS
+    return path, DEFAULT_OFFSETS, {}
+
+
+def resolve_sequence(name_or_path: str | os.PathLike) -> tuple[Path, tuple[int, ...]]:
+    """(folder, default offsets) of a catalogue name or a sequence folder."""
+    path, offsets, _ = _resolve(name_or_path)
+    return path, offsets
+
+
+def open_named(name_or_path: str | os.PathLike, format: str = "auto",  # noqa: A002 (open_sequence's name)
+               **overrides) -> tuple[Sequence, tuple[int, ...]]:
+    """(Sequence, default offsets) of a catalogue name or a folder, opened with the catalogue's
+    calibration overrides; `overrides` (open_sequence's keyword arguments) replace them, and an
+    override left at None keeps the catalogue's."""
+    from jaxmvd.data.readers import open_sequence
+
+    path, offsets, calibration = _resolve(name_or_path)
+    kwargs = {**calibration, **{k: v for k, v in overrides.items() if v is not None}}
+    return open_sequence(path, format, **kwargs), offsets

@@ -420,7 +420,7 @@ def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 
     if depth_scale is not None:
         kwargs["depth_scale"] = float(depth_scale)
     seq = readers[fmt](root, **kwargs)
-    if isinstance(depth_intrinsics, (str, Path)) and str(depth_intrinsics) != "scaled":
+    if depth_intrinsics is not None and str(depth_intrinsics) != "scaled":
         depth_intrinsics = load_intrinsics(depth_intrinsics)
     if K is not None or pose_convention != "cam_to_world" or depth_intrinsics is not None:
         seq = seq.with_overrides(intrinsics=K, pose_convention=pose_convention,

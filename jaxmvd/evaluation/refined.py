@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxmvd.data import build_sample, open_sequence
-from jaxmvd.data.catalog import resolve_sequence
+from jaxmvd.data import build_sample
+from jaxmvd.data.catalog import open_named
 from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics, sparsification
 from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, compute_flows, triangulate_sample
@@ -56,13 +56,15 @@ class KeyframeResults:
 
 def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str, offsets, num_views: int,
                   flow: str, baseline: dict, refiner=None, raft=None, sigma_relative: bool = False,
-                  keyframes=None, format: str = "auto", progress: bool = True) -> KeyframeResults:  # noqa: A002
+                  keyframes=None, format: str = "auto", calibration: dict | None = None,  # noqa: A002
+                  progress: bool = True) -> KeyframeResults:
     """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
     keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
-    listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"}."""
-    path, default_offsets = resolve_sequence(sequence)
+    listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"};
+    `calibration`: open_sequence overrides (intrinsics, depth_intrinsics, ...)."""
+    seq, default_offsets = open_named(sequence, format, **(calibration or {}))
+    path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
-    seq = open_sequence(path, format)
     if keyframes is None:
         frames = frames or FrameRange(str(path))
         pairs = select_keyframes(seq.cam_to_world, frames, policy, offsets, num_views, str(path))

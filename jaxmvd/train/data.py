@@ -3,8 +3,8 @@ deterministic, exactly resumable batch order.
 
 An example is one keyframe: its image, normals, triangulation (from the chosen flow source)
 and GT depth, as `jaxmvd.pipeline.drn_inputs` names them. Triangulations are cached on disk
-keyed by sequence, frames, views, size and flow source. The batch of step s is a pure function
-of (seed, s): a fresh permutation per epoch, and per-example horizontal flips, so that the
+keyed by sequence, calibration, frames, views, size and flow source. The batch of step s is a
+pure function of (seed, s): a fresh permutation per epoch, and per-example horizontal flips, so that the
 data position restored from a checkpoint is just the step, and each process of a multi-host
 run reads its own contiguous share of the global batch.
 """
@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxmvd.data import build_sample, open_sequence
-from jaxmvd.data.catalog import resolve_sequence
+from jaxmvd.data import build_sample
+from jaxmvd.data.catalog import open_named
 from jaxmvd.geometry import select_frames
 from jaxmvd.pipeline import compute_flows, keyframe_normals, triangulate_sample
 
@@ -61,6 +61,12 @@ def select_keyframes(cam_to_world: np.ndarray, frames: FrameRange, policy: str, 
     return pairs
 
 
+def _calibration(seq) -> list:
+    """The intrinsics a triangulation depends on (image K and depth K of every frame)."""
+    depth = seq.depth_intrinsics
+    return [seq.intrinsics.tolist(), depth if depth is None or isinstance(depth, str) else depth.tolist()]
+
+
 def _cache_key(**fields) -> str:
     return hashlib.sha1(json.dumps(fields, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -69,13 +75,14 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
                            normals: str, cache_dir: Path | None = None, raft=None, normal_network=None,
                            progress: bool = True) -> dict[str, np.ndarray]:
     """Examples [N, ...] of one frame range (keys `DRN_KEYS` plus K, keyframe, views)."""
-    path, default_offsets = resolve_sequence(frames.sequence)
+    seq, default_offsets = open_named(frames.sequence)
+    path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
-    seq = open_sequence(path)
     pairs = select_keyframes(seq.cam_to_world, frames, policy, offsets, num_views, str(path))
     cache = None
     if cache_dir is not None and flow in ("gt", "dis"):  # RAFT flows depend on its weights: not cached
-        key = _cache_key(path=str(Path(path).resolve()), pairs=pairs, size=tuple(size), flow=flow)
+        key = _cache_key(path=str(Path(path).resolve()), pairs=pairs, size=tuple(size), flow=flow,
+                         calibration=_calibration(seq))
         cache = Path(cache_dir) / f"tri_{Path(path).name}_{flow}_{key}.npz"
     cached = dict(np.load(cache)) if cache is not None and cache.is_file() else None
 

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxmvd.data import SyntheticSequence, build_sample, open_sequence
-from jaxmvd.data.catalog import resolve_sequence
+from jaxmvd.data import SyntheticSequence, build_sample
+from jaxmvd.data.catalog import open_named
 from jaxmvd.models import RAFT
 from jaxmvd.models.raft import load_orbax_variables
 from jaxmvd.pipeline import RaftFlow, gt_flows
@@ -64,8 +64,8 @@ def posed_keyframes(ranges, *, size, policy, offsets, num_views, views: int | No
     and the last of them, in that order (one short and one wide baseline first)."""
     out = {"images": [], "gt_depth": [], "K": [], "rel_poses": []}
     for r in ranges:
-        path, default_offsets = resolve_sequence(r.sequence)
-        seq = open_sequence(path)
+        seq, default_offsets = open_named(r.sequence)
+        path = seq.root
         offsets = tuple(offsets) or default_offsets
         pairs = select_keyframes(seq.cam_to_world, r, policy, offsets, num_views, str(path))
         for ref, all_views in tqdm(pairs, desc=f"{path.name} {desc}", disable=not progress, leave=False):

@@ -18,8 +18,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from jaxmvd.data import open_sequence
-from jaxmvd.data.catalog import resolve_sequence
+from jaxmvd.data.catalog import open_named
 from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import normals_from_depth
 from jaxmvd.models.normal_net import NormalNet, angular_error_deg, normal_loss
@@ -101,8 +100,8 @@ def normal_examples(ranges, size, progress: bool = True) -> dict[str, np.ndarray
     """image [N, H, W, 3] in [0, 1] and target normals (of GT depth) of every frame of the ranges."""
     images, targets = [], []
     for r in ranges:
-        path, _ = resolve_sequence(r.sequence)
-        seq = open_sequence(path)
+        seq, _ = open_named(r.sequence)
+        path = seq.root
         stop = len(seq) if r.stop < 0 else min(r.stop, len(seq))
         for i in tqdm(range(max(r.start, 0), stop, r.stride), desc=f"{Path(path).name} normal targets",
                       disable=not progress, leave=False):
