@@ -5,8 +5,14 @@
 Trains the `small` DRN (as `default`) on HoloLens frames 0-149 and 7-Scenes RedKitchen frames
 0-399 (each with its own offsets: HoloLens -2, -1, 1, 2; 7-Scenes -6, -3, 3, 6), evaluates on
 HoloLens 150-199 and 7-Scenes 400-499 (views inside each range: no frame is shared).
-2,500 steps of global batch 4. Sized for about 60 minutes on this project's 2-core CPU
-(1.1 s per step at 240x320); not measured yet (see the README).
+2,500 steps of global batch 4, about 55 minutes on this project's 2-core CPU with nothing else
+running (training 3,006 s, 1.1-1.3 s per step at 240x320; data 93 s, evaluation 207 s).
+
+What it reaches on the held-out ranges (7-Scenes with the colour camera's K; README, "7-Scenes
+intrinsics"): 7-Scenes RMSE 0.311 m (0.64x the DIS triangulation's), abs_rel 0.095, δ<1.25
+92.3 %; HoloLens RMSE 0.543 m (0.65x), abs_rel 0.223, but δ<1.25 61.4 % against the
+triangulation's 65.3 %. `--config.model.depth_scale=median` reverses the trade-off (HoloLens
+0.425 m, δ<1.25 75.7 %; 7-Scenes only 0.93x the triangulation's RMSE).
 """
 
 from ml_collections import config_dict
