@@ -83,6 +83,9 @@ def test_catalogue_opens_7scenes_with_the_colour_camera():
     # The depth camera sees less than the colour camera: the resampled GT has an empty border.
     gt = build_sample(seq, 50, [53], (240, 320))["gt_depth"]
     assert not gt[:, :10].any() and not gt[:, -10:].any() and (gt[:, 40:280] > 0).mean() > 0.5
+    # The same folder given by its path is the same data.
+    by_path, by_path_offsets = open_named(str(path))
+    assert by_path[0].K[0, 0] == 525 and by_path_offsets == offsets
     # Given intrinsics replace the catalogue's.
     given, _ = open_named("7scenes_redkitchen", intrinsics=path / "camera-intrinsics.txt")
     assert given[0].K[0, 0] == 585

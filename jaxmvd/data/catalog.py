@@ -1,7 +1,8 @@
 """Named sequences: the embedded sample and the real samples beside the project in ../shared/data.
 
 A name resolves to (folder, default neighbour offsets in file indices, calibration overrides);
-anything else is taken as a sequence folder. The HoloLens files are already ~8 cm apart; the
+anything else is taken as a sequence folder (a catalogue sequence's own folder keeps its
+offsets and calibration). The HoloLens files are already ~8 cm apart; the
 7-Scenes files are every 2nd Kinect frame (so -6 is -12 original frames, ~0.4 s).
 `JAXMVD_SHARED_DATA` overrides where the shared samples are looked for.
 
@@ -60,6 +61,10 @@ def _resolve(name_or_path) -> tuple[Path, tuple[int, ...], dict]:
     path = Path(key).expanduser()
     if not path.is_dir():
         raise FileNotFoundError(f"{key!r} is neither a sequence folder nor one of {sorted(catalog)}")
+    for known, offsets, calibration in catalog.values():
+        # A catalogue sequence given by its folder is the same data: same offsets and calibration.
+        if known.is_dir() and known.resolve() == path.resolve():
+            return path, offsets, calibration
     return path, DEFAULT_OFFSETS, {}
 
 
