@@ -2,9 +2,9 @@
 
 A name resolves to (folder, default neighbour offsets in file indices, calibration overrides);
 anything else is taken as a sequence folder (a catalogue sequence's own folder keeps its
-offsets and calibration). The HoloLens files are already ~8 cm apart; the
-7-Scenes files are every 2nd Kinect frame (so -6 is -12 original frames, ~0.4 s).
-`JAXMVD_SHARED_DATA` overrides where the shared samples are looked for.
+offsets and calibration). The HoloLens files are already ~8 cm apart; the 7-Scenes files are
+every 2nd Kinect frame (so -6 is -12 original frames, ~0.4 s). `JAXMVD_SHARED_DATA` overrides
+where the shared samples are looked for.
 
 7-Scenes' colour and depth come from the two Kinect v1 cameras, which 7-Scenes does not register
 to each other. The sample's camera-intrinsics.txt (fx = fy = 585) is the depth camera's, the K
@@ -50,6 +50,7 @@ SEQUENCE_NAMES = tuple(_catalog())
 
 
 def _resolve(name_or_path) -> tuple[Path, tuple[int, ...], dict]:
+    """(folder, default offsets, calibration overrides) of a catalogue name or a folder."""
     catalog = _catalog()
     key = str(name_or_path)
     if key in catalog:
@@ -66,12 +67,6 @@ def _resolve(name_or_path) -> tuple[Path, tuple[int, ...], dict]:
         if known.is_dir() and known.resolve() == path.resolve():
             return path, offsets, calibration
     return path, DEFAULT_OFFSETS, {}
-
-
-def resolve_sequence(name_or_path: str | os.PathLike) -> tuple[Path, tuple[int, ...]]:
-    """(folder, default offsets) of a catalogue name or a sequence folder."""
-    path, offsets, _ = _resolve(name_or_path)
-    return path, offsets
 
 
 def open_named(name_or_path: str | os.PathLike, format: str = "auto",  # noqa: A002 (open_sequence's name)

@@ -4,9 +4,9 @@ deterministic, exactly resumable batch order.
 An example is one keyframe: its image, normals, triangulation (from the chosen flow source)
 and GT depth, as `jaxmvd.pipeline.drn_inputs` names them. Triangulations are cached on disk
 keyed by sequence, calibration, frames, views, size and flow source. The batch of step s is a
-pure function of (seed, s): a fresh permutation per epoch, and per-example horizontal flips, so that the
-data position restored from a checkpoint is just the step, and each process of a multi-host
-run reads its own contiguous share of the global batch.
+pure function of (seed, s): a fresh permutation per epoch, and per-example horizontal flips, so
+that the data position restored from a checkpoint is just the step, and each process of a
+multi-host run reads its own contiguous share of the global batch.
 """
 
 from __future__ import annotations
