@@ -399,7 +399,7 @@ def test_evaluate_keyframe_argument_forms():
     assert len(_keyframes("5", 200, 2)) == 5
 
 
-def test_evaluate_intrinsics_argument_forms(tmp_path):
+def test_evaluate_intrinsics_argument_forms():
     from experiments.evaluate import _intrinsics
 
     assert _intrinsics(None) is None and _intrinsics("scaled") == "scaled"
