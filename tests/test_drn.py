@@ -291,6 +291,48 @@ def test_median_depth_scale_is_finite_without_any_triangulated_pixel():
         DRN(config="tiny", depth_scale="mean").init(jax.random.key(0), image, normals, depth, conf)
 
 
+def test_median_global_depth_scale_learns_one_scale_per_keyframe():
+    """depth_scale="median_global" starts as "median" (zero-initialised correction), then a
+    change of its head's last layer rescales each keyframe's depth map as a whole: every IRM
+    step, every pixel by the same factor exp(log_correction), bounded, and the head gets a
+    gradient. Finite without any triangulated pixel too."""
+    image, normals, depth, conf = _inputs(2, (64, 64))
+    model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median_global")
+    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf)
+    apply = jax.jit(model.apply)
+    base = apply(variables, image, normals, depth, conf)
+    median = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median")
+    params = {k: v for k, v in variables["params"].items() if k != "global_scale"}
+    plain = median.apply({**variables, "params": params}, image, normals, depth, conf)
+    np.testing.assert_allclose(base["depth"], plain["depth"], rtol=1e-6)
+    np.testing.assert_array_equal(base["log_correction"], np.zeros(2))
+
+    head = variables["params"]["global_scale"]
+    pushed = jax.tree_util.tree_map(lambda x: x, variables)
+    pushed["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.full((1,), 0.4)}}
+    out = apply(pushed, image, normals, depth, conf)
+    c = np.exp(np.asarray(out["log_correction"]))
+    assert np.all(c > 1.3) and np.all(c < np.exp(drn_lib.MAX_LOG_CORRECTION))
+    np.testing.assert_allclose(out["depth"], base["depth"] * c.reshape(1, 2, 1, 1, 1), rtol=1e-5)
+    np.testing.assert_allclose(out["log_scale"], base["log_scale"] + np.log(c).reshape(1, 2, 1, 1, 1),
+                               atol=1e-5)
+    huge = jax.tree_util.tree_map(lambda x: x, variables)
+    huge["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.full((1,), 1e6)}}
+    np.testing.assert_allclose(apply(huge, image, normals, depth, conf)["log_correction"],
+                               drn_lib.MAX_LOG_CORRECTION, rtol=1e-6)
+
+    def loss(params, depth):
+        out = model.apply({**variables, "params": params}, image, normals, depth, conf)
+        return jnp.mean(jnp.abs(out["depth"] - 2.0)) + jnp.mean(out["log_scale"])
+
+    grads = jax.grad(loss)(variables["params"], depth)
+    assert np.abs(np.asarray(grads["global_scale"]["dense2"]["kernel"])).max() > 0
+    zero = jnp.zeros_like(depth)
+    g_params, g_depth = jax.grad(loss, argnums=(0, 1))(variables["params"], zero)
+    assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(g_params))
+    assert np.all(np.isfinite(g_depth))
+
+
 def test_grad_fo_stops_the_second_order_term():
     # Same forward pass and loss as "grad"; the gradients differ only through the inner
     # gradient's dependence on the depth decoder's parameters.

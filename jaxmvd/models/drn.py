@@ -58,7 +58,11 @@ def lowres_triangulation(depth, confidence):
     return jax.lax.stop_gradient(jnp.concatenate([d, c], axis=-1))
 
 
-DEPTH_SCALES = ("none", "median")
+DEPTH_SCALES = ("none", "median", "median_global")
+# Bound of the learned per-keyframe log-scale correction (depth_scale="median_global"): x4.5
+# either way covers the worst measured triangulation/GT median ratio (0.32) with room to spare
+# and keeps exp() far from overflow.
+MAX_LOG_CORRECTION = 1.5
 
 
 def median_depth_scale(depth):
@@ -129,6 +133,14 @@ class DRN(nn.Module):
     units, and its depths are multiplied by s again (log-scales shifted by log s, unless
     `relative_log_scale`, where they model |d - d*| / d*, which s does not change). A network
     trained on one room then cannot carry that room's metric depths over to another.
+
+    `depth_scale="median_global"` (not the reference) keeps those per-pixel units but lets one
+    learned scalar per keyframe correct the scale: a small head on the pooled coarsest features
+    of all three encoders and log s predicts log c (zero at initialisation, bounded by
+    MAX_LOG_CORRECTION), and the outputs are multiplied by s * c. It is for triangulations whose
+    median is itself wrong (near-pure rotation: the triangulated median can be a third of the
+    true one), where a median-scaled network can only reshape the depth map, not rescale it.
+    `outputs["log_correction"]` [B] holds log c.
     """
 
     irm: str = "surrogate"
@@ -157,7 +169,7 @@ class DRN(nn.Module):
         _check_inputs(image, normals, depth, confidence)
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"unknown depth_scale {self.depth_scale!r}; expected one of {DEPTH_SCALES}")
-        scale = median_depth_scale(depth) if self.depth_scale == "median" else None
+        scale = median_depth_scale(depth) if self.depth_scale != "none" else None
         if scale is not None:
             depth = depth / scale
             confidence = jnp.concatenate([confidence[..., :1] / scale, confidence[..., 1:]], axis=-1)
@@ -168,6 +180,9 @@ class DRN(nn.Module):
                             ("depth", jnp.concatenate([depth, confidence], axis=-1)))
         ]
         levels = [jnp.concatenate(feats, axis=-1) for feats in zip(*encoders)]  # (rgb, normal, depth)
+        correction = jnp.zeros((image.shape[0],), levels[-1].dtype)
+        if self.depth_scale == "median_global":
+            correction = GlobalScaleHead(cfg.head, name="global_scale")(levels[-1], jnp.log(scale))
         sizes = [x.shape[1:3] for x in levels]
         h0 = sum(FusionBranch(i, cfg.hidden, norm, name=f"feature{i}_upsampling")(x, sizes, train)
                  for i, x in enumerate(levels, 1))
@@ -201,11 +216,12 @@ class DRN(nn.Module):
         log_scales = UncertaintyHead(cfg.head, name="depth_output_uncertainty")(merge(hs), image.shape[1:3])
         depths, log_scales = split(depths), split(log_scales)
         if scale is not None:  # back to metres
+            scale = scale * jnp.exp(correction).reshape(-1, 1, 1, 1)
             depths = depths * scale[None]  # scale [B, 1, 1, 1]; outputs [K+1, B, H, W, 1]
             if not self.relative_log_scale:
                 log_scales = log_scales + jnp.log(scale)[None]
         return {"depth": depths, "log_scale": log_scales, "irm_cost": costs,
-                "irm_converged": converged}
+                "irm_converged": converged, "log_correction": correction}
 
 
 def _scan_unroll(unroll: bool | int | None, remat: bool) -> int:
@@ -215,6 +231,21 @@ def _scan_unroll(unroll: bool | int | None, remat: bool) -> int:
     if unroll is True:
         return 0
     return 1 if unroll is False else max(int(unroll), 1)
+
+
+class GlobalScaleHead(nn.Module):
+    """log c of `depth_scale="median_global"`, [B]: mean-pooled features and log s through a
+    two-layer MLP whose last layer starts at zero (the network starts as `median`)."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, features, log_median):
+        x = jnp.concatenate([jnp.mean(features, axis=(1, 2)), log_median.reshape(-1, 1)], axis=-1)
+        x = nn.relu(nn.Dense(self.hidden, name="dense1")(x))
+        x = nn.Dense(1, kernel_init=nn.initializers.zeros, name="dense2")(x)[:, 0]
+        # Bounded (tanh) so that an untrained or diverging head cannot send exp() to 0 or inf.
+        return MAX_LOG_CORRECTION * jnp.tanh(x / MAX_LOG_CORRECTION)
 
 
 class UncertaintyHead(nn.Module):
