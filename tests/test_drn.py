@@ -333,6 +333,27 @@ def test_median_global_depth_scale_learns_one_scale_per_keyframe():
     assert np.all(np.isfinite(g_depth))
 
 
+def test_global_log_scale_offsets_every_pixel_of_a_keyframe():
+    """global_log_scale: the global head's second output shifts every pixel's log-scale of its
+    keyframe, at every IRM step, and leaves the depths alone; it needs median_global."""
+    image, normals, depth, conf = _inputs(2, (64, 64))
+    model = DRN(irm="surrogate", iterations=1, config="tiny", depth_scale="median_global",
+                global_log_scale=True)
+    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf)
+    apply = jax.jit(model.apply)
+    base = apply(variables, image, normals, depth, conf)
+    head = variables["params"]["global_scale"]
+    shifted = jax.tree_util.tree_map(lambda x: x, variables)
+    shifted["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.asarray([0.0, 0.5])}}
+    out = apply(shifted, image, normals, depth, conf)
+    offset = drn_lib.MAX_LOG_CORRECTION * np.tanh(0.5 / drn_lib.MAX_LOG_CORRECTION)
+    np.testing.assert_allclose(out["depth"], base["depth"], rtol=1e-6)
+    np.testing.assert_allclose(out["log_scale"], base["log_scale"] + offset, atol=1e-5)
+    with pytest.raises(ValueError, match="global_log_scale"):
+        DRN(config="tiny", depth_scale="median", global_log_scale=True).init(
+            jax.random.key(0), image, normals, depth, conf)
+
+
 def test_grad_fo_stops_the_second_order_term():
     # Same forward pass and loss as "grad"; the gradients differ only through the inner
     # gradient's dependence on the depth decoder's parameters.

@@ -32,10 +32,12 @@ def get_config() -> config_dict.ConfigDict:
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).
     # depth_scale: none (metric inputs, the reference) | median (inputs in units of each
-    # keyframe's median triangulated depth, outputs scaled back; see jaxmvd.models.DRN).
+    # keyframe's median triangulated depth, outputs scaled back) | median_global (median, plus one
+    # learned scale correction per keyframe); global_log_scale: with median_global, also one
+    # learned log-scale (uncertainty) offset per keyframe. See jaxmvd.models.DRN.
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
-                                          depth_scale="none"))
+                                          depth_scale="none", global_log_scale=False))
     c.optim = config_dict.ConfigDict(dict(steps=600, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative"))

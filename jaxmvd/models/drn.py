@@ -140,7 +140,10 @@ class DRN(nn.Module):
     MAX_LOG_CORRECTION), and the outputs are multiplied by s * c. It is for triangulations whose
     median is itself wrong (near-pure rotation: the triangulated median can be a third of the
     true one), where a median-scaled network can only reshape the depth map, not rescale it.
-    `outputs["log_correction"]` [B] holds log c.
+    `outputs["log_correction"]` [B] holds log c. With `global_log_scale` the same head also
+    predicts one log-scale offset per keyframe, added to every pixel's log-scale: a keyframe
+    whose scale is in doubt is uncertain as a whole, which a per-pixel head with a local view
+    cannot tell.
     """
 
     irm: str = "surrogate"
@@ -160,6 +163,7 @@ class DRN(nn.Module):
     unroll: bool | int | None = None
     depth_scale: str = "none"  # none (the reference: metric inputs) | median (see above)
     relative_log_scale: bool = False  # log_scale models the relative error (no log s shift)
+    global_log_scale: bool = False  # median_global only: also a per-keyframe log-scale offset
 
     @nn.compact
     def __call__(self, image, normals, depth, confidence, train: bool = False):
@@ -180,9 +184,13 @@ class DRN(nn.Module):
                             ("depth", jnp.concatenate([depth, confidence], axis=-1)))
         ]
         levels = [jnp.concatenate(feats, axis=-1) for feats in zip(*encoders)]  # (rgb, normal, depth)
-        correction = jnp.zeros((image.shape[0],), levels[-1].dtype)
+        correction = offset = jnp.zeros((image.shape[0],), levels[-1].dtype)
+        if self.global_log_scale and self.depth_scale != "median_global":
+            raise ValueError("global_log_scale needs depth_scale='median_global'")
         if self.depth_scale == "median_global":
-            correction = GlobalScaleHead(cfg.head, name="global_scale")(levels[-1], jnp.log(scale))
+            head = GlobalScaleHead(cfg.head, 1 + self.global_log_scale, name="global_scale")
+            correction, *rest = head(levels[-1], jnp.log(scale))
+            offset = rest[0] if rest else offset
         sizes = [x.shape[1:3] for x in levels]
         h0 = sum(FusionBranch(i, cfg.hidden, norm, name=f"feature{i}_upsampling")(x, sizes, train)
                  for i, x in enumerate(levels, 1))
@@ -215,6 +223,7 @@ class DRN(nn.Module):
         depths = convex_upsample(merge(ds), merge(ms), UPSAMPLE)
         log_scales = UncertaintyHead(cfg.head, name="depth_output_uncertainty")(merge(hs), image.shape[1:3])
         depths, log_scales = split(depths), split(log_scales)
+        log_scales = log_scales + offset.reshape(1, -1, 1, 1, 1)
         if scale is not None:  # back to metres
             scale = scale * jnp.exp(correction).reshape(-1, 1, 1, 1)
             depths = depths * scale[None]  # scale [B, 1, 1, 1]; outputs [K+1, B, H, W, 1]
@@ -234,18 +243,20 @@ def _scan_unroll(unroll: bool | int | None, remat: bool) -> int:
 
 
 class GlobalScaleHead(nn.Module):
-    """log c of `depth_scale="median_global"`, [B]: mean-pooled features and log s through a
-    two-layer MLP whose last layer starts at zero (the network starts as `median`)."""
+    """log c of `depth_scale="median_global"` (and the log-scale offset, outputs=2), each [B]:
+    mean-pooled features and log s through a two-layer MLP whose last layer starts at zero (the
+    network starts as `median`)."""
 
     hidden: int
+    outputs: int = 1
 
     @nn.compact
     def __call__(self, features, log_median):
         x = jnp.concatenate([jnp.mean(features, axis=(1, 2)), log_median.reshape(-1, 1)], axis=-1)
         x = nn.relu(nn.Dense(self.hidden, name="dense1")(x))
-        x = nn.Dense(1, kernel_init=nn.initializers.zeros, name="dense2")(x)[:, 0]
+        x = nn.Dense(self.outputs, kernel_init=nn.initializers.zeros, name="dense2")(x)
         # Bounded (tanh) so that an untrained or diverging head cannot send exp() to 0 or inf.
-        return MAX_LOG_CORRECTION * jnp.tanh(x / MAX_LOG_CORRECTION)
+        return tuple(MAX_LOG_CORRECTION * jnp.tanh(x.T / MAX_LOG_CORRECTION))
 
 
 class UncertaintyHead(nn.Module):

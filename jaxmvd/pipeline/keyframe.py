@@ -61,7 +61,8 @@ def _refine_fn(model, normal_source: str, normal_network):
         out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
         return {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
                 "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
-                "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"]}
+                "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"],
+                "log_correction": out["log_correction"]}
 
     return refine
 
@@ -104,7 +105,8 @@ def make_refiner(model, variables, normal_source: str = "tri_depth", normal_netw
     K [B, 3, 3], rel_poses [B, V, 4, 4], gt_depth [B, H, W] (only for the oracle normal source
     "gt_depth")) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
     normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
-    refined output), irm_cost [K, B, 2], irm_converged [K, B].
+    refined output), irm_cost [K, B, 2], irm_converged [K, B], log_correction [B] (the learned
+    per-keyframe log-scale of `depth_scale="median_global"`; zero otherwise).
     """
 
     refine = jax.jit(_refine_fn(model, normal_source, normal_network))

@@ -75,12 +75,16 @@ class ModelSettings:
     solver_steps: int = 4  # the `solver` IRM: optimistix steps per IRM step, and its adjoint
     solver_adjoint: str = "recursive"  # recursive (unrolled) | implicit (IFT)
     # none: metric inputs (the reference) | median: inputs in units of each keyframe's median
-    # triangulated depth, outputs scaled back (see jaxmvd.models.DRN)
+    # triangulated depth, outputs scaled back | median_global: median plus one learned scale
+    # correction per keyframe (see jaxmvd.models.DRN)
     depth_scale: str = "none"
+    global_log_scale: bool = False  # median_global: also one learned log-scale offset per keyframe
 
     def __post_init__(self):
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
+        if self.global_log_scale and self.depth_scale != "median_global":
+            raise ValueError("config.model.global_log_scale=True needs config.model.depth_scale=median_global")
 
 
 @dataclass(frozen=True)
@@ -143,7 +147,7 @@ def drn_model(meta: dict, evaluation: bool) -> DRN:
     k = m["eval_iterations"] if evaluation and m["eval_iterations"] else m["iterations"]
     return DRN(irm=m["irm"], iterations=k, config=m["width"], remat=m["remat"] and not evaluation,
                solver_steps=m.get("solver_steps", 4), solver_adjoint=m.get("solver_adjoint", "recursive"),
-               depth_scale=m.get("depth_scale", "none"),
+               depth_scale=m.get("depth_scale", "none"), global_log_scale=m.get("global_log_scale", False),
                relative_log_scale=meta["optim"]["loss_error"] == "relative")
 
 
