@@ -12,7 +12,9 @@ What it reaches on the held-out ranges (7-Scenes with the colour camera's K; REA
 intrinsics"): 7-Scenes RMSE 0.311 m (0.64x the DIS triangulation's), abs_rel 0.095, δ<1.25
 92.3 %; HoloLens RMSE 0.543 m (0.65x), abs_rel 0.223, but δ<1.25 61.4 % against the
 triangulation's 65.3 %. `--config.model.depth_scale=median` reverses the trade-off (HoloLens
-0.425 m, δ<1.25 75.7 %; 7-Scenes only 0.93x the triangulation's RMSE).
+0.425 m, δ<1.25 75.7 %; 7-Scenes only 0.93x the triangulation's RMSE);
+`--config.model.depth_scale=median_global` (one learned scale correction per keyframe on top)
+reaches HoloLens 0.457 m / 72.0 % and 7-Scenes 0.90x: its corrections do not generalise.
 """
 
 from ml_collections import config_dict
