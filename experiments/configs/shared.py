@@ -14,7 +14,9 @@ intrinsics"): 7-Scenes RMSE 0.311 m (0.64x the DIS triangulation's), abs_rel 0.0
 triangulation's 65.3 %. `--config.model.depth_scale=median` reverses the trade-off (HoloLens
 0.425 m, δ<1.25 75.7 %; 7-Scenes only 0.93x the triangulation's RMSE);
 `--config.model.depth_scale=median_global` (one learned scale correction per keyframe on top)
-reaches HoloLens 0.457 m / 72.0 % and 7-Scenes 0.90x: its corrections do not generalise.
+reaches HoloLens 0.457 m / 72.0 % and 7-Scenes 0.90x: its corrections do not generalise. With
+`--config.model.global_log_scale=True` too: HoloLens 0.440 m / 75.8 %, 7-Scenes 0.89x, and sigma
+earns 31 % / 29 % of the oracle's gain at 90 % kept (target 50 %).
 """
 
 from ml_collections import config_dict
