@@ -283,7 +283,7 @@ def test_median_depth_scale_is_finite_without_any_triangulated_pixel():
         out = model.apply({**variables, "params": params}, image, normals, depth, conf)
         return jnp.sum(out["depth"]) + jnp.sum(out["log_scale"])
 
-    value, (g_params, g_depth) = jax.value_and_grad(loss, argnums=(0, 1))(variables["params"], depth)
+    value, (g_params, g_depth) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(variables["params"], depth)
     assert np.isfinite(value)
     assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(g_params))
     assert np.all(np.isfinite(g_depth))
@@ -325,10 +325,10 @@ def test_median_global_depth_scale_learns_one_scale_per_keyframe():
         out = model.apply({**variables, "params": params}, image, normals, depth, conf)
         return jnp.mean(jnp.abs(out["depth"] - 2.0)) + jnp.mean(out["log_scale"])
 
-    grads = jax.grad(loss)(variables["params"], depth)
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    grads, _ = grad(variables["params"], depth)
     assert np.abs(np.asarray(grads["global_scale"]["dense2"]["kernel"])).max() > 0
-    zero = jnp.zeros_like(depth)
-    g_params, g_depth = jax.grad(loss, argnums=(0, 1))(variables["params"], zero)
+    g_params, g_depth = grad(variables["params"], jnp.zeros_like(depth))
     assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(g_params))
     assert np.all(np.isfinite(g_depth))
 

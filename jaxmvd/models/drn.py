@@ -60,8 +60,8 @@ def lowres_triangulation(depth, confidence):
 
 DEPTH_SCALES = ("none", "median", "median_global")
 # Bound of the learned per-keyframe log-scale correction (depth_scale="median_global"): x4.5
-# either way covers the worst measured triangulation/GT median ratio (0.32) with room to spare
-# and keeps exp() far from overflow.
+# either way covers the held-out triangulated / GT median ratios measured (down to 0.30; a few
+# HoloLens training keyframes reach 0.14) and keeps exp() far from overflow.
 MAX_LOG_CORRECTION = 1.5
 
 
@@ -174,6 +174,8 @@ class DRN(nn.Module):
         _check_inputs(image, normals, depth, confidence)
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"unknown depth_scale {self.depth_scale!r}; expected one of {DEPTH_SCALES}")
+        if self.global_log_scale and self.depth_scale != "median_global":
+            raise ValueError("global_log_scale needs depth_scale='median_global'")
         scale = median_depth_scale(depth) if self.depth_scale != "none" else None
         if scale is not None:
             depth = depth / scale
@@ -186,8 +188,6 @@ class DRN(nn.Module):
         ]
         levels = [jnp.concatenate(feats, axis=-1) for feats in zip(*encoders)]  # (rgb, normal, depth)
         correction = offset = jnp.zeros((image.shape[0],), levels[-1].dtype)
-        if self.global_log_scale and self.depth_scale != "median_global":
-            raise ValueError("global_log_scale needs depth_scale='median_global'")
         if self.depth_scale == "median_global":
             head = GlobalScaleHead(cfg.head, 1 + self.global_log_scale, name="global_scale")
             correction, *rest = head(levels[-1], jnp.log(scale))
