@@ -344,7 +344,8 @@ def test_global_log_scale_offsets_every_pixel_of_a_keyframe():
     base = apply(variables, image, normals, depth, conf)
     head = variables["params"]["global_scale"]
     shifted = jax.tree_util.tree_map(lambda x: x, variables)
-    shifted["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.asarray([0.0, 0.5])}}
+    bias = jnp.asarray([0.0, 0.5])
+    shifted["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": bias}}
     out = apply(shifted, image, normals, depth, conf)
     offset = drn_lib.MAX_LOG_CORRECTION * np.tanh(0.5 / drn_lib.MAX_LOG_CORRECTION)
     np.testing.assert_allclose(out["depth"], base["depth"], rtol=1e-6)

@@ -84,7 +84,8 @@ class ModelSettings:
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
         if self.global_log_scale and self.depth_scale != "median_global":
-            raise ValueError("config.model.global_log_scale=True needs config.model.depth_scale=median_global")
+            raise ValueError("config.model.global_log_scale=True needs "
+                             "config.model.depth_scale=median_global")
 
 
 @dataclass(frozen=True)
