@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxmvd.losses import iteration_weights, refinement_loss
+from jaxmvd.losses import iteration_weights, keyframe_scale_loss, refinement_loss
 from jaxmvd.models import DRN
 from jaxmvd.models import drn as drn_lib
 from jaxmvd.models.irm import IRM_STEPS, VARIANTS, decoder_cost
@@ -426,6 +426,44 @@ def test_train_step_lowers_the_loss():
     assert metrics["loss_per_iteration"].shape == (3,)
     assert int(state.step) == 8 and np.all(np.isfinite(losses))
     assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_keyframe_scale_loss_supervises_the_median_global_correction():
+    """keyframe_scale_loss = sum_b |log S_b - log median(gt_b)| over pixels with GT and a
+    triangulated depth; a keyframe with none adds 0 (finite gradient). Trained with it, the
+    median_global head's correction moves towards the keyframes' true scale error."""
+    gt = np.zeros((3, 4, 4), np.float32)
+    tri = np.zeros((3, 4, 4, 1), np.float32)
+    gt[0, 0, :3], tri[0, 0, :3] = (1.0, 2.0, 4.0), 1.0  # median 2 on the scored pixels
+    gt[0, 1, 0] = 100.0  # GT without a triangulated depth: not scored
+    gt[1, 2, 2], tri[1, 2, 2] = 3.0, 1.0
+    tri[2, 0, 0] = 1.0  # no GT at all: contributes 0
+    log_s = jnp.asarray([0.0, np.log(3.0) + 0.5, 7.0])
+    np.testing.assert_allclose(keyframe_scale_loss(log_s, jnp.asarray(tri), jnp.asarray(gt)),
+                               np.log(2.0) + 0.5, rtol=1e-6)
+    g = jax.grad(keyframe_scale_loss)(log_s, jnp.asarray(tri), jnp.asarray(gt))
+    np.testing.assert_allclose(g, [-1.0, 1.0, 0.0])
+
+    from jaxmvd.train import create_train_state, drn_optimizer, make_drn_train_step
+
+    image, normals, depth, conf = _inputs(2, (32, 32))
+    gt2 = jnp.where(depth[..., 0] > 0, depth[..., 0] * 1.5, 0.0)  # every keyframe 1.5x too shallow
+    batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": conf, "gt_depth": gt2}
+    model = DRN(irm="surrogate", iterations=1, config="tiny", depth_scale="median_global")
+    with pytest.raises(ValueError, match="median_global"):
+        make_drn_train_step(DRN(irm="surrogate", iterations=1, config="tiny"), drn_optimizer(),
+                            scale_weight=1.0)
+    optimizer = drn_optimizer(3e-3)
+    state = create_train_state(jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf), optimizer)
+    step = make_drn_train_step(model, optimizer, scale_weight=1.0)
+    first = None
+    for _ in range(10):
+        state, metrics = step(state, batch)
+        first = float(metrics["scale_loss"]) if first is None else first
+    assert np.isfinite(float(metrics["loss"])) and float(metrics["scale_loss"]) < 0.7 * first
+    c = model.apply({"params": state.params, "batch_stats": state.batch_stats}, image, normals, depth,
+                    conf)["log_correction"]
+    assert np.all(np.asarray(c) > 0.1), c  # towards log 1.5 = 0.41
 
 
 def test_decoupled_laplace_loss_keeps_the_uncertainty_off_the_depth():

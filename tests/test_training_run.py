@@ -185,3 +185,13 @@ def test_config_rejects_unknown_choices(section, key):
     c[section][key] = "mean"
     with pytest.raises(ValueError, match=f"config.{section}.{key}"):
         settings_from_dict(c)
+
+
+def test_config_rejects_a_scale_loss_without_a_per_keyframe_scale():
+    """optim.scale_loss_weight supervises median_global's head: other depth scales reject it."""
+    c = smoke.get_config().to_dict()
+    c["optim"]["scale_loss_weight"] = 1.0
+    with pytest.raises(ValueError, match="config.optim.scale_loss_weight"):
+        settings_from_dict(c)
+    c["model"]["depth_scale"] = "median_global"
+    assert settings_from_dict(c).optim.scale_loss_weight == 1.0

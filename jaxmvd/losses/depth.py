@@ -59,3 +59,22 @@ def refinement_loss(depths, log_scales, gt, kind: str = "laplace", gamma: float 
         per_pixel = err
     per_iter = jnp.sum(jnp.where(mask, per_pixel, 0.0), axis=(1, 2, 3, 4)) / (height * width)
     return jnp.sum(iteration_weights(depths.shape[0], gamma) * per_iter), per_iter
+
+
+def keyframe_scale_loss(log_keyframe_scale, tri_depth, gt):
+    """sum_b |log S_b - log median(gt_b)|: supervision of a per-keyframe scale S [B] (as log S).
+
+    For `DRN(depth_scale="median_global")` S = s e^c (median triangulated depth s, learned
+    correction c): the head that predicts c gets its own target, the keyframe's scale error,
+    instead of only what the per-pixel loss leaves it, so the per-pixel path is not the one that
+    learns whole-frame scale. The median runs over pixels with GT and a triangulated depth
+    (tri_depth [B, H, W, 1] or [B, H, W], gt [B, H, W], 0 = none). Summed over the batch, as
+    `refinement_loss`. Not the reference's.
+    """
+    gt = gt.reshape(gt.shape[0], -1)
+    valid = (gt > 0) & (tri_depth.reshape(gt.shape) > 0)
+    median = jnp.nanmedian(jnp.where(valid, gt, jnp.nan), axis=1)
+    # Guard: a keyframe with no scored pixel has a NaN median; it contributes 0 (and log(1)).
+    has = jnp.any(valid, axis=1)
+    target = jnp.log(jnp.where(has, median, 1.0))
+    return jnp.sum(jnp.where(has, jnp.abs(log_keyframe_scale - jax.lax.stop_gradient(target)), 0.0))

@@ -98,6 +98,8 @@ class OptimSettings:
     grad_clip: float = 0.0  # 0: none (the reference)
     loss: str = "laplace"  # laplace | l1 | laplace_decoupled (see jaxmvd.losses.refinement_loss)
     loss_error: str = "absolute"  # absolute (the reference) | relative
+    # > 0: weight of `keyframe_scale_loss` on median_global's per-keyframe scale (DRN stage only)
+    scale_loss_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,16 @@ class RunSettings:
     seed: int = 0
     baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
     figures: bool = True
+
+    def __post_init__(self):
+        if self.optim.scale_loss_weight < 0:
+            raise ValueError(f"config.optim.scale_loss_weight={self.optim.scale_loss_weight} must be >= 0")
+        if self.optim.scale_loss_weight > 0 and self.model.depth_scale != "median_global":
+            raise ValueError("config.optim.scale_loss_weight > 0 needs "
+                             "config.model.depth_scale=median_global (it supervises that head's scale)")
+        if self.optim.scale_loss_weight > 0 and self.joint.enabled:
+            raise ValueError("config.optim.scale_loss_weight applies to the DRN stage only; "
+                             "the joint stage does not use it")
 
 
 def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
@@ -226,7 +238,8 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
                          groups)
 
     def loss_fn_for(axis_name):
-        return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error)
+        return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error,
+                           s.optim.scale_loss_weight)
 
     t0 = time.perf_counter()
     variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
