@@ -68,3 +68,23 @@ def test_sparsification_oracle_and_ause():
     # removing the best half: curve rises above 1 while the oracle falls
     assert reverse["curve"][1] > 1.0 > reverse["oracle"][1]
     assert reverse["ause"] == pytest.approx(0.5 * (reverse["curve"][1] - reverse["oracle"][1]) / 2 + 0.0)
+
+
+def test_uncertainty_diagnostic_shares():
+    """experiments/diagnose_uncertainty.py: the oracle earns 100 % of its own gain, a ranking by
+    the error's keyframe alone earns the keyframe oracle's share, and a reversed ranking loses."""
+    from experiments.diagnose_uncertainty import gain_share, rankings
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    keyframe = np.repeat(np.arange(4), n // 4)
+    gt = rng.uniform(1, 3, n)
+    err = rng.exponential(0.1, n) * (1 + keyframe)  # keyframe 3 is the worst
+    pooled = {"gt": gt, "depth": gt + err, "depth_flip": gt + err, "sigma": err, "sigma_flip": err,
+              "depth_0": gt + err, "keyframe": keyframe}
+    shares, oracle = rankings(pooled)
+    assert 0 < oracle < 1
+    np.testing.assert_allclose(shares["predicted sigma"], 1.0)
+    assert 0 < shares["keyframe oracle (keyframe RMSE)"] < 1
+    np.testing.assert_allclose(shares["keyframe oracle x sigma / keyframe median sigma"], 1.0, atol=0.05)
+    assert gain_share(err, -err) < 0
