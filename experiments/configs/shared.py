@@ -16,7 +16,9 @@ triangulation's 65.3 %. `--config.model.depth_scale=median` reverses the trade-o
 `--config.model.depth_scale=median_global` (one learned scale correction per keyframe on top)
 reaches HoloLens 0.457 m / 72.0 % and 7-Scenes 0.90x: its corrections do not generalise. With
 `--config.model.global_log_scale=True` too: HoloLens 0.440 m / 75.8 %, 7-Scenes 0.89x, and sigma
-earns 31 % / 29 % of the oracle's gain at 90 % kept (target 50 %).
+earns 31 % / 29 % of the oracle's gain at 90 % kept (target 50 %). Adding
+`--config.optim.scale_loss_weight=1.0` (the global head supervised by each keyframe's scale
+error): HoloLens 0.430 m / 74.7 %, 7-Scenes 0.91x; sigma 20 % / 31 %.
 """
 
 from ml_collections import config_dict
