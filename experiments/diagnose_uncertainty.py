@@ -4,9 +4,10 @@
         hololens_dvmvs:150:200 7scenes_redkitchen:400:500
 
 For each frame range (keyframes and views inside it, fixed offsets, the checkpoint's flow and
-normal source) it runs the trained DRN on every keyframe and on its mirror image, pools the
-scored pixels (GT and a triangulated depth, as `evaluate.py`) and prints each ranking's share
-of the oracle's RMSE gain at 90 % kept, 1 - rmse_kept(90) / rmse_kept(100) over the oracle's:
+normal source, built as training builds them) it runs the trained DRN on every keyframe and on
+its mirror image, pools the scored pixels (GT and a triangulated depth, as `evaluate.py`) and
+prints each ranking's share of the oracle's RMSE gain at 90 % kept, 1 - rmse_kept(90) /
+rmse_kept(100) over the oracle's:
 
 - predicted sigma (what `evaluate.py` reports), and sigma averaged over the flip pair;
 - flip disagreement |d - mirror(d(mirror x))|, and sqrt(sigma^2 + disagreement^2);
@@ -20,17 +21,12 @@ from __future__ import annotations
 import argparse
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
-from jaxmvd.data import build_sample
-from jaxmvd.data.catalog import open_named
-from jaxmvd.pipeline import compute_flows
-from jaxmvd.pipeline.keyframe import DEPTH_RANGE, drn_inputs, triangulate_sample
-from jaxmvd.pipeline.normals import keyframe_normals
-from jaxmvd.train.data import FrameRange, flip_horizontally, select_keyframes
+from jaxmvd.pipeline.keyframe import DEPTH_RANGE
+from jaxmvd.train.data import DRN_KEYS, FrameRange, flip_horizontally, triangulated_keyframes
 from jaxmvd.train.experiment import load_trained
+from jaxmvd.train.normals import load_normal_network
 from jaxmvd.train.settings import parse_ranges
 
 
@@ -40,41 +36,34 @@ def gain_share(err: np.ndarray, rank: np.ndarray, kept: float = 0.9) -> float:
     return 1.0 - float(np.sqrt(e2[: int(round(kept * len(e2)))].mean() / e2.mean()))
 
 
-def pooled_pixels(model, variables, meta, r: FrameRange, progress: bool = True) -> dict:
+def pooled_pixels(model, variables, meta, raft, r: FrameRange, progress: bool = True) -> dict:
     """Per scored pixel of the range's keyframes: gt, depth, flipped depth, sigma, flipped sigma,
-    first-step depth and the keyframe index (all NumPy, pooled)."""
+    first-step depth and the keyframe index (all NumPy, pooled). The DRN inputs come from the
+    training data path (`triangulated_keyframes`, not cached), with the checkpoint's flow and
+    normal source."""
     d = meta["data"]
-    if d["normals"] == "network" or d["flow"] not in ("dis", "gt"):
-        raise SystemExit(f"this diagnostic runs DIS or GT flow with non-network normals; the checkpoint "
-                         f"uses flow {d['flow']!r}, normals {d['normals']!r}")
+    x_all = triangulated_keyframes(r, size=tuple(d["size"]), policy="fixed", offsets=(), num_views=4,
+                                   flow=d["flow"], normals=d["normals"], raft=raft,
+                                   normal_network=load_normal_network(meta), progress=progress)
     relative = meta["optim"]["loss_error"] == "relative"
     apply = jax.jit(lambda v, x: model.apply(v, x["image"], x["normals"], x["tri_depth"], x["confidence"]))
-    seq, offsets = open_named(r.sequence, "auto")
-    pairs = select_keyframes(seq.cam_to_world, r, "fixed", offsets, 4, r.sequence)
+
+    def outputs(o, step=-1, flip=False):
+        dep = np.clip(np.asarray(o["depth"][step, 0, ..., 0]), *DEPTH_RANGE)
+        sig = np.exp(np.asarray(o["log_scale"][step, 0, ..., 0]))
+        if flip:  # back to the keyframe's orientation
+            dep, sig = dep[:, ::-1], sig[:, ::-1]
+        return dep, sig * dep if relative else sig  # sigma in metres
+
     out = {k: [] for k in ("gt", "depth", "depth_flip", "sigma", "sigma_flip", "depth_0", "keyframe")}
-    for i, (ref, views) in enumerate(tqdm(pairs, desc=f"{r.sequence} keyframes", disable=not progress)):
-        s = build_sample(seq, ref, views, tuple(d["size"]))
-        flows, valid = compute_flows(s, d["flow"], None)
-        tri = triangulate_sample(s, flows, valid)
-        image = jnp.asarray(s["images"][0])[None] / 255.0
-        gt = jnp.asarray(s["gt_depth"])[None]
-        normals = keyframe_normals(d["normals"], image, tri.depth[None], jnp.asarray(s["K"])[None], gt, None)
-        batched = jax.tree.map(lambda t: t[None], tri)
-        x = drn_inputs({"images": jnp.asarray(s["images"])[None]}, batched, normals)
-        x = {k: np.asarray(v) for k, v in x.items()}
+    for i in range(len(x_all["image"])):
+        x = {k: x_all[k][i:i + 1] for k in DRN_KEYS}
         plain, mirrored = apply(variables, x), apply(variables, flip_horizontally(x, np.array([True])))
-
-        def last(o, step=-1, flip=False):
-            dep = np.clip(np.asarray(o["depth"][step, 0, ..., 0]), *DEPTH_RANGE)
-            sig = np.exp(np.asarray(o["log_scale"][step, 0, ..., 0]))
-            if flip:
-                dep, sig = dep[:, ::-1], sig[:, ::-1]
-            return dep, sig * dep if relative else sig  # sigma in metres
-
-        dep, sig = last(plain)
-        dep_f, sig_f = last(mirrored, flip=True)
-        mask = (s["gt_depth"] > 0) & (np.asarray(tri.depth) > 0)
-        values = (s["gt_depth"], dep, dep_f, sig, sig_f, last(plain, 0)[0], np.full(mask.shape, i))
+        dep, sig = outputs(plain)
+        dep_f, sig_f = outputs(mirrored, flip=True)
+        gt = x["gt_depth"][0]
+        mask = (gt > 0) & (x["tri_depth"][0, ..., 0] > 0)
+        values = (gt, dep, dep_f, sig, sig_f, outputs(plain, 0)[0], np.full(mask.shape, i))
         for k, v in zip(out, values):
             out[k].append(v[mask])
     return {k: np.concatenate(v) for k, v in out.items()}
@@ -106,12 +95,12 @@ def main(argv=None):
     ap.add_argument("ranges", nargs="+", help="frame ranges SEQ:START:STOP")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    model, variables, meta, _ = load_trained(args.checkpoint)
+    model, variables, meta, raft = load_trained(args.checkpoint)
     ranges = [r for spec in args.ranges for r in parse_ranges(spec)]
     table = {}
     for r in ranges:
         name = f"{r.sequence}[{r.start}:{r.stop}]"
-        table[name], oracle = rankings(pooled_pixels(model, variables, meta, r, not args.no_progress))
+        table[name], oracle = rankings(pooled_pixels(model, variables, meta, raft, r, not args.no_progress))
         print(f"{name}: the oracle gains {100 * oracle:.1f} % of the RMSE at 90 % kept")
     names = list(next(iter(table.values())))
     print("\n| ranking | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
