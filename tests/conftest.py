@@ -3,7 +3,13 @@
 import os
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+# Exact float32 math: XLA:CPU's platform-dependent approximations of transcendental functions
+# move the DRN's outputs by ~4e-6 relative, which the ill-conditioned leaves of the pmap checks
+# amplify to several per cent (tests/test_train_core.py, resnet_depth bn1 bias: 6 % on an
+# AVX2-only CPU, where float64 agrees with the exact-math result to 2e-5). The tests check
+# jaxmvd's code, not XLA's approximations.
+EXACT_MATH = "--xla_cpu_enable_platform_dependent_math=false"
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=4 {EXACT_MATH}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # One persistent compilation cache for the whole run, shared with the subprocesses that tests
 # start (the smoke runs compile the same train and inference steps several times).

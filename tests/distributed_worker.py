@@ -11,7 +11,9 @@ import os
 import sys
 
 process_id, num_processes, port, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={4 // num_processes}"
+# Exact float32 math, as tests/conftest.py (EXACT_MATH) and for the same reason.
+os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={4 // num_processes} "
+                           "--xla_cpu_enable_platform_dependent_math=false")
 os.environ["JAX_PLATFORMS"] = "cpu"
 
 import jax  # noqa: E402
