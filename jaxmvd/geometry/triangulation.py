@@ -20,11 +20,13 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-# A view whose Hessian s.s is below this carries no depth information (|s| < 1e-10: zero
-# parallax or a ray through the view's centre). It is treated as invalid, and the division by
-# H_k is done against 1 there, so that neither z_k nor its gradient becomes inf/NaN. (The
-# reference adds 1e-30, whose square underflows float32 in the backward pass.)
-MIN_VIEW_HESSIAN = 1e-20
+# A view whose Hessian s.s is below this carries no depth information (|s| < 1e-6 rad of
+# parallax, ~1/2000 pixel at f = 500: float32 round-off of the bearings alone makes H ~ 1e-14
+# under pure rotation). It is treated as invalid, and the division by H_k is done against 1
+# there. The floor must also keep the backward pass finite: z_k's derivative has 1/H_k^2, which
+# overflows float32 for H_k below ~1e-19 (an earlier floor of 1e-20 gave NaN gradients at
+# H_k = 5.4e-20 under pure rotation). The reference adds 1e-30, whose square underflows.
+MIN_VIEW_HESSIAN = 1e-12
 # Fused denominator guard, as the reference (+1e-12).
 FUSED_HESSIAN_EPS = 1e-12
 # sqrt has an infinite derivative at 0; below this the square root is taken as 0 with a zero
