@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from jaxmvd.data import build_sample
 from jaxmvd.data.catalog import open_named
 from jaxmvd.geometry import select_frames
+from jaxmvd.geometry.triangulation import MIN_VIEW_HESSIAN
 from jaxmvd.pipeline import compute_flows, keyframe_normals, triangulate_sample
 
 DRN_KEYS = ("image", "normals", "tri_depth", "confidence", "gt_depth")
@@ -82,7 +83,8 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     cache = None
     if cache_dir is not None and flow in ("gt", "dis"):  # RAFT flows depend on its weights: not cached
         key = _cache_key(path=str(Path(path).resolve()), pairs=pairs, size=tuple(size), flow=flow,
-                         calibration=_calibration(seq))
+                         calibration=_calibration(seq),
+                         min_view_hessian=MIN_VIEW_HESSIAN)  # its change altered the triangulation
         cache = Path(cache_dir) / f"tri_{Path(path).name}_{flow}_{key}.npz"
     cached = dict(np.load(cache)) if cache is not None and cache.is_file() else None
 
