@@ -3,11 +3,11 @@
 import os
 import tempfile
 
-# Exact float32 math: XLA:CPU's platform-dependent approximations of transcendental functions
-# move the DRN's outputs by ~4e-6 relative, which the ill-conditioned leaves of the pmap checks
-# amplify to several per cent (tests/test_train_core.py, resnet_depth bn1 bias: 6 % on an
-# AVX2-only CPU, where float64 agrees with the exact-math result to 2e-5). The tests check
-# jaxmvd's code, not XLA's approximations.
+# Exact float32 math: with XLA:CPU's platform-dependent approximations of transcendental
+# functions the DRN's outputs move by only ~4e-6 relative, but a single-device gradient is off by
+# several per cent on some leaves (tests/test_train_core.py, resnet_depth bn1 bias: 6 % on an
+# AVX2-only CPU, where float64 agrees with the exact-math gradient to 5e-5;
+# benchmarks/xla_cpu_flags.py). The tests check jaxmvd's code, not XLA's approximations.
 EXACT_MATH = "--xla_cpu_enable_platform_dependent_math=false"
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=4 {EXACT_MATH}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")

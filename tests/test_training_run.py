@@ -74,7 +74,7 @@ def test_four_devices_give_the_one_device_losses(one_device_run, tmp_path):
     four, one = _losses(tmp_path), _losses(one_device_run[0])
     # Equal up to float32 reduction order; Adam (lr 1e-3) turns round-off-sized gradient
     # entries into learning-rate-sized steps, so later steps drift apart, by about x5 per step
-    # (measured on an AVX2-only CPU: relative differences 5e-6, 1e-4, 2e-3, 8e-3, 2.1e-2 at steps
+    # (measured on an AVX2-only CPU: relative differences 5e-6, 1e-4, 1.6e-3, 8e-3, 2.1e-2 at steps
     # 4-8). The first steps are the check; the rest only bounds the drift.
     np.testing.assert_allclose(four[:3], one[:3], rtol=1e-4)
     np.testing.assert_allclose(four, one, rtol=5e-2)

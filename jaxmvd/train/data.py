@@ -84,7 +84,7 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     if cache_dir is not None and flow in ("gt", "dis"):  # RAFT flows depend on its weights: not cached
         key = _cache_key(path=str(Path(path).resolve()), pairs=pairs, size=tuple(size), flow=flow,
                          calibration=_calibration(seq),
-                         min_view_hessian=MIN_VIEW_HESSIAN)  # its change altered the triangulation
+                         min_view_hessian=MIN_VIEW_HESSIAN)  # a new floor may change it
         cache = Path(cache_dir) / f"tri_{Path(path).name}_{flow}_{key}.npz"
     cached = dict(np.load(cache)) if cache is not None and cache.is_file() else None
 
