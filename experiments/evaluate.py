@@ -3,6 +3,7 @@
     python experiments/evaluate.py --checkpoint runs/default embedded --keyframes 12
     python experiments/evaluate.py ../shared/data/7scenes_redkitchen --flow gt --offsets -10 -5 5 10
     python experiments/evaluate.py --checkpoint runs/default SEQ --json eval.json --out figures/
+    python experiments/evaluate.py --checkpoint runs/seed0 --checkpoint runs/seed1 SEQ  # an ensemble
 
 SEQUENCE is a folder in any supported layout (ScanNet, 7-Scenes, DeepVideoMVS, TUM RGB-D,
 COLMAP text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs,
@@ -50,7 +51,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sequences", nargs="+", help="sequence folders or catalogue names")
-    parser.add_argument("--checkpoint", type=Path, help="a training WORKDIR (its checkpoints/)")
+    parser.add_argument("--checkpoint", type=Path, action="append",
+                        help="a training WORKDIR (its checkpoints/); repeated: the checkpoints' deep "
+                        "ensemble (mean depth, the mixture's variance as the uncertainty)")
     parser.add_argument("--format", default="auto", choices=("auto", *FORMATS))
     parser.add_argument("--keyframes", help="a count spread over the sequence (default 12), a list "
                         "10,20,30, or a range START:STOP[:STRIDE]")
@@ -73,20 +76,33 @@ def main() -> None:
     from jaxmvd.data.catalog import open_named
     from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
-    from jaxmvd.pipeline import make_refiner
+    from jaxmvd.pipeline import make_ensemble_refiner, make_refiner
     from jaxmvd.pipeline.flow import RaftFlow
 
     refiner, meta, relative, raft = None, None, False, None
     baseline = {"window": 7, "weighting": "inverse_residual"}
-    if args.checkpoint is not None:
+    if args.checkpoint:
         from jaxmvd.train.experiment import load_trained
-
-        model, variables, meta, raft = load_trained(args.checkpoint)
         from jaxmvd.train.normals import load_normal_network
 
-        refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"],
-                               normal_network=load_normal_network(meta))
-        baseline, relative = meta["baseline"], meta["optim"]["loss_error"] == "relative"
+        members = []
+        for i, workdir in enumerate(args.checkpoint):
+            model, variables, member_meta, member_raft = load_trained(workdir)
+            if i == 0:
+                meta, raft = member_meta, member_raft
+            elif member_raft is not None or member_meta["data"]["flow"] != meta["data"]["flow"]:
+                # Each member's DRN learnt its own flow's triangulations; one flow feeds them all.
+                parser.error(f"--checkpoint {workdir}: an ensemble's members must share one flow "
+                             f"without their own RAFT ({member_meta['data']['flow']} vs {meta['data']['flow']})")
+            members.append((make_refiner(model, variables, normal_source=member_meta["data"]["normals"],
+                                         normal_network=load_normal_network(member_meta)),
+                            member_meta["optim"]["loss_error"] == "relative"))
+        baseline = meta["baseline"]
+        if len(members) == 1:
+            refiner, relative = members[0]
+        else:  # the ensemble's log-scale is metric
+            refiner = make_ensemble_refiner(members)
+            print(f"deep ensemble of {len(members)} checkpoints; baseline and flow of {args.checkpoint[0]}")
     flow = args.flow or (meta["data"]["flow"] if meta else "dis")
     if args.raft_weights is not None or (flow.startswith("raft") and raft is None):
         if args.raft_weights is None:

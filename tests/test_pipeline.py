@@ -9,11 +9,13 @@ from jaxmvd.data import EMBEDDED_SAMPLE, SyntheticSequence, build_sample, open_s
 from jaxmvd.geometry import select_frames, triangulate
 from jaxmvd.models import DRN
 from jaxmvd.pipeline import (
+    DEPTH_RANGE,
     FLOW_SOURCES,
     classical_baseline,
     compute_flows,
     drn_inputs,
     keyframe_normals,
+    make_ensemble_refiner,
     make_refiner,
     triangulate_sample,
 )
@@ -155,3 +157,43 @@ def test_balanced_epochs_draw_every_range_equally_often():
     np.testing.assert_array_equal(plain, np.random.default_rng([0, 0]).permutation(10))
     with pytest.raises(ValueError, match="group labels"):
         batch_indices(0, 4, 10, seed=0, groups=groups)
+
+
+def _fake_member(depth, log_scale):
+    """A refiner stand-in returning fixed depth / log-scale maps [K+1, B, H, W]."""
+
+    def refine(*args):
+        steps, batch = depth.shape[:2]
+        return {"tri_depth": np.full(depth.shape[1:], 2.0), "depth": depth, "log_scale": log_scale,
+                "irm_cost": np.ones((steps - 1, batch, 2)), "irm_converged": np.ones((steps - 1, batch), bool),
+                "log_correction": np.zeros(batch)}
+
+    return refine
+
+
+def test_ensemble_averages_depth_and_adds_the_members_disagreement_to_the_variance():
+    rng = np.random.default_rng(0)
+    d1, d2 = rng.uniform(0.5, 5.0, (2, 3, 2, 4, 5))
+    u1, u2 = rng.normal(-1.0, 0.5, (2, 3, 2, 4, 5))
+    args = (None,) * 5
+    # Two identical metric members: the ensemble is the member.
+    same = make_ensemble_refiner([(_fake_member(d1, u1), False)] * 2)(*args)
+    np.testing.assert_allclose(same["depth"], d1, rtol=1e-6)
+    np.testing.assert_allclose(same["log_scale"], u1, rtol=1e-5, atol=1e-6)
+    # A metric and a relative-error member (sigma = e^u d): mixture variance, by hand.
+    out = make_ensemble_refiner([(_fake_member(d1, u1), False), (_fake_member(d2, u2), True)])(*args)
+    b1, b2 = np.exp(u1), np.exp(u2) * d2
+    variance = (2 * b1**2 + 2 * b2**2) / 2 + ((d1 - d2) / 2) ** 2
+    np.testing.assert_allclose(out["depth"], (d1 + d2) / 2, rtol=1e-6)
+    np.testing.assert_allclose(np.exp(out["log_scale"]), np.sqrt(variance / 2), rtol=1e-5)
+    assert np.all(np.exp(out["log_scale"]) >= np.minimum(b1, b2))
+    # Depth is clipped to the triangulation's range before averaging, as evaluation clips it.
+    wild = make_ensemble_refiner([(_fake_member(d1 * 0 - 3.0, u1), False), (_fake_member(d1, u1), False)])(*args)
+    np.testing.assert_allclose(wild["depth"], (DEPTH_RANGE[0] + np.clip(d1, *DEPTH_RANGE)) / 2, rtol=1e-6)
+    # An underflowing scale gives a finite log-scale, not -inf.
+    tiny = make_ensemble_refiner([(_fake_member(d1, u1 * 0 - 200.0), False)] * 2)(*args)
+    assert np.isfinite(tiny["log_scale"]).all()
+    with pytest.raises(ValueError, match="IRM steps"):
+        make_ensemble_refiner([(_fake_member(d1, u1), False), (_fake_member(d1[:2], u1[:2]), False)])(*args)
+    with pytest.raises(ValueError, match="at least 2"):
+        make_ensemble_refiner([(_fake_member(d1, u1), False)])

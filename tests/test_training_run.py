@@ -127,6 +127,30 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     assert (tmp_path / "figures" / "panel_embedded.png").is_file()
 
 
+def test_evaluate_ensemble_of_a_checkpoint_with_itself_equals_the_checkpoint(one_device_run, tmp_path,
+                                                                              monkeypatch):
+    """`--checkpoint A --checkpoint A`: the deep-ensemble path (mean depth, mixture variance;
+    metric log-scale from a relative-error model) reproduces A's own rows and uncertainty."""
+    from experiments import evaluate
+
+    workdir, _ = one_device_run
+
+    def evaluate_with(members: int, name: str) -> dict:
+        out = tmp_path / f"{name}.json"
+        monkeypatch.setattr(sys, "argv", ["evaluate.py", *["--checkpoint", str(workdir)] * members, "embedded",
+                                          "--keyframes", "60", "--size", "96", "128", "--json", str(out),
+                                          "--out", str(tmp_path / name)])
+        evaluate.main()
+        return json.loads(out.read_text())["embedded"]
+
+    single, ensemble = evaluate_with(1, "single"), evaluate_with(2, "ensemble")
+    for metric, value in single["refined"].items():
+        assert ensemble["refined"][metric] == pytest.approx(value, rel=1e-5, abs=1e-6), metric
+    for key in ("rmse_kept", "oracle_kept"):
+        for kept, value in single["uncertainty"][key].items():
+            assert ensemble["uncertainty"][key][kept] == pytest.approx(value, rel=1e-4), (key, kept)
+
+
 def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
     """RAFT trained here (synthetic GT flow, then l_o on the posed frames) feeds the DRN; the
     joint stage then fine-tunes both, and load_trained returns the jointly tuned pair."""
