@@ -92,8 +92,8 @@ def main() -> None:
                 meta, raft = member_meta, member_raft
             elif member_raft is not None or member_meta["data"]["flow"] != meta["data"]["flow"]:
                 # Each member's DRN learnt its own flow's triangulations; one flow feeds them all.
-                parser.error(f"--checkpoint {workdir}: an ensemble's members must share one flow "
-                             f"without their own RAFT ({member_meta['data']['flow']} vs {meta['data']['flow']})")
+                parser.error(f"--checkpoint {workdir}: an ensemble's members must share one flow without "
+                             f"their own RAFT ({member_meta['data']['flow']} vs {meta['data']['flow']})")
             members.append((make_refiner(model, variables, normal_source=member_meta["data"]["normals"],
                                          normal_network=load_normal_network(member_meta)),
                             member_meta["optim"]["loss_error"] == "relative"))

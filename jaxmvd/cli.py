@@ -2,6 +2,7 @@
 
     jaxmvd check SEQUENCE                                  # poses, intrinsics, depth scale
     jaxmvd predict SEQUENCE --checkpoint runs/default --out out/   # depth, uncertainty, PLY
+    jaxmvd predict SEQUENCE --checkpoint runs/s0 --checkpoint runs/s1 --out out/  # an ensemble
     jaxmvd evaluate --checkpoint runs/default SEQUENCE     # = python experiments/evaluate.py
     jaxmvd train --config smoke --workdir runs/smoke       # = python experiments/train.py
     jaxmvd convert --raft raft-things.pth --out weights/raft      # PyTorch -> orbax
@@ -79,7 +80,7 @@ def cmd_predict(args) -> int:
     from jaxmvd.models import RAFT
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow
-    from jaxmvd.predict import Predictor, PredictSettings, predict_sequence
+    from jaxmvd.predict import EnsemblePredictor, Predictor, PredictSettings, predict_sequence
     from jaxmvd.train.experiment import load_trained
 
     seq, default_offsets = _open(args)
@@ -89,17 +90,25 @@ def cmd_predict(args) -> int:
         if not _run_check(seq, offsets, args.strict):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
                           stacklevel=1)
-    model, variables, meta, raft = load_trained(args.checkpoint)
-    flow = args.flow or meta["data"]["flow"]
-    if args.raft_weights is not None:
-        raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant),
-                        args.raft_iters)
+    predictors, meta, flow = [], None, args.flow
+    for workdir in args.checkpoint:
+        model, variables, member_meta, raft = load_trained(workdir)
+        meta = meta or member_meta
+        flow = flow or member_meta["data"]["flow"]
+        if args.raft_weights is not None:
+            raft = RaftFlow(RAFT(args.raft_variant),
+                            load_orbax_variables(args.raft_weights, args.raft_variant), args.raft_iters)
+        predictors.append(Predictor(model, variables, member_meta, raft, flow))
+    predictor = predictors[0] if len(predictors) == 1 else EnsemblePredictor(predictors)
+    if len(predictors) > 1:
+        print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}; working size of the first)")
     size = tuple(args.size or meta["data"]["size"])
     settings = PredictSettings(
         keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
         flow=flow, max_sigma=args.max_sigma, panels=not args.no_panels,
-        extra={"checkpoint": str(args.checkpoint), "pose_convention": args.pose_convention})
-    summary = predict_sequence(seq, args.out, Predictor(model, variables, meta, raft, flow), settings,
+        extra={"checkpoint": str(args.checkpoint[0]) if len(args.checkpoint) == 1
+               else [str(c) for c in args.checkpoint], "pose_convention": args.pose_convention})
+    summary = predict_sequence(seq, args.out, predictor, settings,
                                progress=not args.no_progress)
     t = summary["timings"]
     stages = ", ".join(f"{s} {v['median_s'] * 1e3:.0f} ms" for s, v in t.items() if s != "compile_s")
@@ -158,8 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Refined depth (PNG mm, NPY m), uncertainty (NPY, PNG), panels, a fused "
                                    "PLY and summary.json per run. Re-running skips finished keyframes.")
     _add_sequence_arguments(p)
-    p.add_argument("--checkpoint", type=Path, required=True,
-                   help="a training WORKDIR (or `jaxmvd convert` output)")
+    p.add_argument("--checkpoint", type=Path, required=True, action="append",
+                   help="a training WORKDIR (or `jaxmvd convert` output); repeated: the checkpoints' deep "
+                        "ensemble (mean depth, the mixture's variance as sigma)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--keyframes", help="every N-th frame (default 5), or a list 10,20,30")
     p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")

@@ -31,7 +31,7 @@ from jaxmvd.data import build_sample
 from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
-from jaxmvd.pipeline.keyframe import STEP_KEYS, make_keyframe_predictor, make_refiner
+from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, make_refiner
 from jaxmvd.train.normals import load_normal_network
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
@@ -126,6 +126,33 @@ class Predictor:
         if self._args is None:  # drop the batch axis (it follows the IRM-step axis where there is one)
             out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
         return out, timings
+
+
+class EnsemblePredictor:
+    """The deep ensemble of several `Predictor`s: each runs on the sample (its own flows), and
+    `ensemble_outputs` combines them (mean depth; the mixture's variance as a metric sigma;
+    the first member's triangulation)."""
+
+    relative = False  # the combined log-scale is metric
+
+    def __init__(self, members: list[Predictor]):
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
+        self.members = members
+
+    @property
+    def compile_s(self) -> float | None:
+        times = [m.compile_s for m in self.members]
+        return None if None in times else sum(times)
+
+    def __call__(self, sample: dict) -> tuple[dict, dict]:
+        outs, timings = [], {}
+        for member in self.members:
+            out, t = member(sample)
+            outs.append(out)
+            for stage, seconds in t.items():
+                timings[stage] = timings.get(stage, 0.0) + seconds
+        return ensemble_outputs(outs, [m.relative for m in self.members]), timings
 
 
 def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: PredictSettings,

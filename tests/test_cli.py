@@ -39,6 +39,22 @@ def predicted(smoke_run, tmp_path_factory):
     return workdir, out_all, out_capped, max_sigma
 
 
+def test_predict_ensemble_of_a_checkpoint_with_itself_writes_its_depth_and_sigma(predicted, tmp_path):
+    """`--checkpoint A --checkpoint A`: the EnsemblePredictor path gives A's own depth and
+    (metric) sigma, and records both checkpoints."""
+    workdir, out_single, _, _ = predicted
+    out = tmp_path / "ensemble"
+    keyframe = KEYFRAMES.split(",")[0]
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--checkpoint", str(workdir),
+                 "--out", str(out), "--keyframes", keyframe, "--no-progress", "--no-check",
+                 "--no-panels"]) == 0
+    name = open_sequence(EMBEDDED_SAMPLE).names[int(keyframe)]
+    for sub in ("depth", "uncertainty"):
+        np.testing.assert_allclose(np.load(out / sub / f"{name}.npy"),
+                                   np.load(out_single / sub / f"{name}.npy"), rtol=1e-5, atol=1e-6)
+    assert json.loads((out / "settings.json").read_text())["extra"]["checkpoint"] == [str(workdir)] * 2
+
+
 def test_predict_writes_every_file_in_agreeing_units(predicted):
     _, out, _, _ = predicted
     summary = json.loads((out / "summary.json").read_text())

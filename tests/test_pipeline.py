@@ -165,7 +165,8 @@ def _fake_member(depth, log_scale):
     def refine(*args):
         steps, batch = depth.shape[:2]
         return {"tri_depth": np.full(depth.shape[1:], 2.0), "depth": depth, "log_scale": log_scale,
-                "irm_cost": np.ones((steps - 1, batch, 2)), "irm_converged": np.ones((steps - 1, batch), bool),
+                "irm_cost": np.ones((steps - 1, batch, 2)),
+                "irm_converged": np.ones((steps - 1, batch), bool),
                 "log_correction": np.zeros(batch)}
 
     return refine
@@ -188,7 +189,8 @@ def test_ensemble_averages_depth_and_adds_the_members_disagreement_to_the_varian
     np.testing.assert_allclose(np.exp(out["log_scale"]), np.sqrt(variance / 2), rtol=1e-5)
     assert np.all(np.exp(out["log_scale"]) >= np.minimum(b1, b2))
     # Depth is clipped to the triangulation's range before averaging, as evaluation clips it.
-    wild = make_ensemble_refiner([(_fake_member(d1 * 0 - 3.0, u1), False), (_fake_member(d1, u1), False)])(*args)
+    negative = _fake_member(np.full_like(d1, -3.0), u1)
+    wild = make_ensemble_refiner([(negative, False), (_fake_member(d1, u1), False)])(*args)
     np.testing.assert_allclose(wild["depth"], (DEPTH_RANGE[0] + np.clip(d1, *DEPTH_RANGE)) / 2, rtol=1e-6)
     # An underflowing scale gives a finite log-scale, not -inf.
     tiny = make_ensemble_refiner([(_fake_member(d1, u1 * 0 - 200.0), False)] * 2)(*args)

@@ -137,9 +137,9 @@ def test_evaluate_ensemble_of_a_checkpoint_with_itself_equals_the_checkpoint(one
 
     def evaluate_with(members: int, name: str) -> dict:
         out = tmp_path / f"{name}.json"
-        monkeypatch.setattr(sys, "argv", ["evaluate.py", *["--checkpoint", str(workdir)] * members, "embedded",
-                                          "--keyframes", "60", "--size", "96", "128", "--json", str(out),
-                                          "--out", str(tmp_path / name)])
+        argv = ["evaluate.py", *["--checkpoint", str(workdir)] * members, "embedded", "--keyframes", "60",
+                "--size", "96", "128", "--json", str(out), "--out", str(tmp_path / name)]
+        monkeypatch.setattr(sys, "argv", argv)
         evaluate.main()
         return json.loads(out.read_text())["embedded"]
 

@@ -5,8 +5,13 @@ Evaluation, training and the command line all call these.
 
 from jaxmvd.pipeline.baseline import WEIGHTINGS, choose_baseline, classical_baseline
 from jaxmvd.pipeline.flow import FLOW_SOURCES, RaftFlow, compute_flows, dis_flow, gt_flows
-from jaxmvd.pipeline.keyframe import (DEPTH_RANGE, drn_inputs, make_ensemble_refiner, make_refiner,
-                                      triangulate_sample)
+from jaxmvd.pipeline.keyframe import (
+    DEPTH_RANGE,
+    drn_inputs,
+    make_ensemble_refiner,
+    make_refiner,
+    triangulate_sample,
+)
 from jaxmvd.pipeline.normals import NORMAL_SOURCES, keyframe_normals
 
 __all__ = [

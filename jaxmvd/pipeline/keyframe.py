@@ -67,39 +67,48 @@ def _refine_fn(model, normal_source: str, normal_network):
     return refine
 
 
-def make_ensemble_refiner(members):
-    """A deep ensemble (Lakshminarayanan et al., 2017) of refiners run on the same flows.
+def ensemble_outputs(outs: list[dict], relative: list[bool]) -> dict[str, Any]:
+    """Combine the outputs of a deep ensemble's members (Lakshminarayanan et al., 2017) run on
+    the same flows: `make_refiner` dicts (or unbatched ones), `relative[i]` True where member
+    i's log-scale is that of the relative error (sigma / depth).
 
-    members: (refine, sigma_relative) pairs, `refine` from `make_refiner` and `sigma_relative`
-    True where its log-scale is that of the relative error (sigma / depth). Returns a refiner
-    with `make_refiner`'s outputs, where depth [K+1, B, H, W] is the members' mean (each first
-    clipped to DEPTH_RANGE, as evaluation clips one model's depth) and log_scale is the log of
-    a metric Laplace scale b whose variance is the mixture's,
-    2 b^2 = mean_i 2 b_i^2 + var_i d_i, so that members that disagree (the epistemic part)
-    raise it. Its log-scale is metric: evaluate it with sigma_relative=False. The triangulation
-    and normals are the first member's (the same flows give the same triangulation);
-    irm_cost and log_correction are the members' means, irm_converged their conjunction.
+    depth (every IRM step) is the members' mean, each first clipped to DEPTH_RANGE as
+    evaluation clips one model's depth; log_scale is the log of a metric Laplace scale b whose
+    variance is the mixture's, 2 b^2 = mean_i 2 b_i^2 + var_i d_i, so that members that disagree
+    (the epistemic part) raise it. The result's log-scale is metric (sigma_relative=False).
+    Everything else is the first member's (the same flows give the same triangulation), except
+    irm_cost and log_correction (the members' means) and irm_converged (their conjunction).
     """
+    if len(outs) < 2 or len(outs) != len(relative):
+        raise ValueError(f"an ensemble needs at least 2 members, each with its flag; got {len(outs)}, "
+                         f"{len(relative)}")
+    if len({o["depth"].shape for o in outs}) != 1:
+        steps = [o["depth"].shape[0] - 1 for o in outs]
+        raise ValueError(f"ensemble members differ in their IRM steps: {steps}")
+    depths = np.stack([np.clip(o["depth"], *DEPTH_RANGE) for o in outs])
+    scales = np.stack([np.exp(o["log_scale"]) * (d if rel else 1.0)
+                       for o, d, rel in zip(outs, depths, relative)])
+    variance = np.mean(2.0 * np.square(scales), axis=0) + np.var(depths, axis=0)
+    out = dict(outs[0])
+    out["depth"] = np.mean(depths, axis=0)
+    # Guard: e^u can underflow to 0 in float32; a zero variance would give log 0 = -inf.
+    out["log_scale"] = 0.5 * np.log(np.maximum(variance / 2.0, np.finfo(np.float32).tiny))
+    out["irm_cost"] = np.mean(np.stack([o["irm_cost"] for o in outs]), axis=0)
+    out["irm_converged"] = np.all(np.stack([o["irm_converged"] for o in outs]), axis=0)
+    if all("log_correction" in o for o in outs):
+        out["log_correction"] = np.mean(np.stack([o["log_correction"] for o in outs]), axis=0)
+    return out
+
+
+def make_ensemble_refiner(members):
+    """A refiner for the deep ensemble of (refine, sigma_relative) pairs (`refine` from
+    `make_refiner`), combined by `ensemble_outputs`; its log-scale is metric."""
     if len(members) < 2:
         raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
 
     def run(images, flows, flow_valid, K, rel_poses, gt_depth=None) -> dict[str, Any]:
         outs = [refine(images, flows, flow_valid, K, rel_poses, gt_depth) for refine, _ in members]
-        if len({o["depth"].shape for o in outs}) != 1:
-            raise ValueError(f"ensemble members differ in their IRM steps: "
-                             f"{[o['depth'].shape[0] - 1 for o in outs]}")
-        depths = np.stack([np.clip(o["depth"], *DEPTH_RANGE) for o in outs])
-        scales = np.stack([np.exp(o["log_scale"]) * (d if rel else 1.0)
-                           for o, d, (_, rel) in zip(outs, depths, members)])
-        variance = np.mean(2.0 * np.square(scales), axis=0) + np.var(depths, axis=0)
-        out = dict(outs[0])
-        out["depth"] = np.mean(depths, axis=0)
-        # Guard: e^u can underflow to 0 in float32; a zero variance would give log 0 = -inf.
-        out["log_scale"] = 0.5 * np.log(np.maximum(variance / 2.0, np.finfo(np.float32).tiny))
-        out["irm_cost"] = np.mean(np.stack([o["irm_cost"] for o in outs]), axis=0)
-        out["log_correction"] = np.mean(np.stack([o["log_correction"] for o in outs]), axis=0)
-        out["irm_converged"] = np.all(np.stack([o["irm_converged"] for o in outs]), axis=0)
-        return out
+        return ensemble_outputs(outs, [rel for _, rel in members])
 
     return run
 
