@@ -11,7 +11,9 @@ running (training 3,006 s, 1.1-1.3 s per step at 240x320; data 93 s, evaluation 
 What it reaches on the held-out ranges (7-Scenes with the colour camera's K; README, "7-Scenes
 intrinsics"): 7-Scenes RMSE 0.311 m (0.64x the DIS triangulation's), abs_rel 0.095, δ<1.25
 92.3 %; HoloLens RMSE 0.543 m (0.65x), abs_rel 0.223, but δ<1.25 61.4 % against the
-triangulation's 65.3 %. `--config.model.depth_scale=median` reverses the trade-off (HoloLens
+triangulation's 65.3 % (64.2 % with `--config.data.balance=range
+--config.optim.loss=laplace_decoupled`, which keeps 7-Scenes at 0.76x the triangulation's
+RMSE). `--config.model.depth_scale=median` reverses the trade-off (HoloLens
 0.425 m, δ<1.25 75.7 %; 7-Scenes only 0.93x the triangulation's RMSE);
 `--config.model.depth_scale=median_global` (one learned scale correction per keyframe on top)
 reaches HoloLens 0.457 m / 72.0 % and 7-Scenes 0.90x: its corrections do not generalise. With
