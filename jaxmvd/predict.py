@@ -81,6 +81,19 @@ def _sigma_metres(out: dict, depth: np.ndarray, relative: bool) -> np.ndarray:
     return scale * depth if relative else scale
 
 
+# Executables by (jitted function, argument shapes): ensemble members that share a model config
+# share `make_refiner`'s jitted function, and so one compilation.
+_EXECUTABLES: dict = {}
+
+
+def _compiled(fn, args):
+    leaves, tree = jax.tree.flatten(args)
+    key = (fn, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
+    if key not in _EXECUTABLES:
+        _EXECUTABLES[key] = fn.lower(*args).compile()
+    return _EXECUTABLES[key]
+
+
 class Predictor:
     """A trained DRN (and RAFT, when the flow is RAFT's) compiled once for a working size."""
 
@@ -105,20 +118,30 @@ class Predictor:
         self._compiled = None
         self.compile_s = None  # seconds, once compiled
 
-    def __call__(self, sample: dict) -> tuple[dict, dict]:
-        """(outputs without batch axis, timings {flow, network}) of one sample."""
+    @property
+    def flow_outside(self) -> bool:
+        """True where the flow is computed outside the network (DIS, GT), so that it can be shared."""
+        return self._args is None
+
+    def __call__(self, sample: dict, flows: tuple | None = None) -> tuple[dict, dict]:
+        """(outputs without batch axis, timings {flow, network}) of one sample; `flows` =
+        (flows, valid) computed elsewhere for this sample (only where `flow_outside`)."""
         timings = {}
         if self._args is None:
-            t = time.perf_counter()
-            flows, valid = compute_flows(sample, self.flow)
-            timings["flow"] = time.perf_counter() - t
+            if flows is None:
+                t = time.perf_counter()
+                flows = compute_flows(sample, self.flow)
+                timings["flow"] = time.perf_counter() - t
+            flows, valid = flows
             args = (self._variables, sample["images"][None], flows[None], valid[None],
                     sample["K"][None], sample["rel_poses"][None], None)
         else:
+            if flows is not None:
+                raise ValueError(f"flow {self.flow!r} is computed inside the network; got flows")
             args = self._args(sample)
         if self._compiled is None:
             t = time.perf_counter()
-            self._compiled = self._fn.lower(*args).compile()
+            self._compiled = _compiled(self._fn, args)
             self.compile_s = time.perf_counter() - t
         t = time.perf_counter()
         out = jax.tree.map(np.asarray, self._compiled(*args))
@@ -129,9 +152,9 @@ class Predictor:
 
 
 class EnsemblePredictor:
-    """The deep ensemble of several `Predictor`s: each runs on the sample (its own flows), and
-    `ensemble_outputs` combines them (mean depth; the mixture's variance as a metric sigma;
-    the first member's triangulation)."""
+    """The deep ensemble of several `Predictor`s: each runs on the sample (one flow computation
+    where they share DIS or GT flow, else their own), and `ensemble_outputs` combines them
+    (mean depth; the mixture's variance as a metric sigma; the first member's triangulation)."""
 
     relative = False  # the combined log-scale is metric
 
@@ -146,9 +169,15 @@ class EnsemblePredictor:
         return None if None in times else sum(times)
 
     def __call__(self, sample: dict) -> tuple[dict, dict]:
-        outs, timings = [], {}
+        outs, timings, flows = [], {}, None
+        # Members with the same outside flow (DIS, GT) run on one computation of it.
+        shared = all(m.flow_outside for m in self.members) and len({m.flow for m in self.members}) == 1
+        if shared:
+            t = time.perf_counter()
+            flows = compute_flows(sample, self.members[0].flow)
+            timings["flow"] = time.perf_counter() - t
         for member in self.members:
-            out, t = member(sample)
+            out, t = member(sample, flows)
             outs.append(out)
             for stage, seconds in t.items():
                 timings[stage] = timings.get(stage, 0.0) + seconds

@@ -39,19 +39,30 @@ def predicted(smoke_run, tmp_path_factory):
     return workdir, out_all, out_capped, max_sigma
 
 
-def test_predict_ensemble_of_a_checkpoint_with_itself_writes_its_depth_and_sigma(predicted, tmp_path):
+def test_predict_ensemble_of_a_checkpoint_with_itself_writes_its_depth_and_sigma(predicted, tmp_path,
+                                                                               monkeypatch):
     """`--checkpoint A --checkpoint A`: the EnsemblePredictor path gives A's own depth and
-    (metric) sigma, and records both checkpoints."""
+    (metric) sigma, and records both checkpoints; the two members share one DIS flow
+    computation per keyframe and one compiled executable."""
+    import jaxmvd.predict as predict_module
+
     workdir, out_single, _, _ = predicted
     out = tmp_path / "ensemble"
-    keyframe = KEYFRAMES.split(",")[0]
+    keyframes = KEYFRAMES.split(",")[:2]
+    flow_calls = []
+    real_flows = predict_module.compute_flows
+    monkeypatch.setattr(predict_module, "compute_flows",
+                        lambda *a, **k: flow_calls.append(1) or real_flows(*a, **k))
+    monkeypatch.setattr(predict_module, "_EXECUTABLES", {})
     assert main(["predict", "embedded", "--checkpoint", str(workdir), "--checkpoint", str(workdir),
-                 "--out", str(out), "--keyframes", keyframe, "--no-progress", "--no-check",
+                 "--out", str(out), "--keyframes", ",".join(keyframes), "--no-progress", "--no-check",
                  "--no-panels"]) == 0
-    name = open_sequence(EMBEDDED_SAMPLE).names[int(keyframe)]
+    assert len(flow_calls) == len(keyframes) and len(predict_module._EXECUTABLES) == 1
+    names = open_sequence(EMBEDDED_SAMPLE).names
     for sub in ("depth", "uncertainty"):
-        np.testing.assert_allclose(np.load(out / sub / f"{name}.npy"),
-                                   np.load(out_single / sub / f"{name}.npy"), rtol=1e-5, atol=1e-6)
+        for name in (names[int(k)] for k in keyframes):
+            np.testing.assert_allclose(np.load(out / sub / f"{name}.npy"),
+                                       np.load(out_single / sub / f"{name}.npy"), rtol=1e-5, atol=1e-6)
     assert json.loads((out / "settings.json").read_text())["extra"]["checkpoint"] == [str(workdir)] * 2
 
 

@@ -108,6 +108,16 @@ def test_refiner_is_the_chain_of_stages():
     assert out["depth"].shape == (3, 1, 64, 64) and out["log_scale"].shape == (3, 1, 64, 64)
     np.testing.assert_allclose(out["depth"], expected["depth"][..., 0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out["tri_depth"][0], tri.depth, rtol=1e-6)
+    # A second refiner of an equal model (an ensemble member) shares the jitted function, and
+    # so its compilations, while its own variables give its own outputs.
+    other = model.init(jax.random.key(1), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    refine_other = make_refiner(DRN(irm="surrogate", iterations=2, config="tiny"), other, "tri_depth")
+    assert refine_other.jitted is refine.jitted
+    out_other = refine_other(sample["images"][None], flows[None], valid[None], sample["K"][None],
+                             sample["rel_poses"][None])
+    expected_other = model.apply(other, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    np.testing.assert_allclose(out_other["depth"], expected_other["depth"][..., 0], rtol=1e-5, atol=1e-5)
+    assert not np.allclose(out_other["depth"], out["depth"])
 
 
 def test_weighted_median_filter_and_hole_filling():

@@ -144,6 +144,20 @@ def make_keyframe_predictor(model, variables, raft, flip: bool = False, normal_s
     return predict
 
 
+# One jitted refine function per (DRN, normal source) without a normal net: the variables are
+# arguments, so the members of an ensemble that share a model config share its compilations.
+_SHARED_REFINE: dict = {}
+
+
+def _jitted_refine(model, normal_source: str, normal_network):
+    if normal_network is not None:  # its variables are closed over: not shareable
+        return jax.jit(_refine_fn(model, normal_source, normal_network))
+    key = (model, normal_source)  # Flax modules compare and hash by their fields
+    if key not in _SHARED_REFINE:
+        _SHARED_REFINE[key] = jax.jit(_refine_fn(model, normal_source, None))
+    return _SHARED_REFINE[key]
+
+
 def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None):
     """One jitted function for a batch of keyframes:
 
@@ -155,7 +169,7 @@ def make_refiner(model, variables, normal_source: str = "tri_depth", normal_netw
     per-keyframe log-scale of `depth_scale="median_global"`; zero otherwise).
     """
 
-    refine = jax.jit(_refine_fn(model, normal_source, normal_network))
+    refine = _jitted_refine(model, normal_source, normal_network)
 
     def run(images, flows, flow_valid, K, rel_poses, gt_depth=None) -> dict[str, Any]:
         args = [jnp.asarray(x) for x in (images, flows, flow_valid, K, rel_poses)]
@@ -163,5 +177,5 @@ def make_refiner(model, variables, normal_source: str = "tri_depth", normal_netw
         out = refine(variables, *args, gt)
         return {k: np.asarray(v) for k, v in out.items()}
 
-    run.jitted = refine  # (variables, images, flows, flow_valid, K, rel_poses, gt_depth), batched
-    return run
+    run.jitted = refine  # (variables, images, flows, flow_valid, K, rel_poses, gt_depth), batched;
+    return run           # shared by every refiner of the same model and normal source (no normal net)
