@@ -14,15 +14,28 @@ rmse_kept(100) over the oracle's:
 - the change over the IRM steps, abs(d_K - d_0);
 - the keyframe oracle: every pixel ranked by its keyframe's true RMSE (knows which keyframes
   are bad, nothing within one), and that RMSE times sigma over its keyframe's median sigma.
+
+With `--refit-head STEPS --refit-on RANGE` it then re-fits the uncertainty head alone (depth
+frozen: only `depth_output_uncertainty`'s conv weights move) for STEPS Adam steps of the
+checkpoint's Laplace loss on RANGE's keyframes and their mirror images (normally the training
+frames), and prints the table again, RANGE included: does a head fitted longer on frames the
+depth has seen rank the errors of unseen frames better?
+
+    python experiments/diagnose_uncertainty.py --checkpoint runs/ens_med_abs_s0 embedded:150:200 \
+        --refit-head 400 --refit-on embedded:0:140
 """
 
 from __future__ import annotations
 
 import argparse
 
+import flax.linen as nn
 import jax
 import numpy as np
+import optax
 
+from jaxmvd.losses import refinement_loss
+from jaxmvd.models.drn import CONFIGS, UncertaintyHead
 from jaxmvd.pipeline.keyframe import DEPTH_RANGE
 from jaxmvd.train.data import DRN_KEYS, FrameRange, flip_horizontally, triangulated_keyframes
 from jaxmvd.train.experiment import load_trained
@@ -89,23 +102,120 @@ def rankings(p: dict) -> tuple[dict, float]:
     return {k: gain_share(err, r) / oracle for k, r in ranks.items()}, oracle
 
 
+def _head(model) -> UncertaintyHead:
+    config = CONFIGS[model.config] if isinstance(model.config, str) else model.config
+    return UncertaintyHead(config.head)
+
+
+def head_examples(model, variables, x: dict) -> dict:
+    """What re-fitting the uncertainty head needs from one DRN batch `x` (DRN_KEYS): the head's
+    input h, the depths [K+1, B, H, W, 1] (fixed), GT, and the per-keyframe log-scale shift the
+    DRN adds after the head (the median scale, a global offset), out["log_scale"] - head(h)."""
+    captured = {}
+
+    def grab(next_fun, args, kwargs, context):
+        if isinstance(context.module, UncertaintyHead) and context.method_name == "__call__":
+            captured["h"] = args[0]
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(grab):
+        out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    h = captured["h"]
+    params = variables["params"]["depth_output_uncertainty"]
+    u = _head(model).apply({"params": params}, h, x["image"].shape[1:3]).reshape(out["log_scale"].shape)
+    return {"h": h, "shift": (out["log_scale"] - u)[:, :, :1, :1], "depth": out["depth"], "gt": x["gt_depth"]}
+
+
+def refit_uncertainty_head(model, variables, examples: list[dict], steps: int, error: str,
+                           learning_rate: float = 1e-3, batch_size: int = 4, seed: int = 0):
+    """(variables with the uncertainty head re-fitted, losses per step): Adam with a cosine
+    schedule on the Laplace refinement loss of `examples` (from `head_examples`), depth fixed."""
+    head, size = _head(model), examples[0]["gt"].shape[1:3]
+    params = variables["params"]["depth_output_uncertainty"]
+    optimizer = optax.adam(optax.cosine_decay_schedule(learning_rate, max(steps, 1)))
+
+    def loss(p, batch):
+        total = 0.0
+        for e in batch:
+            u = head.apply({"params": p}, e["h"], size).reshape(e["depth"].shape) + e["shift"]
+            total = total + refinement_loss(e["depth"], u, e["gt"], kind="laplace", error=error)[0]
+        return total / len(batch)
+
+    @jax.jit
+    def step(p, opt_state, batch):
+        value, grads = jax.value_and_grad(loss)(p, batch)
+        updates, opt_state = optimizer.update(grads, opt_state, p)
+        return optax.apply_updates(p, updates), opt_state, value
+
+    rng, opt_state, losses = np.random.default_rng(seed), optimizer.init(params), []
+    for _ in range(steps):
+        picked = rng.choice(len(examples), min(batch_size, len(examples)), replace=False)
+        params, opt_state, value = step(params, opt_state, [examples[i] for i in picked])
+        losses.append(float(value))
+    new = dict(variables)
+    new["params"] = {**variables["params"], "depth_output_uncertainty": params}
+    return new, losses
+
+
+def refit_examples(model, variables, meta, raft, r: FrameRange) -> list[dict]:
+    """`head_examples` of every keyframe of `r` and of its mirror image (built as training builds them)."""
+    d = meta["data"]
+    x_all = triangulated_keyframes(r, size=tuple(d["size"]), policy="fixed", offsets=(), num_views=4,
+                                   flow=d["flow"], normals=d["normals"], raft=raft,
+                                   normal_network=load_normal_network(meta), progress=False)
+    grab = jax.jit(lambda v, x: head_examples(model, v, x))
+    examples = []
+    for i in range(len(x_all["image"])):
+        x = {k: x_all[k][i:i + 1] for k in DRN_KEYS}
+        for xx in (x, flip_horizontally(x, np.array([True]))):
+            examples.append(jax.tree.map(np.asarray, grab(variables, xx)))
+    return examples
+
+
+def print_table(table: dict) -> None:
+    names = list(next(iter(table.values())))
+    print("\n| ranking | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
+    for n in names:
+        print(f"| {n} | " + " | ".join(f"{100 * t[n]:.1f} %" for t in table.values()) + " |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="a training WORKDIR")
     ap.add_argument("ranges", nargs="+", help="frame ranges SEQ:START:STOP")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--refit-head", type=int, default=0, metavar="STEPS",
+                    help="then re-fit the uncertainty head alone for STEPS steps on --refit-on")
+    ap.add_argument("--refit-on", help="the frame range SEQ:START:STOP to re-fit the head on")
+    ap.add_argument("--refit-lr", type=float, default=1e-3)
     args = ap.parse_args(argv)
+    if args.refit_head and not args.refit_on:
+        ap.error("--refit-head needs --refit-on (the frames to fit the head on)")
     model, variables, meta, raft = load_trained(args.checkpoint)
     ranges = [r for spec in args.ranges for r in parse_ranges(spec)]
-    table = {}
-    for r in ranges:
-        name = f"{r.sequence}[{r.start}:{r.stop}]"
-        table[name], oracle = rankings(pooled_pixels(model, variables, meta, raft, r, not args.no_progress))
-        print(f"{name}: the oracle gains {100 * oracle:.1f} % of the RMSE at 90 % kept")
-    names = list(next(iter(table.values())))
-    print("\n| ranking | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
-    for n in names:
-        print(f"| {n} | " + " | ".join(f"{100 * t[n]:.1f} %" for t in table.values()) + " |")
+
+    def table_of(v, rs):
+        table = {}
+        for r in rs:
+            name = f"{r.sequence}[{r.start}:{r.stop}]"
+            table[name], oracle = rankings(pooled_pixels(model, v, meta, raft, r, not args.no_progress))
+            print(f"{name}: the oracle gains {100 * oracle:.1f} % of the RMSE at 90 % kept")
+        return table
+
+    if not args.refit_head:
+        print_table(table_of(variables, ranges))
+        return
+    refit_ranges = parse_ranges(args.refit_on)
+    print("as trained:")
+    print_table(table_of(variables, refit_ranges + ranges))
+    examples = [e for r in refit_ranges for e in refit_examples(model, variables, meta, raft, r)]
+    refitted, losses = refit_uncertainty_head(model, variables, examples, args.refit_head,
+                                              meta["optim"]["loss_error"], args.refit_lr)
+    quarter = max(1, len(losses) // 4)
+    print(f"\nre-fitted the uncertainty head: {args.refit_head} steps on {len(examples)} examples; "
+          f"mean loss of the first / last {quarter} steps {np.mean(losses[:quarter]):.4f} / "
+          f"{np.mean(losses[-quarter:]):.4f}")
+    print_table(table_of(refitted, refit_ranges + ranges))
 
 
 if __name__ == "__main__":

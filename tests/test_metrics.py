@@ -88,3 +88,38 @@ def test_uncertainty_diagnostic_shares():
     assert 0 < shares["keyframe oracle (keyframe RMSE)"] < 1
     np.testing.assert_allclose(shares["keyframe oracle x sigma / keyframe median sigma"], 1.0, atol=0.05)
     assert gain_share(err, -err) < 0
+
+
+@pytest.mark.parametrize("depth_scale", ["none", "median"])
+def test_uncertainty_head_refit_moves_only_the_head_and_lowers_its_loss(depth_scale):
+    """experiments/diagnose_uncertainty.py --refit-head: the captured head input and shift
+    reproduce the DRN's own log-scale; re-fitting changes only the uncertainty head's weights
+    and lowers the Laplace loss of its examples; zero steps change nothing."""
+    import jax
+
+    from experiments.diagnose_uncertainty import head_examples, refit_uncertainty_head
+    from jaxmvd.models import DRN
+
+    rng = np.random.default_rng(0)
+    model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale=depth_scale)
+    depth = rng.uniform(1, 3, (1, 64, 64, 1)).astype(np.float32)
+    x = {"image": rng.uniform(size=(1, 64, 64, 3)).astype(np.float32),
+         "normals": rng.normal(size=(1, 64, 64, 3)).astype(np.float32), "tri_depth": depth,
+         "confidence": np.abs(rng.normal(size=(1, 64, 64, 2))).astype(np.float32),
+         "gt_depth": (depth[..., 0] * rng.uniform(0.7, 1.3, (1, 64, 64))).astype(np.float32)}
+    variables = model.init(jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    example = jax.tree.map(np.asarray, jax.jit(lambda v: head_examples(model, v, x))(variables))
+    np.testing.assert_allclose(example["depth"], out["depth"], rtol=1e-5, atol=1e-6)  # jit vs eager
+
+    same, _ = refit_uncertainty_head(model, variables, [example], 0, "absolute")
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(variables)))
+    refitted, losses = refit_uncertainty_head(model, variables, [example], 40, "absolute", learning_rate=1e-2)
+    assert np.mean(losses[-5:]) < losses[0] - 0.05
+    for name, leaf in variables["params"].items():
+        moved = not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(leaf),
+                                                             jax.tree.leaves(refitted["params"][name])))
+        assert moved == (name == "depth_output_uncertainty"), name
+    new_out = model.apply(refitted, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    np.testing.assert_array_equal(new_out["depth"], out["depth"])
+    assert not np.allclose(new_out["log_scale"], out["log_scale"])
