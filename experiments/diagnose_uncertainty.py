@@ -205,7 +205,7 @@ def main(argv=None):
     if not args.refit_head:
         print_table(table_of(variables, ranges))
         return
-    refit_ranges = parse_ranges(args.refit_on)
+    refit_ranges = list(parse_ranges(args.refit_on))
     print("as trained:")
     print_table(table_of(variables, refit_ranges + ranges))
     examples = [e for r in refit_ranges for e in refit_examples(model, variables, meta, raft, r)]

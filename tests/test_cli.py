@@ -205,3 +205,29 @@ def test_convert_reference_drn_and_raft_into_a_checkpoint(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, variables, want)
     raft_sd = {k: v.numpy() for k, v in torch.load(tmp_path / "raft.pth").items()}
     jax.tree.map(np.testing.assert_array_equal, raft.variables, from_torch_state_dict(raft_sd, "small"))
+
+
+@pytest.mark.parametrize("key, value, option", [("flow", "raft", "--flow"), ("size", [64, 96], "--size")])
+def test_predict_ensemble_refuses_members_trained_on_other_flows_or_sizes(smoke_run, tmp_path, monkeypatch,
+                                                                          key, value, option):
+    """An ensemble runs every member on one flow at one size: a member trained otherwise stops the
+    run with a message naming it and the option that chooses, instead of a silent mismatch."""
+    import copy
+
+    import jaxmvd.train.experiment as experiment
+
+    workdir, _ = smoke_run
+    real, calls = experiment.load_trained, []
+
+    def second_differs(path, *args, **kwargs):
+        model, variables, meta, raft = real(path, *args, **kwargs)
+        calls.append(path)
+        if len(calls) == 2:
+            meta = copy.deepcopy(meta)
+            meta["data"][key] = value
+        return model, variables, meta, raft
+
+    monkeypatch.setattr(experiment, "load_trained", second_differs)
+    with pytest.raises(SystemExit, match=rf"--checkpoint .* trained with {key} .*choose one with {option}"):
+        main(["predict", "embedded", "--checkpoint", str(workdir), "--checkpoint", str(workdir),
+              "--out", str(tmp_path / "out"), "--keyframes", "152,", "--no-progress", "--no-check"])
