@@ -124,7 +124,7 @@ def main() -> None:
         res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
                             num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
                             sigma_relative=relative, keyframes=keyframes, format=args.format,
-                            calibration=calibration)
+                            calibration=calibration, opened=(seq, default_offsets))
         summaries[res.name] = summarize(res)
         results.append(res)
     views = (f"{args.views} views" if args.policy == "adaptive"

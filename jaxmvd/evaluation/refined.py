@@ -57,12 +57,13 @@ class KeyframeResults:
 def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str, offsets, num_views: int,
                   flow: str, baseline: dict, refiner=None, raft=None, sigma_relative: bool = False,
                   keyframes=None, format: str = "auto", calibration: dict | None = None,  # noqa: A002
-                  progress: bool = True) -> KeyframeResults:
+                  progress: bool = True, opened: tuple | None = None) -> KeyframeResults:
     """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
     keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
     listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"};
-    `calibration`: open_sequence overrides (intrinsics, depth_intrinsics, ...)."""
-    seq, default_offsets = open_named(sequence, format, **(calibration or {}))
+    `calibration`: open_sequence overrides (intrinsics, depth_intrinsics, ...); `opened`: the
+    (Sequence, default offsets) that `open_named` already returned for them, not opened again."""
+    seq, default_offsets = opened or open_named(sequence, format, **(calibration or {}))
     path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
     if keyframes is None:
