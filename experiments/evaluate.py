@@ -82,7 +82,7 @@ def main() -> None:
     refiner, meta, relative, raft = None, None, False, None
     baseline = {"window": 7, "weighting": "inverse_residual"}
     if args.checkpoint:
-        from jaxmvd.train.experiment import load_trained
+        from jaxmvd.train.experiment import ensemble_mismatch, load_trained
         from jaxmvd.train.normals import load_normal_network
 
         members = []
@@ -90,8 +90,7 @@ def main() -> None:
             model, variables, member_meta, member_raft = load_trained(workdir)
             if i == 0:
                 meta, raft = member_meta, member_raft
-            elif member_raft is not None or member_meta["data"]["flow"] != meta["data"]["flow"]:
-                # Each member's DRN learnt its own flow's triangulations; one flow feeds them all.
+            elif member_raft is not None or ensemble_mismatch(member_meta, meta):
                 parser.error(f"--checkpoint {workdir}: an ensemble's members must share one flow without "
                              f"their own RAFT ({member_meta['data']['flow']} vs {meta['data']['flow']})")
             members.append((make_refiner(model, variables, normal_source=member_meta["data"]["normals"],

@@ -81,7 +81,7 @@ def cmd_predict(args) -> int:
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow
     from jaxmvd.predict import EnsemblePredictor, Predictor, PredictSettings, predict_sequence
-    from jaxmvd.train.experiment import load_trained
+    from jaxmvd.train.experiment import ensemble_mismatch, load_trained
 
     seq, default_offsets = _open(args)
     offsets = tuple(args.offsets or default_offsets)
@@ -93,15 +93,11 @@ def cmd_predict(args) -> int:
     predictors, meta, flow = [], None, args.flow
     for workdir in args.checkpoint:
         model, variables, member_meta, raft = load_trained(workdir)
-        if meta is not None:
-            # Each member's DRN learnt its own flow's triangulations at its own size; an ensemble
-            # runs them on one flow and one size, so mixed members need them chosen explicitly.
+        if meta is not None:  # mixed members need the flow and size chosen explicitly
             for key, given, option in (("flow", args.flow, "--flow"), ("size", args.size, "--size")):
-                mine, first = (v if isinstance(v, str) else list(v) for v in
-                               (member_meta["data"][key], meta["data"][key]))  # JSON keeps tuples as lists
-                if given is None and mine != first:
-                    raise SystemExit(f"error: --checkpoint {workdir} was trained with {key} {mine}, the "
-                                     f"first member with {first}; choose one with {option}")
+                if given is None and (differs := ensemble_mismatch(member_meta, meta, (key,))):
+                    raise SystemExit(f"error: --checkpoint {workdir} was trained with {differs}; "
+                                     f"choose one with {option}")
         meta = meta or member_meta
         flow = flow or member_meta["data"]["flow"]
         if args.raft_weights is not None:

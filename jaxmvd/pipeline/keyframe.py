@@ -9,6 +9,7 @@ to the DRN train step.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -144,18 +145,17 @@ def make_keyframe_predictor(model, variables, raft, flip: bool = False, normal_s
     return predict
 
 
-# One jitted refine function per (DRN, normal source) without a normal net: the variables are
-# arguments, so the members of an ensemble that share a model config share its compilations.
-_SHARED_REFINE: dict = {}
+@functools.lru_cache(maxsize=16)  # Flax modules compare and hash by their fields
+def _shared_refine(model, normal_source: str):
+    """One jitted refine function per (DRN, normal source): the variables are arguments, so the
+    members of an ensemble that share a model config share its compilations."""
+    return jax.jit(_refine_fn(model, normal_source, None))
 
 
 def _jitted_refine(model, normal_source: str, normal_network):
     if normal_network is not None:  # its variables are closed over: not shareable
         return jax.jit(_refine_fn(model, normal_source, normal_network))
-    key = (model, normal_source)  # Flax modules compare and hash by their fields
-    if key not in _SHARED_REFINE:
-        _SHARED_REFINE[key] = jax.jit(_refine_fn(model, normal_source, None))
-    return _SHARED_REFINE[key]
+    return _shared_refine(model, normal_source)
 
 
 def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None):

@@ -324,6 +324,19 @@ def evaluate_ranges(model: DRN, variables, meta: dict, ranges, d: DataSettings, 
     return summaries, results
 
 
+def ensemble_mismatch(meta: dict, first: dict, keys=("flow",)) -> str | None:
+    """Where an ensemble member's training data differ from the first member's, in the first of
+    `keys` (data settings: "flow", "size"), as "KEY MINE, the first member's FIRST"; else None.
+    Each member's DRN learnt its own flow's triangulations at its own size, and an ensemble runs
+    all of them on one flow at one size."""
+    for key in keys:
+        # JSON keeps tuples as lists
+        mine, theirs = (v if isinstance(v, str) else list(v) for v in (meta["data"][key], first["data"][key]))
+        if mine != theirs:
+            return f"{key} {mine}, the first member's {theirs}"
+    return None
+
+
 def load_trained(workdir: Path, step: int | None = None):
     """(DRN for evaluation, variables, meta, RaftFlow or None) of the checkpoint `step` (default:
     the latest) in WORKDIR/checkpoints_joint when the run had a joint stage, else in
