@@ -105,9 +105,9 @@ def cmd_predict(args) -> int:
                             load_orbax_variables(args.raft_weights, args.raft_variant), args.raft_iters)
         predictors.append(Predictor(model, variables, member_meta, raft, flow))
     predictor = predictors[0] if len(predictors) == 1 else EnsemblePredictor(predictors)
-    if len(predictors) > 1:
-        print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}; working size of the first)")
     size = tuple(args.size or meta["data"]["size"])
+    if len(predictors) > 1:
+        print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}, size {size[0]}x{size[1]})")
     settings = PredictSettings(
         keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
         flow=flow, max_sigma=args.max_sigma, panels=not args.no_panels,
