@@ -28,6 +28,7 @@ depth has seen rank the errors of unseen frames better?
 from __future__ import annotations
 
 import argparse
+import functools
 
 import flax.linen as nn
 import jax
@@ -49,17 +50,25 @@ def gain_share(err: np.ndarray, rank: np.ndarray, kept: float = 0.9) -> float:
     return 1.0 - float(np.sqrt(e2[: int(round(kept * len(e2)))].mean() / e2.mean()))
 
 
-def pooled_pixels(model, variables, meta, raft, r: FrameRange, progress: bool = True) -> dict:
-    """Per scored pixel of the range's keyframes: gt, depth, flipped depth, sigma, flipped sigma,
-    first-step depth and the keyframe index (all NumPy, pooled). The DRN inputs come from the
-    training data path (`triangulated_keyframes`, not cached), with the checkpoint's flow and
-    normal source."""
+def keyframe_inputs(meta, raft, r: FrameRange, progress: bool = True) -> dict:
+    """DRN inputs of every keyframe of `r` from the training data path (`triangulated_keyframes`,
+    not cached), with the checkpoint's flow and normal source."""
     d = meta["data"]
-    x_all = triangulated_keyframes(r, size=tuple(d["size"]), policy="fixed", offsets=(), num_views=4,
-                                   flow=d["flow"], normals=d["normals"], raft=raft,
-                                   normal_network=load_normal_network(meta), progress=progress)
+    return triangulated_keyframes(r, size=tuple(d["size"]), policy="fixed", offsets=(), num_views=4,
+                                  flow=d["flow"], normals=d["normals"], raft=raft,
+                                  normal_network=load_normal_network(meta), progress=progress)
+
+
+@functools.lru_cache(maxsize=4)  # one compilation per model, whatever its variables
+def _jitted_apply(model):
+    return jax.jit(lambda v, x: model.apply(v, x["image"], x["normals"], x["tri_depth"], x["confidence"]))
+
+
+def pooled_pixels(model, variables, meta, x_all: dict) -> dict:
+    """Per scored pixel of the keyframes `x_all` (from `keyframe_inputs`): gt, depth, flipped
+    depth, sigma, flipped sigma, first-step depth and the keyframe index (all NumPy, pooled)."""
     relative = meta["optim"]["loss_error"] == "relative"
-    apply = jax.jit(lambda v, x: model.apply(v, x["image"], x["normals"], x["tri_depth"], x["confidence"]))
+    apply = _jitted_apply(model)
 
     def outputs(o, step=-1, flip=False):
         dep = np.clip(np.asarray(o["depth"][step, 0, ..., 0]), *DEPTH_RANGE)
@@ -157,12 +166,8 @@ def refit_uncertainty_head(model, variables, examples: list[dict], steps: int, e
     return new, losses
 
 
-def refit_examples(model, variables, meta, raft, r: FrameRange) -> list[dict]:
-    """`head_examples` of every keyframe of `r` and of its mirror image (built as training builds them)."""
-    d = meta["data"]
-    x_all = triangulated_keyframes(r, size=tuple(d["size"]), policy="fixed", offsets=(), num_views=4,
-                                   flow=d["flow"], normals=d["normals"], raft=raft,
-                                   normal_network=load_normal_network(meta), progress=False)
+def refit_examples(model, variables, x_all: dict) -> list[dict]:
+    """`head_examples` of every keyframe of `x_all` (from `keyframe_inputs`) and of its mirror image."""
     grab = jax.jit(lambda v, x: head_examples(model, v, x))
     examples = []
     for i in range(len(x_all["image"])):
@@ -170,6 +175,10 @@ def refit_examples(model, variables, meta, raft, r: FrameRange) -> list[dict]:
         for xx in (x, flip_horizontally(x, np.array([True]))):
             examples.append(jax.tree.map(np.asarray, grab(variables, xx)))
     return examples
+
+
+def range_name(r: FrameRange) -> str:
+    return f"{r.sequence}[{r.start}:{r.stop}]"
 
 
 def print_table(table: dict) -> None:
@@ -194,11 +203,15 @@ def main(argv=None):
     model, variables, meta, raft = load_trained(args.checkpoint)
     ranges = [r for spec in args.ranges for r in parse_ranges(spec)]
 
+    inputs = {}  # the ranges' DRN inputs, built once (the re-fit scores its ranges twice)
+
     def table_of(v, rs):
         table = {}
         for r in rs:
-            name = f"{r.sequence}[{r.start}:{r.stop}]"
-            table[name], oracle = rankings(pooled_pixels(model, v, meta, raft, r, not args.no_progress))
+            name = range_name(r)
+            if name not in inputs:
+                inputs[name] = keyframe_inputs(meta, raft, r, not args.no_progress)
+            table[name], oracle = rankings(pooled_pixels(model, v, meta, inputs[name]))
             print(f"{name}: the oracle gains {100 * oracle:.1f} % of the RMSE at 90 % kept")
         return table
 
@@ -208,7 +221,8 @@ def main(argv=None):
     refit_ranges = list(parse_ranges(args.refit_on))
     print("as trained:")
     print_table(table_of(variables, refit_ranges + ranges))
-    examples = [e for r in refit_ranges for e in refit_examples(model, variables, meta, raft, r)]
+    examples = [e for r in refit_ranges
+                for e in refit_examples(model, variables, inputs[range_name(r)])]
     refitted, losses = refit_uncertainty_head(model, variables, examples, args.refit_head,
                                               meta["optim"]["loss_error"], args.refit_lr)
     quarter = max(1, len(losses) // 4)
