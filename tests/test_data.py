@@ -1,5 +1,6 @@
 """Readers on the real samples and on written fixtures, the sample builder, bad input."""
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from jaxmvd.data import (
 from jaxmvd.data.catalog import open_named
 from jaxmvd.geometry import select_frames
 from jaxmvd.train.data import FrameRange, triangulated_keyframes
+from jaxmvd.train.experiment import DataSettings, training_examples
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +107,33 @@ def test_triangulation_cache_is_keyed_by_calibration(tmp_path, synthetic):
     assert not np.allclose(first["K"], second["K"])
     again = triangulated_keyframes(FrameRange(str(root), 0, 4), **kwargs)
     np.testing.assert_array_equal(again["tri_depth"], second["tri_depth"])
+
+
+def test_train_offsets_triangulate_each_keyframe_once_per_view_set(tmp_path, synthetic):
+    root = synthetic.write_7scenes(tmp_path / "seq")
+    sets = ((-1, 1), (-2, 2), (1, 2))
+    d = DataSettings(train=(FrameRange(str(root), 0, 8),), eval=(), size=(48, 64), offsets=(-1, 1),
+                     num_views=2, flow="gt", train_offsets=sets)
+    examples = training_examples(d.train, d, tmp_path / "cache", progress=False)
+    # Keyframes 1-6 with (-1, 1), 2-5 with (-2, 2) and 2-5 with (1, 2) (the margin is the largest offset).
+    assert len(examples["image"]) == 6 + 4 + 4 and (examples["range"] == 0).all()
+    assert len(list((tmp_path / "cache").iterdir())) == 3
+    expected = [(ref, [ref + o for o in offsets]) for offsets, refs in zip(sets, (range(1, 7), range(2, 6),
+                                                                                    range(2, 6)))
+                for ref in refs]
+    assert [(int(k), list(v)) for k, v in zip(examples["keyframe"], examples["views"])] == expected
+    # The same image at another baseline: same GT, another triangulation.
+    first, wide = 1, 6  # keyframe 2 with (-1, 1) and with (-2, 2)
+    assert examples["keyframe"][first] == examples["keyframe"][wide] == 2
+    np.testing.assert_array_equal(examples["gt_depth"][first], examples["gt_depth"][wide])
+    assert not np.array_equal(examples["confidence"][first], examples["confidence"][wide])
+    # Without them, the offsets alone.
+    plain = training_examples(d.train, dataclasses.replace(d, train_offsets=()), None, progress=False)
+    np.testing.assert_array_equal(plain["tri_depth"], examples["tri_depth"][:6])
+    with pytest.raises(ValueError, match="2 distinct non-zero"):
+        DataSettings(train=d.train, eval=(), num_views=2, train_offsets=((-1, 0),))
+    with pytest.raises(ValueError, match="policy='fixed'"):
+        DataSettings(train=d.train, eval=(), num_views=2, policy="adaptive", train_offsets=((-1, 1),))
 
 
 def test_7scenes_split_subfolders(tmp_path):

@@ -28,6 +28,9 @@ def get_config() -> config_dict.ConfigDict:
         # none: each keyframe equally often; range: each training range equally often (epochs
         # repeat the smaller ranges), so that a long sequence does not dominate.
         balance="none",
+        # DRN training only: e.g. ((-2, -1, 1, 2), (-4, -2, 2, 4)) triangulates each training
+        # keyframe once per offset set; (): `offsets` alone.
+        train_offsets=(),
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).

@@ -59,10 +59,21 @@ class DataSettings:
     flip: bool = True
     cache: bool = True
     balance: str = "none"  # none: every keyframe equally often | range: every training range equally often
+    # DRN training only: each training keyframe triangulated once per offset set (views at
+    # other baselines give other errors on the same image); (): `offsets` alone. Evaluation
+    # always uses `offsets`.
+    train_offsets: tuple[tuple[int, ...], ...] = ()
 
     def __post_init__(self):
         if self.balance not in ("none", "range"):
             raise ValueError(f"config.data.balance={self.balance!r}; use 'none' or 'range'")
+        for o in self.train_offsets:
+            if len(o) != self.num_views or 0 in o or len(set(o)) != len(o):
+                raise ValueError(f"config.data.train_offsets: {tuple(o)} must be {self.num_views} distinct "
+                                 f"non-zero frame offsets (config.data.num_views)")
+        if self.train_offsets and self.policy != "fixed":
+            raise ValueError("config.data.train_offsets needs config.data.policy='fixed' (the adaptive "
+                             "policy chooses its views by baseline, not by offset)")
 
 
 @dataclass(frozen=True)
@@ -139,15 +150,18 @@ def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
 
 
 def training_examples(ranges, d: DataSettings, cache_dir, progress, raft=None, normal_network=None) -> dict:
-    """The triangulated keyframes (DRN inputs and GT) of frame ranges, cached in cache_dir;
-    "range" holds each keyframe's index into `ranges`."""
-    parts = [triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=d.offsets,
-                                    num_views=d.num_views, flow=d.flow, normals=d.normals,
-                                    cache_dir=cache_dir, raft=raft, normal_network=normal_network,
-                                    progress=progress)
-             for r in ranges]
-    for i, part in enumerate(parts):
-        part["range"] = np.full(len(part["image"]), i)
+    """The triangulated keyframes (DRN inputs and GT) of frame ranges, cached in cache_dir, once
+    per offset set of `d.train_offsets` (or with `d.offsets`); "range" holds each example's
+    index into `ranges`."""
+    parts = []
+    for i, r in enumerate(ranges):
+        for offsets in d.train_offsets or (d.offsets,):
+            part = triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=offsets,
+                                          num_views=d.num_views, flow=d.flow, normals=d.normals,
+                                          cache_dir=cache_dir, raft=raft, normal_network=normal_network,
+                                          progress=progress)
+            part["range"] = np.full(len(part["image"]), i)
+            parts.append(part)
     return concatenate(parts)
 
 
@@ -215,7 +229,8 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     train = training_examples(d.train, d, cache_dir, progress, raft, normal_network)
     timings["data_s"] = time.perf_counter() - t0
     if lead:
-        print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}, "
+        sets = f", {len(d.train_offsets)} view offset sets" if d.train_offsets else ""
+        print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}{sets}, "
               f"flow {d.flow}, normals {d.normals}")
 
     # The classical baseline's window and weights, chosen on (up to 10) training keyframes.

@@ -36,6 +36,8 @@ def settings_from_dict(c: dict) -> RunSettings:
     for key in ("size", "offsets"):
         if key in data:
             data[key] = tuple(data[key])
+    if "train_offsets" in data:
+        data["train_offsets"] = tuple(tuple(o) for o in data["train_offsets"])
     optim = OptimSettings(**c.get("optim", {}))
     loop = LoopSettings(steps=optim.steps, **c.get("loop", {}))
     extra = {k: (tuple(c[k]) if k == "baseline_windows" else c[k]) for k in ("baseline_windows", "figures")
