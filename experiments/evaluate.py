@@ -20,19 +20,7 @@ import json
 from pathlib import Path
 
 from jaxmvd.data import FORMATS
-
-
-def _keyframes(text: str | None, num_frames: int, margin: int):
-    from jaxmvd.evaluation import spread_keyframes
-
-    if text is None:
-        return spread_keyframes(num_frames, 12, margin)
-    if ":" in text:  # START:STOP[:STRIDE], clipped to the frames that have their fixed views
-        start, stop, *stride = (int(x) for x in text.split(":"))
-        return list(range(max(start, margin), min(stop, num_frames - margin), *stride))
-    if "," in text or not text.isdigit():
-        return [int(k) for k in text.split(",") if k]
-    return spread_keyframes(num_frames, int(text), margin)
+from jaxmvd.data.keyframes import KEYFRAMES_HELP, parse_keyframes
 
 
 def _intrinsics(text: str | None):
@@ -55,8 +43,7 @@ def main() -> None:
                         help="a training WORKDIR (its checkpoints/); repeated: the checkpoints' deep "
                         "ensemble (mean depth, the mixture's variance as the uncertainty)")
     parser.add_argument("--format", default="auto", choices=("auto", *FORMATS))
-    parser.add_argument("--keyframes", help="a count spread over the sequence (default 12), a list "
-                        "10,20,30, or a range START:STOP[:STRIDE]")
+    parser.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default 12")
     parser.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
     parser.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
     parser.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
@@ -119,7 +106,7 @@ def main() -> None:
         seq, default_offsets = open_named(name, args.format, **calibration)
         offsets = tuple(args.offsets) if args.offsets else default_offsets
         margin = max(abs(o) for o in offsets) if args.policy == "fixed" else 0
-        keyframes = _keyframes(args.keyframes, len(seq), margin)
+        keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
         res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
                             num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
                             sigma_relative=relative, keyframes=keyframes, format=args.format,

@@ -20,6 +20,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from jaxmvd.data.keyframes import KEYFRAMES_HELP
 from jaxmvd.data.readers import FORMATS
 from jaxmvd.data.sequence import POSE_CONVENTIONS
 
@@ -176,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a training WORKDIR (or `jaxmvd convert` output); repeated: the checkpoints' deep "
                         "ensemble (mean depth, the mixture's variance as sigma)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--keyframes", help="every N-th frame (default 5), or a list 10,20,30")
+    p.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default ::5")
     p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
     p.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
     p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")

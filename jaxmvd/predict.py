@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from jaxmvd import outputs
 from jaxmvd.data import build_sample
+from jaxmvd.data.keyframes import parse_keyframes
 from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
@@ -39,7 +40,7 @@ SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --m
 
 @dataclass
 class PredictSettings:
-    keyframes: str | None = None  # "N" = every N-th frame, or "10,20,30"; None = every 5th
+    keyframes: str | None = None  # a `parse_keyframes` spec ("12", "::5", "10,20,30"); None = every 5th
     policy: str = "fixed"
     offsets: tuple[int, ...] = (-2, -1, 1, 2)
     num_views: int = 4
@@ -48,24 +49,6 @@ class PredictSettings:
     max_sigma: float | None = None
     panels: bool = True
     extra: dict = field(default_factory=dict)  # recorded only (checkpoint, pose convention, ...)
-
-
-def keyframe_indices(spec: str | None, num_frames: int) -> list[int]:
-    """Keyframes from "N" (every N-th frame, from 0) or a comma list, checked against the sequence."""
-    if spec is None:
-        spec = "5"
-    spec = str(spec)
-    if "," in spec or not spec.isdigit():
-        indices = [int(k) for k in spec.split(",") if k.strip()]
-    else:
-        step = int(spec)
-        if step < 1:
-            raise ValueError(f"--keyframes every N frames needs N >= 1, got {step}")
-        indices = list(range(0, num_frames, step))
-    bad = [k for k in indices if not 0 <= k < num_frames]
-    if bad:
-        raise ValueError(f"keyframe(s) {bad} outside the sequence's {num_frames} frames")
-    return indices
 
 
 def _settings_key(settings: PredictSettings) -> str:
@@ -197,7 +180,7 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
                          "or delete the folder")
     stamp.write_text(json.dumps({"key": key, **asdict(settings)}, indent=2, default=list) + "\n")
 
-    keyframes = keyframe_indices(settings.keyframes, len(seq))
+    keyframes = parse_keyframes(settings.keyframes or "::5", len(seq))
     done, todo = [], []
     for k in keyframes:
         (done if (out_dir / "frames" / f"{seq.names[k]}.json").is_file() else todo).append(k)

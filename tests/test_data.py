@@ -419,13 +419,20 @@ def test_pose_convention_and_intrinsics_overrides(dvmvs_copy, synthetic):
         open_sequence(dvmvs_copy, pose_convention="camera_to_world")
 
 
-def test_evaluate_keyframe_argument_forms():
-    from experiments.evaluate import _keyframes
+def test_keyframe_argument_forms_are_one_syntax_for_every_command():
+    from jaxmvd.data.keyframes import parse_keyframes
 
-    assert _keyframes("60,120", 200, 2) == [60, 120]
-    assert _keyframes("0:12:3", 200, 2) == [2, 5, 8, 11]  # clipped to frames with their views
-    assert _keyframes("190:200", 200, 2) == list(range(190, 198))
-    assert len(_keyframes("5", 200, 2)) == 5
+    assert parse_keyframes("60,120", 200, 2) == [60, 120]
+    assert parse_keyframes("152,", 200, 2) == [152]  # one keyframe; "152" would be 152 of them
+    assert parse_keyframes("0:12:3", 200, 2) == [2, 5, 8, 11]  # clipped to frames with their views
+    assert parse_keyframes("190:200", 200, 2) == parse_keyframes("190:", 200, 2) == list(range(190, 198))
+    assert parse_keyframes("::50", 200) == [0, 50, 100, 150]  # every 50th (predict's default is ::5)
+    assert parse_keyframes("5", 200, 2) == [2, 51, 100, 148, 197]  # evenly over 2-197
+    for bad, message in (("a", "not a count"), ("1:2:3:4", "not a count"), ("0", "count must be"),
+                         ("5:10:0", "stride"), ("300,", r"\[300\] outside the sequence's 200"),
+                         ("198:", "no keyframe in the range"), (",", "lists no keyframe"), ("-3", "count")):
+        with pytest.raises(ValueError, match=message):
+            parse_keyframes(bad, 200, 2)
 
 
 def test_evaluate_intrinsics_argument_forms():

@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 
 from jaxmvd.data import build_sample
 from jaxmvd.data.catalog import open_named
+from jaxmvd.data.keyframes import KEYFRAMES_HELP, parse_keyframes, spread_keyframes  # noqa: F401 (re-exported)
 from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics, sparsification
 from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, compute_flows, triangulate_sample
@@ -110,14 +111,6 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
     name = sequence if not str(sequence).startswith(("/", ".")) else path.name
     return KeyframeResults(name, [p[0] for p in pairs], [p[1] for p in pairs], **arrays,
                            extra={k: v for k, v in extra.items() if v is not None})
-
-
-def spread_keyframes(num_frames: int, count: int, margin: int) -> list[int]:
-    """`count` keyframes evenly over [margin, num_frames - 1 - margin]."""
-    lo, hi = margin, num_frames - 1 - margin
-    if hi < lo:
-        raise ValueError(f"a sequence of {num_frames} frames has no keyframe {margin} frames from both ends")
-    return sorted({int(round(x)) for x in np.linspace(lo, hi, count)})
 
 
 def _kept_rmse(err: np.ndarray, rank: np.ndarray) -> dict[str, float]:
