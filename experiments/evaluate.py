@@ -106,7 +106,10 @@ def main() -> None:
         seq, default_offsets = open_named(name, args.format, **calibration)
         offsets = tuple(args.offsets) if args.offsets else default_offsets
         margin = max(abs(o) for o in offsets) if args.policy == "fixed" else 0
-        keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
+        try:
+            keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
+        except ValueError as err:
+            parser.error(f"{name}: {err}")
         res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
                             num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
                             sigma_relative=relative, keyframes=keyframes, format=args.format,

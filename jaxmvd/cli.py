@@ -20,7 +20,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from jaxmvd.data.keyframes import KEYFRAMES_HELP
+from jaxmvd.data.keyframes import KEYFRAMES_HELP, parse_keyframes
 from jaxmvd.data.readers import FORMATS
 from jaxmvd.data.sequence import POSE_CONVENTIONS
 
@@ -87,6 +87,7 @@ def cmd_predict(args) -> int:
     seq, default_offsets = _open(args)
     offsets = tuple(args.offsets or default_offsets)
     print(f"{seq}: {len(seq)} frames")
+    parse_keyframes(args.keyframes or "::5", len(seq))  # a bad --keyframes fails before any loading
     if not args.no_check:
         if not _run_check(seq, offsets, args.strict):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",

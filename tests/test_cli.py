@@ -146,6 +146,16 @@ def test_check_flags_intrinsics_for_another_resolution_and_wrong_depth_scale(cap
     assert "wrong --depth-scale" in capsys.readouterr().out
 
 
+def test_predict_rejects_a_bad_keyframe_spec_before_loading_anything(tmp_path, capsys):
+    missing = tmp_path / "no_such_run"  # never opened: the spec is checked first
+    for spec, message in (("300,", "[300] outside the sequence's 200 frames"),
+                          ("5:5", "no keyframe in the range"), ("every5", "is not a count N")):
+        assert main(["predict", "embedded", "--checkpoint", str(missing), "--out", str(tmp_path / "o"),
+                     "--keyframes", spec, "--no-check"]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_strict_predict_stops_on_inverted_poses(smoke_run, tmp_path):
     workdir, _ = smoke_run
     with pytest.raises(SystemExit, match="--strict"):

@@ -23,18 +23,18 @@ def parse_keyframes(spec: str, num_frames: int, margin: int = 0) -> list[int]:
     "152" would be 152 keyframes). Counts and ranges keep `margin` frames from both ends (the
     fixed policy's views); listed keyframes must lie in the sequence."""
     spec = str(spec).strip()
+    form = f"--keyframes {spec!r} is not a count N, a range START:STOP[:STRIDE] or a list a,b,c"
 
     def ints(parts):
         try:
             return [int(x) if x.strip() else None for x in parts]
         except ValueError:
-            raise ValueError(f"--keyframes {spec!r} is not a count N, a range START:STOP[:STRIDE] or a "
-                             "list a,b,c") from None
+            raise ValueError(form) from None
 
     if ":" in spec:
         parts = spec.split(":")
         if len(parts) > 3:
-            ints(["x"])  # the format error
+            raise ValueError(form)
         start, stop, stride = ints(parts + [""] * (3 - len(parts)))
         if stride is not None and stride < 1:
             raise ValueError(f"--keyframes {spec}: the stride must be >= 1")

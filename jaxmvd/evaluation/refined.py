@@ -19,7 +19,6 @@ from tqdm.auto import tqdm
 
 from jaxmvd.data import build_sample
 from jaxmvd.data.catalog import open_named
-from jaxmvd.data.keyframes import KEYFRAMES_HELP, parse_keyframes, spread_keyframes  # noqa: F401 (re-exported)
 from jaxmvd.geometry import select_frames
 from jaxmvd.metrics import depth_metrics, sparsification
 from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, compute_flows, triangulate_sample
