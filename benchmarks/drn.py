@@ -54,8 +54,8 @@ def timed(fn, *args, repeats):
     return statistics.median(times)
 
 
-def bench_inference(irm, size, k, repeats):
-    model = DRN(irm=irm, iterations=k)
+def bench_inference(irm, size, k, repeats, width="reference"):
+    model = DRN(irm=irm, iterations=k, config=width)
     args = inputs(size)
     variables = jax.jit(model.init)(jax.random.key(0), *args)
     t = time.perf_counter()
@@ -64,10 +64,10 @@ def bench_inference(irm, size, k, repeats):
     return compile_s, timed(compiled, variables, *args, repeats=repeats)
 
 
-def train_step_setup(irm, size, k, remat=False, batch_size=1):
+def train_step_setup(irm, size, k, remat=False, batch_size=1, width="reference"):
     """(jitted DRN train step, (train state, batch)) on random inputs; the state is not donated,
     so that it can be reused across repeats."""
-    model = DRN(irm=irm, iterations=k, remat=remat)
+    model = DRN(irm=irm, iterations=k, remat=remat, config=width)
     image, normals, depth, confidence = inputs(size, batch_size)
     gt = jnp.asarray(np.random.default_rng(1).uniform(0.5, 4.0, (batch_size, *size)), jnp.float32)
     batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": confidence,
@@ -78,8 +78,8 @@ def train_step_setup(irm, size, k, remat=False, batch_size=1):
     return step, (create_train_state(variables, optimizer), batch)
 
 
-def bench_train(irm, size, k, remat, repeats, batch_size=1):
-    step, (state, batch) = train_step_setup(irm, size, k, remat, batch_size)
+def bench_train(irm, size, k, remat, repeats, batch_size=1, width="reference"):
+    step, (state, batch) = train_step_setup(irm, size, k, remat, batch_size, width)
     t = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t
@@ -148,17 +148,20 @@ def main() -> None:
     parser.add_argument("--torch", action="store_true",
                         help="also time the PyTorch build of the reference (surrogate), same threads")
     parser.add_argument("--batch", type=int, default=1, help="batch size of the training steps")
+    parser.add_argument("--width", default="reference", choices=("tiny", "small", "reference"),
+                        help="DRN widths (jaxmvd.models.drn.CONFIGS); the PyTorch row is the reference's")
     parser.add_argument("--torch-train-k", type=int, help="K of the PyTorch training step (default --k)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     size = tuple(args.size)
-    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()}, {size[0]}x{size[1]}, inference "
+    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()}, {args.width} DRN at "
+          f"{size[0]}x{size[1]}, inference "
           f"batch 1, training batch {args.batch}, median of {args.repeats}")
     results = {"inference": {}, "train": []}
     print("\n| IRM variant | K | compile s | inference ms |\n|---|---|---|---|")
     for irm in args.variants:
         k = 0 if irm == "none" else args.k
-        compile_s, seconds = bench_inference(irm, size, args.k, args.repeats)
+        compile_s, seconds = bench_inference(irm, size, args.k, args.repeats, args.width)
         results["inference"][irm] = {"k": k, "compile_s": compile_s, "ms": 1e3 * seconds}
         print(f"| {irm} | {k} | {compile_s:.1f} | {1e3 * seconds:.0f} |", flush=True)
     if args.torch:
@@ -180,7 +183,7 @@ def main() -> None:
         for k in args.train_k:
             for remat in [c == "yes" for c in args.checkpointing]:
                 compile_s, seconds, temp, io = bench_train(irm, size, k, remat, max(2, args.repeats // 2),
-                                                           args.batch)
+                                                           args.batch, args.width)
                 results["train"].append({"irm": irm, "k": k, "remat": remat, "compile_s": compile_s,
                                          "s": seconds, "temp_mib": temp, "io_mib": io})
                 print(f"| {irm} | {k} | {'yes' if remat else 'no'} | {compile_s:.1f} | {seconds:.2f} | "

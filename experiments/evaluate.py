@@ -56,6 +56,8 @@ def main() -> None:
     parser.add_argument("--depth-intrinsics", help="the depth maps' K: a file, fx,fy,cx,cy, or "
                         "'scaled' (depth registered to colour at another size)")
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
+    parser.add_argument("--strict", action="store_true",
+                        help="frames that lack a file or a finite pose are an error (default: left out, warned)")
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
@@ -63,44 +65,37 @@ def main() -> None:
     from jaxmvd.data.catalog import open_named
     from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
-    from jaxmvd.pipeline import make_ensemble_refiner, make_refiner
-    from jaxmvd.pipeline.flow import RaftFlow
+    from jaxmvd.inference.load import EnsembleMismatch, load_members
+    from jaxmvd.models import RAFT
+    from jaxmvd.models.raft import load_orbax_variables
+    from jaxmvd.pipeline import RaftFlow, make_ensemble_refiner
 
-    refiner, meta, relative, raft = None, None, False, None
+    refiner, relative, raft = None, False, None
     baseline = {"window": 7, "weighting": "inverse_residual"}
-    if args.checkpoint:
-        from jaxmvd.train.experiment import ensemble_mismatch, load_trained
-        from jaxmvd.train.normals import load_normal_network
-
-        members = []
-        for i, workdir in enumerate(args.checkpoint):
-            model, variables, member_meta, member_raft = load_trained(workdir)
-            if i == 0:
-                meta, raft = member_meta, member_raft
-            elif member_raft is not None or ensemble_mismatch(member_meta, meta):
-                parser.error(f"--checkpoint {workdir}: an ensemble's members must share one flow without "
-                             f"their own RAFT ({member_meta['data']['flow']} vs {meta['data']['flow']})")
-            members.append((make_refiner(model, variables, normal_source=member_meta["data"]["normals"],
-                                         normal_network=load_normal_network(member_meta)),
-                            member_meta["optim"]["loss_error"] == "relative"))
-        baseline = meta["baseline"]
-        if len(members) == 1:
-            refiner, relative = members[0]
-        else:  # the ensemble's log-scale is metric
-            refiner = make_ensemble_refiner(members)
-            print(f"deep ensemble of {len(members)} checkpoints; baseline and flow of {args.checkpoint[0]}")
-    flow = args.flow or (meta["data"]["flow"] if meta else "dis")
-    if args.raft_weights is not None or (flow.startswith("raft") and raft is None):
-        if args.raft_weights is None:
-            parser.error("--flow raft needs --raft-weights (an orbax folder, as "
-                         "jaxmvd.models.raft.convert_pth_to_orbax writes it)")
-        from jaxmvd.models import RAFT
-        from jaxmvd.models.raft import load_orbax_variables
-
+    if args.raft_weights is not None:  # replaces the checkpoints' own RAFT (which is then not loaded)
         raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant))
+    flow = args.flow or "dis"
+    if args.checkpoint:
+        try:
+            members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=tuple(args.size))
+        except EnsembleMismatch as err:
+            parser.error(str(err))
+        if len(members) > 1 and raft is None and any(m.raft is not None for m in members[1:]):
+            parser.error("an ensemble's members share the first member's flow: members with their own "
+                         "RAFT need --raft-weights (one RAFT for all)")
+        first = members[0]
+        baseline, raft, flow = first.meta["baseline"], raft or first.raft, args.flow or first.flow
+        if len(members) == 1:
+            refiner, relative = first.refiner(), first.sigma_relative
+        else:  # the ensemble's log-scale is metric
+            refiner = make_ensemble_refiner([(m.refiner(), m.sigma_relative) for m in members])
+            print(f"deep ensemble of {len(members)} checkpoints; baseline and flow of {args.checkpoint[0]}")
+    if flow.startswith("raft") and raft is None:
+        parser.error("--flow raft needs --raft-weights (an orbax folder, as "
+                     "jaxmvd.models.raft.convert_pth_to_orbax writes it)")
 
     calibration = {"intrinsics": _intrinsics(args.intrinsics),
-                   "depth_intrinsics": _intrinsics(args.depth_intrinsics)}
+                   "depth_intrinsics": _intrinsics(args.depth_intrinsics), "strict": args.strict}
     summaries, results = {}, []
     for name in args.sequences:
         seq, default_offsets = open_named(name, args.format, **calibration)

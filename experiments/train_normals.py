@@ -18,11 +18,11 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmvd.data import build_sample
 from jaxmvd.data.catalog import open_named, shared_data_dir
 from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import normals_from_depth, select_frames
-from jaxmvd.pipeline import compute_flows, triangulate_sample
+from jaxmvd.pipeline import triangulate_sample
+from jaxmvd.pipeline.keyframe import keyframe_samples
 from jaxmvd.train.normals import evaluate_normals, normal_targets, train_normal_net
 
 
@@ -38,8 +38,9 @@ def load(name: str, size, stride: int):
 
 
 def triangulated_normals(seq, ref: int, offsets, size):
-    sample = build_sample(seq, ref, select_frames(seq.cam_to_world, ref, "fixed", offsets), size)
-    tri = triangulate_sample(sample, *compute_flows(sample, "dis"))
+    pairs = [(ref, select_frames(seq.cam_to_world, ref, "fixed", offsets))]
+    ((sample, flows, valid),) = keyframe_samples(seq, pairs, size, "dis", progress=False)
+    tri = triangulate_sample(sample, flows, valid)
     return np.asarray(normals_from_depth(tri.depth, jnp.asarray(sample["K"])))
 
 

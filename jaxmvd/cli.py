@@ -56,11 +56,11 @@ def _open(args):
     # A catalogue name brings its own calibration (7-Scenes' colour K); given values replace it.
     return open_named(args.sequence, args.format, intrinsics=intrinsics,
                       pose_convention=args.pose_convention, depth_scale=args.depth_scale,
-                      depth_intrinsics=args.depth_intrinsics)
+                      depth_intrinsics=args.depth_intrinsics, strict=args.strict)
 
 
 def _run_check(seq, offsets, strict: bool) -> bool:
-    from jaxmvd.data.checks import check_sequence
+    from jaxmvd.inference.checks import check_sequence
 
     report = check_sequence(seq, offsets=offsets)
     print(report.format())
@@ -78,11 +78,11 @@ def cmd_check(args) -> int:
 
 
 def cmd_predict(args) -> int:
+    from jaxmvd.inference.load import EnsembleMismatch, load_members
+    from jaxmvd.inference.predict import EnsemblePredictor, Predictor, PredictSettings, predict_sequence
     from jaxmvd.models import RAFT
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow
-    from jaxmvd.predict import EnsemblePredictor, Predictor, PredictSettings, predict_sequence
-    from jaxmvd.train.experiment import ensemble_mismatch, load_trained
 
     seq, default_offsets = _open(args)
     offsets = tuple(args.offsets or default_offsets)
@@ -92,22 +92,18 @@ def cmd_predict(args) -> int:
         if not _run_check(seq, offsets, args.strict):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
                           stacklevel=1)
-    predictors, meta, flow = [], None, args.flow
-    for workdir in args.checkpoint:
-        model, variables, member_meta, raft = load_trained(workdir)
-        if meta is not None:  # mixed members need the flow and size chosen explicitly
-            for key, given, option in (("flow", args.flow, "--flow"), ("size", args.size, "--size")):
-                if given is None and (differs := ensemble_mismatch(member_meta, meta, (key,))):
-                    raise SystemExit(f"error: --checkpoint {workdir} was trained with {differs}; "
-                                     f"choose one with {option}")
-        meta = meta or member_meta
-        flow = flow or member_meta["data"]["flow"]
-        if args.raft_weights is not None:
-            raft = RaftFlow(RAFT(args.raft_variant),
-                            load_orbax_variables(args.raft_weights, args.raft_variant), args.raft_iters)
-        predictors.append(Predictor(model, variables, member_meta, raft, flow))
+    raft = None  # --raft-weights replaces the checkpoints' own RAFT, which is then not loaded
+    if args.raft_weights is not None:
+        raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant),
+                        args.raft_iters)
+    try:
+        members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=args.size)
+    except EnsembleMismatch as err:
+        raise SystemExit(f"error: {err}") from None
+    flow = args.flow or members[0].flow
+    predictors = [Predictor(member, flow) for member in members]
     predictor = predictors[0] if len(predictors) == 1 else EnsemblePredictor(predictors)
-    size = tuple(args.size or meta["data"]["size"])
+    size = tuple(args.size or members[0].size)
     if len(predictors) > 1:
         print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}, size {size[0]}x{size[1]})")
     settings = PredictSettings(
@@ -140,7 +136,7 @@ def cmd_convert(args) -> int:
         raft_dir = convert_pth_to_orbax(args.raft, out / "raft" if args.drn else out, args.raft_variant)
         print(f"RAFT ({args.raft_variant}) -> {raft_dir}")
     if args.drn is not None:
-        from jaxmvd.train.convert import convert_reference_drn
+        from jaxmvd.inference.convert import convert_reference_drn
 
         workdir = convert_reference_drn(args.drn, out, raft_dir, args.raft_variant, args.normals)
         print(f"reference DRN -> {workdir} (use --checkpoint {workdir})")
@@ -168,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the depth's scale. Exit status 1 when a problem is found.")
     _add_sequence_arguments(p)
     p.add_argument("--offsets", type=int, nargs="+", help="view offsets of the checked pairs")
+    p.add_argument("--strict", action="store_true",
+                   help="frames that lack a file or a finite pose are an error (default: left out, warned)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("predict", help="depth, uncertainty and a fused point cloud for a sequence",
@@ -190,7 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raft-iters", type=int, default=12)
     p.add_argument("--max-sigma", type=float,
                    help="drop points with predicted sigma above this (metres) from the PLY")
-    p.add_argument("--strict", action="store_true", help="stop when the checks find a problem")
+    p.add_argument("--strict", action="store_true",
+                   help="stop when the checks find a problem; frames that lack a file or a finite pose "
+                        "are an error (default: left out, warned)")
     p.add_argument("--no-check", action="store_true", help="skip the checks")
     p.add_argument("--no-panels", action="store_true", help="no per-keyframe figure (faster)")
     p.add_argument("--no-progress", action="store_true")

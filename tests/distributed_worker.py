@@ -30,7 +30,8 @@ import optax  # noqa: E402
 from jaxmvd.models import DRN  # noqa: E402
 from jaxmvd.train import drn_loss_fn  # noqa: E402
 from jaxmvd.train.data import DRNBatches  # noqa: E402
-from jaxmvd.train.loop import LoopSettings, fit  # noqa: E402
+from jaxmvd.train.loop import fit  # noqa: E402
+from jaxmvd.train.settings import LoopSettings  # noqa: E402
 
 
 def examples(n=8, size=(64, 64)):

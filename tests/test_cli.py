@@ -14,9 +14,9 @@ from plyfile import PlyData
 
 from jaxmvd.cli import main
 from jaxmvd.data import EMBEDDED_SAMPLE, build_sample, open_sequence
-from jaxmvd.data.checks import check_sequence
+from jaxmvd.inference.checks import check_sequence
+from jaxmvd.inference.outputs import read_depth_png
 from jaxmvd.models import DRN, RAFT
-from jaxmvd.outputs import read_depth_png
 from jaxmvd.pipeline import RaftFlow, make_refiner
 from jaxmvd.pipeline.keyframe import make_keyframe_predictor
 
@@ -44,7 +44,7 @@ def test_predict_ensemble_of_a_checkpoint_with_itself_writes_its_depth_and_sigma
     """`--checkpoint A --checkpoint A`: the EnsemblePredictor path gives A's own depth and
     (metric) sigma, and records both checkpoints; the two members share one DIS flow
     computation per keyframe and one compiled executable."""
-    import jaxmvd.predict as predict_module
+    import jaxmvd.inference.predict as predict_module
 
     workdir, out_single, _, _ = predicted
     out = tmp_path / "ensemble"
@@ -200,9 +200,9 @@ def test_convert_reference_drn_and_raft_into_a_checkpoint(tmp_path):
     from torch_drn_reference import ReferenceDRN, randomised
     from torchvision.models.optical_flow import raft_small
 
+    from jaxmvd.inference.load import load_trained
     from jaxmvd.models.drn import from_reference_state_dict
     from jaxmvd.models.raft import from_torch_state_dict
-    from jaxmvd.train.experiment import load_trained
 
     drn = randomised(ReferenceDRN())
     torch.save(drn.state_dict(), tmp_path / "drn.ckpt")
@@ -215,6 +215,13 @@ def test_convert_reference_drn_and_raft_into_a_checkpoint(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, variables, want)
     raft_sd = {k: v.numpy() for k, v in torch.load(tmp_path / "raft.pth").items()}
     jax.tree.map(np.testing.assert_array_equal, raft.variables, from_torch_state_dict(raft_sd, "small"))
+    # The meta names the RAFT folder relative to the WORKDIR: a moved WORKDIR still loads it.
+    assert meta["data"]["raft"]["weights"] == "raft"
+    moved = tmp_path / "elsewhere" / "ref"
+    moved.parent.mkdir()
+    (tmp_path / "ref").rename(moved)
+    _, _, _, raft_moved = load_trained(moved)
+    jax.tree.map(np.testing.assert_array_equal, raft_moved.variables, raft.variables)
 
 
 @pytest.mark.parametrize("key, value, option", [("flow", "raft", "--flow"), ("size", [64, 96], "--size")])
@@ -224,10 +231,10 @@ def test_predict_ensemble_refuses_members_trained_on_other_flows_or_sizes(smoke_
     run with a message naming it and the option that chooses, instead of a silent mismatch."""
     import copy
 
-    import jaxmvd.train.experiment as experiment
+    import jaxmvd.inference.load as load
 
     workdir, _ = smoke_run
-    real, calls = experiment.load_trained, []
+    real, calls = load.load_trained, []
 
     def second_differs(path, *args, **kwargs):
         model, variables, meta, raft = real(path, *args, **kwargs)
@@ -237,7 +244,7 @@ def test_predict_ensemble_refuses_members_trained_on_other_flows_or_sizes(smoke_
             meta["data"][key] = value
         return model, variables, meta, raft
 
-    monkeypatch.setattr(experiment, "load_trained", second_differs)
+    monkeypatch.setattr(load, "load_trained", second_differs)
     with pytest.raises(SystemExit, match=rf"--checkpoint .* trained with {key} .*choose one with {option}"):
         main(["predict", "embedded", "--checkpoint", str(workdir), "--checkpoint", str(workdir),
               "--out", str(tmp_path / "out"), "--keyframes", "152,", "--no-progress", "--no-check"])

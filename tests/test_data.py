@@ -18,9 +18,10 @@ from jaxmvd.data import (
     photometric_error,
 )
 from jaxmvd.data.catalog import open_named
+from jaxmvd.data.keyframes import FrameRange
 from jaxmvd.geometry import select_frames
-from jaxmvd.train.data import FrameRange, triangulated_keyframes
-from jaxmvd.train.experiment import DataSettings, training_examples
+from jaxmvd.train.data import training_examples, triangulated_keyframes
+from jaxmvd.train.settings import DataSettings
 
 
 @pytest.fixture(scope="module")
@@ -200,6 +201,21 @@ def _write_tum(folder, seq):
     np.savetxt(folder / "K.txt", seq.K)
 
 
+def test_tum_camera_from_the_folder_name_as_given_through_a_symlink(tmp_path, synthetic):
+    """The Freiburg camera is read from the name the user gave, not from where a link points."""
+    from jaxmvd.data.readers import TUM_INTRINSICS
+
+    store = tmp_path / "downloads" / "a1b2c3"
+    _write_tum(store, synthetic)
+    (store / "K.txt").unlink()
+    link = tmp_path / "rgbd_dataset_freiburg2_xyz"
+    link.symlink_to(store, target_is_directory=True)
+    fx, fy, cx, cy = TUM_INTRINSICS["freiburg2"]
+    np.testing.assert_allclose(open_sequence(link).intrinsics[0], [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    with pytest.raises(ValueError, match="TUM intrinsics unknown"):
+        open_sequence(store)
+
+
 def test_tum_fixture(tmp_path, synthetic):
     _write_tum(tmp_path, synthetic)
     seq = open_sequence(tmp_path)
@@ -264,9 +280,17 @@ def test_unknown_layout(tmp_path):
         open_sequence(tmp_path)
 
 
-def test_missing_depth_file_is_named(dvmvs_copy):
+def test_frame_without_depth_is_left_out_by_name_or_refused_when_strict(dvmvs_copy):
     (dvmvs_copy / "depth" / "00003.png").unlink()
-    with pytest.raises(FileNotFoundError, match="00003"):
+    with pytest.warns(UserWarning, match=r"left out 1 of 8 frames that lack a file: 00003 \(no depth\)"):
+        seq = open_sequence(dvmvs_copy)
+    assert len(seq) == 7 and "00003" not in seq.names and seq[3].name == "00004"  # no index shift
+    np.testing.assert_allclose(seq[3].cam_to_world, np.loadtxt(dvmvs_copy / "poses.txt")[4].reshape(4, 4))
+    with pytest.raises(FileNotFoundError, match=r"depth/00003.png.*\(strict\)"):
+        open_sequence(dvmvs_copy, strict=True)
+    for i in range(1, 8):  # one complete frame is not a sequence
+        (dvmvs_copy / "depth" / f"{i:05d}.png").unlink(missing_ok=True)
+    with pytest.raises(FileNotFoundError, match="only 1 of 8 frames have all of"):
         open_sequence(dvmvs_copy)
 
 
@@ -334,12 +358,16 @@ def test_non_finite_poses_are_skipped_with_a_warning(dvmvs_copy):
         open_sequence(dvmvs_copy)
 
 
-def test_7scenes_missing_colour_is_named_not_shifted(tmp_path, synthetic):
+def test_7scenes_missing_colour_is_left_out_not_shifted(tmp_path, synthetic):
     root = synthetic.write_7scenes(tmp_path / "seq")
     assert open_sequence(root).names[3] == "frame-000003"
     (root / "frame-000003.color.png").unlink()
+    with pytest.warns(UserWarning, match=r"left out 1 of 8 frames.*: 3 \(no colour\)"):
+        seq = open_sequence(root)
+    assert seq.names[3] == "frame-000004"
+    np.testing.assert_allclose(seq[3].cam_to_world, synthetic.cam_to_world[4])
     with pytest.raises(FileNotFoundError, match="frame-000003.color.png"):
-        open_sequence(root)
+        open_sequence(root, strict=True)
 
 
 def test_7scenes_numbering_gap_is_reported_and_names_are_numbers(tmp_path, synthetic):
@@ -384,11 +412,19 @@ def test_scannet_pgm_depth(tmp_path, synthetic):
     np.testing.assert_allclose(seq[3].depth, synthetic[3].depth, atol=6e-4)
 
 
-def test_scannet_missing_colour_is_named(tmp_path, synthetic):
+def test_scannet_release_with_more_depth_maps_than_colour_images(tmp_path, synthetic):
+    """A release that ships extra depth maps (the authors' demo: 311 depth maps for 301 colour
+    images and poses) opens with the complete frames, each under its own number."""
     root = synthetic.write_scannet(tmp_path / "scannet")
-    (root / "color" / "5.jpg").unlink()
+    for n in (5, 6):
+        (root / "color" / f"{n}.jpg").unlink()
+        (root / "pose" / f"{n}.txt").unlink()
+    with pytest.warns(UserWarning, match=r"left out 2 of 8 frames.*5 \(no colour/pose\), 6 \(no colour/pose\)"):
+        seq = open_sequence(root)
+    assert seq.names == ["0", "1", "2", "3", "4", "7"]
+    np.testing.assert_allclose(seq[5].cam_to_world, synthetic.cam_to_world[7], atol=1e-6)
     with pytest.raises(FileNotFoundError, match="color/5.jpg"):
-        open_sequence(root)
+        open_sequence(root, strict=True)
 
 
 def test_depth_in_metres_as_integers_is_detected(dvmvs_copy, synthetic):

@@ -66,8 +66,9 @@ def test_train_step_lowers_loss(loss):
 def test_joint_loss_reaches_raft_through_the_triangulation():
     """With l_o off, the DRN loss alone gives RAFT a finite, non-zero gradient (through the
     triangulated depth and its confidences), also when one view has zero parallax."""
+    from jaxmvd.checkpoint import joint_variables
     from jaxmvd.models import DRN
-    from jaxmvd.train.joint import joint_loss_fn, joint_variables
+    from jaxmvd.train.joint import joint_loss_fn
 
     batch, _ = _triangulation_batch()
     # A third view at the keyframe's own pose: zero parallax everywhere.

@@ -71,9 +71,9 @@ def test_sparsification_oracle_and_ause():
 
 
 def test_uncertainty_diagnostic_shares():
-    """experiments/diagnose_uncertainty.py: the oracle earns 100 % of its own gain, a ranking by
+    """jaxmvd.studies.uncertainty: the oracle earns 100 % of its own gain, a ranking by
     the error's keyframe alone earns the keyframe oracle's share, and a reversed ranking loses."""
-    from experiments.diagnose_uncertainty import gain_share, rankings
+    from jaxmvd.studies.uncertainty import gain_share, rankings
 
     rng = np.random.default_rng(0)
     n = 4000
@@ -92,13 +92,13 @@ def test_uncertainty_diagnostic_shares():
 
 @pytest.mark.parametrize("depth_scale", ["none", "median"])
 def test_uncertainty_head_refit_moves_only_the_head_and_lowers_its_loss(depth_scale):
-    """experiments/diagnose_uncertainty.py --refit-head: the captured head input and shift
+    """jaxmvd.studies.uncertainty (diagnose_uncertainty.py --refit-head): the captured head input and shift
     reproduce the DRN's own log-scale; re-fitting changes only the uncertainty head's weights
     and lowers the Laplace loss of its examples; zero steps change nothing."""
     import jax
 
-    from experiments.diagnose_uncertainty import head_examples, refit_uncertainty_head
     from jaxmvd.models import DRN
+    from jaxmvd.studies.uncertainty import head_examples, refit_uncertainty_head
 
     rng = np.random.default_rng(0)
     model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale=depth_scale)

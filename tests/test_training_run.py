@@ -3,6 +3,7 @@ the non-finite guard, and evaluate.py on the trained checkpoint."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -12,8 +13,8 @@ import numpy as np
 import pytest
 
 from experiments.configs import smoke
+from jaxmvd.checkpoint import Checkpointer
 from jaxmvd.train import NonFiniteError
-from jaxmvd.train.checkpoint import Checkpointer
 from jaxmvd.train.experiment import run_experiment
 from jaxmvd.train.logging import read_metrics
 from jaxmvd.train.settings import settings_from_dict
@@ -154,7 +155,7 @@ def test_evaluate_ensemble_of_a_checkpoint_with_itself_equals_the_checkpoint(one
 def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
     """RAFT trained here (synthetic GT flow, then l_o on the posed frames) feeds the DRN; the
     joint stage then fine-tunes both, and load_trained returns the jointly tuned pair."""
-    from jaxmvd.train.experiment import load_trained
+    from jaxmvd.inference.load import load_trained
 
     c = _settings(num_devices=1)
     c["data"].update(flow="raft", eval="")
@@ -184,8 +185,8 @@ def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
 
 def test_normal_net_stage_feeds_the_drn(tmp_path):
     """config.data.normals="network": the normals stage trains the normal net (checkpointed),
-    the DRN trains on its normals, and the held-out evaluation runs it again from the checkpoint."""
-    from jaxmvd.train.normals import load_normal_network
+    the DRN trains on its normals, the held-out evaluation uses it, and the checkpoint loads it back."""
+    from jaxmvd.inference.load import load_members, load_normal_network
 
     c = _settings(num_devices=1)
     c["data"].update(normals="network", eval="embedded:40:46:2")
@@ -196,10 +197,19 @@ def test_normal_net_stage_feeds_the_drn(tmp_path):
     assert Checkpointer(tmp_path / "checkpoints_normals").latest_step() == 2
     assert {r["stage"] for r in read_metrics(tmp_path / "metrics.jsonl")} == {"normals", "drn"}
     meta = Checkpointer(tmp_path / "checkpoints").restore_meta()
-    model, variables = load_normal_network(meta)
+    assert meta["data"]["normal_net"]["weights"] == "checkpoints_normals"  # relative to WORKDIR
+    # A copied WORKDIR loads on its own: the original is gone.
+    copy = tmp_path.parent / f"{tmp_path.name}_copy"
+    shutil.copytree(tmp_path, copy)
+    shutil.rmtree(tmp_path / "checkpoints_normals")
+    (member,) = load_members([copy])
+    model, variables = member.normal_network
+    assert member.normal_source == "network"
     image = np.zeros((1, 96, 128, 3), np.float32)
     normals = np.asarray(model.apply(variables, image))
     assert np.allclose(np.linalg.norm(normals, axis=-1), 1, atol=1e-4)
+    with pytest.raises(FileNotFoundError):
+        load_normal_network(meta, tmp_path)
     (row,) = out.values()
     assert all(np.isfinite(v) for v in row["refined"].values())
 

@@ -31,6 +31,8 @@ def get_config() -> config_dict.ConfigDict:
         # DRN training only: e.g. ((-2, -1, 1, 2), (-4, -2, 2, 4)) triangulates each training
         # keyframe once per offset set; (): `offsets` alone.
         train_offsets=(),
+        # DRN training only: random (h, w) crops of the training keyframes; (): whole keyframes.
+        train_crop=(),
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).

@@ -1,8 +1,57 @@
-"""Which frames of a sequence are keyframes: the `--keyframes` spec every command reads alike."""
+"""Which frames of a sequence are keyframes: frame ranges (`SEQ:START:STOP[:STRIDE]` in configs)
+with their views, and the `--keyframes` spec every command reads alike."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+
+from jaxmvd.geometry import select_frames
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """Keyframes of one sequence: frames [start, stop) of it (file order), every `stride`-th.
+
+    Neighbour views are chosen inside the same range, so two ranges never share a frame."""
+
+    sequence: str  # a catalogue name (`jaxmvd.data.catalog`) or a sequence folder
+    start: int = 0
+    stop: int = -1  # -1: the end of the sequence
+    stride: int = 1
+
+
+def select_keyframes(cam_to_world: np.ndarray, frames: FrameRange, policy: str, offsets, num_views: int,
+                     name: str) -> list[tuple[int, list[int]]]:
+    """(keyframe, views) pairs of a range; views from `select_frames` within the range only."""
+    n = len(cam_to_world)
+    stop = n if frames.stop < 0 else min(frames.stop, n)
+    start = max(frames.start, 0)
+    if stop - start < 2:
+        raise ValueError(f"{name}: frame range [{start}, {stop}) has fewer than 2 frames")
+    local = cam_to_world[start:stop]
+    margin = max(abs(o) for o in offsets) if policy == "fixed" else 0
+    pairs = []
+    for ref in range(margin, len(local) - margin, frames.stride):
+        views = select_frames(local, ref, policy, offsets, num_views)
+        if views:
+            pairs.append((start + ref, [start + v for v in views]))
+    if not pairs:
+        raise ValueError(f"{name}: no keyframe in [{start}, {stop}) has {policy} views {tuple(offsets)}")
+    return pairs
+
+
+def parse_ranges(spec: str) -> tuple[FrameRange, ...]:
+    """Frame ranges from "SEQ[:START[:STOP[:STRIDE]]],..." (a catalogue name or a folder per
+    range; STOP -1 = the end), e.g. "hololens_dvmvs:0:150,7scenes_redkitchen:0:400"; "" = none."""
+    out = []
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        name, *numbers = item.split(":")
+        if len(numbers) > 3 or not all(n.lstrip("-").isdigit() for n in numbers):
+            raise ValueError(f"frame range {item!r} is not SEQ[:START[:STOP[:STRIDE]]]")
+        out.append(FrameRange(name, *map(int, numbers)))
+    return tuple(out)
 
 
 def spread_keyframes(num_frames: int, count: int, margin: int) -> list[int]:

@@ -6,13 +6,14 @@ files, count mismatches and malformed poses or intrinsics raise errors naming th
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from jaxmvd.data.sequence import Sequence
+from jaxmvd.data.sequence import Sequence, _listing
 
 FORMATS = ("scannet", "7scenes", "dvmvs", "tum", "colmap")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -55,20 +56,13 @@ def _load_intrinsics(path: Path) -> np.ndarray:
     return values
 
 
-def _matching(paths: list[Path], folder: Path, suffixes, what: str) -> list[Path]:
-    """For each path, the file in `folder` with the same stem and one of `suffixes`."""
-    out = []
-    for path in paths:
-        for suffix in suffixes:
-            candidate = folder / (path.stem + suffix)
-            if candidate.is_file():
-                out.append(candidate)
-                break
-        else:
-            raise FileNotFoundError(
-                f"no {what} file ({'/'.join(suffixes)}) in {folder} for frame {path.name}"
-            )
-    return out
+def _matching(path: Path, folder: Path, suffixes) -> Path | None:
+    """The file in `folder` with `path`'s stem and one of `suffixes`, or None."""
+    for suffix in suffixes:
+        candidate = folder / (path.stem + suffix)
+        if candidate.is_file():
+            return candidate
+    return None
 
 
 def _numbered(folder: Path, pattern: str) -> dict[int, Path]:
@@ -83,23 +77,43 @@ def _numbered(folder: Path, pattern: str) -> dict[int, Path]:
     return out
 
 
-def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]]) -> tuple[list[int], dict]:
-    """Frames keyed by their file number: {part: [path per frame]} for the numbers any part has.
+def _leave_out(root: Path, total: int, lacking: dict[str, list[str]], missing_files: list[str], needs: str,
+               strict: bool) -> None:
+    """Frames that lack a file ({frame: [parts it lacks]}, of `total`) are left out with one warning
+    listing them; `strict`, or fewer than 2 frames left, makes it an error naming the files."""
+    if not lacking:
+        return
+    left = total - len(lacking)
+    if strict or left < 2:
+        why = (f"only {left} of {total} frames have all of: {needs}" if left < 2
+               else f"every frame needs all of: {needs} (strict)")
+        raise FileNotFoundError(f"{root}: frame file(s) missing: {_listing(missing_files, 5)}; {why}")
+    listed = [f"{name} (no {'/'.join(parts)})" for name, parts in lacking.items()]
+    warnings.warn(f"{root}: left out {len(lacking)} of {total} frames that lack a file: {_listing(listed)}; "
+                  f"the others keep their names (strict=True or --strict refuses the folder instead)",
+                  stacklevel=4)
+
+
+def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]], strict: bool = False
+                 ) -> tuple[list[int], dict]:
+    """Frames keyed by their file number: {part: [path per frame]} for the numbers that have every
+    part.
 
     parts: {part: (folder, regex with the number as its group, expected name for messages)}.
-    A number that some part lacks is an error naming the missing file (never a silent drop that
-    would shift every later frame). Gaps in the numbering (a frame with no file at all) are
-    reported as skipped frames."""
+    A number that some part lacks (real releases ship e.g. more depth maps than colour images) is
+    left out by number, with one warning listing the frames and what each lacks, so that no later
+    frame shifts; with `strict` it is an error naming the missing files. Fewer than 2 complete
+    frames is an error. Gaps in the numbering (a number with no file at all) are reported."""
     found = {part: _numbered(folder, pattern) for part, (folder, pattern, _) in parts.items()}
     numbers = sorted(set().union(*found.values()))
     if not numbers:
         raise ValueError(f"{root}: no frames found ({', '.join(e for _, _, e in parts.values())})")
-    missing = [(n, part) for n in numbers for part in parts if n not in found[part]]
-    if missing:
-        listed = "; ".join(f"{parts[part][0] / parts[part][2].format(n=n)}" for n, part in missing[:5])
-        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
-        raise FileNotFoundError(f"{root}: frame file(s) missing: {listed}{more}. Every frame needs "
-                                f"all of: {', '.join(parts)}")
+    lacking = {n: [part for part in parts if n not in found[part]] for n in numbers}
+    lacking = {n: missing for n, missing in lacking.items() if missing}
+    _leave_out(root, len(numbers), {str(n): missing for n, missing in lacking.items()},
+               [f"{parts[part][0] / parts[part][2].format(n=n)}" for n, missing in lacking.items()
+                for part in missing], ", ".join(parts), strict)
+    complete = [n for n in numbers if n not in lacking]
     steps = np.diff(numbers)
     if len(steps):
         usual = int(np.bincount(steps).argmax())
@@ -109,7 +123,7 @@ def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]]) -> tuple[l
             warnings.warn(f"{root}: frame numbers step by {usual} but skip {', '.join(skipped[:10])}"
                           f"{' ...' if len(skipped) > 10 else ''} (no files): those frames are absent",
                           stacklevel=3)
-    return numbers, {part: [found[part][n] for n in numbers] for part in parts}
+    return complete, {part: [found[part][n] for n in complete] for part in parts}
 
 
 def _image_size(path: Path) -> tuple[int, int]:
@@ -122,7 +136,7 @@ def _image_size(path: Path) -> tuple[int, int]:
     return image.shape[:2]
 
 
-def read_scannet(root: Path, depth_scale: float = 1000.0) -> Sequence:
+def read_scannet(root: Path, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
     """ScanNet SensReader export: color/N.jpg, depth/N.png|pgm (mm), pose/N.txt, intrinsic/.
 
     Poses with non-finite entries (lost tracking) are left out with a warning."""
@@ -130,7 +144,7 @@ def read_scannet(root: Path, depth_scale: float = 1000.0) -> Sequence:
         "colour": (root / "color", r"(\d+)\.(?:jpg|jpeg|png)", "{n}.jpg"),
         "depth": (root / "depth", r"(\d+)\.(?:png|pgm)", "{n}.png"),
         "pose": (root / "pose", r"(\d+)\.txt", "{n}.txt"),
-    })
+    }, strict)
     poses = [_load_matrix(p, (4, 4), "pose") for p in files["pose"]]
     k_color = _load_intrinsics(root / "intrinsic" / "intrinsic_color.txt")
     k_depth = _load_intrinsics(root / "intrinsic" / "intrinsic_depth.txt")
@@ -138,13 +152,14 @@ def read_scannet(root: Path, depth_scale: float = 1000.0) -> Sequence:
     return Sequence(
         root, "scannet", [str(i) for i in numbers], files["colour"], np.asarray(poses),
         np.repeat(k_color[None], n, 0), files["depth"], depth_scale, np.repeat(k_depth[None], n, 0),
+        strict=strict,
     )
 
 
 SEVEN_SCENES_SIZE = (480, 640)
 
 
-def read_7scenes(root: Path, intrinsics=None, depth_scale: float = 1000.0) -> Sequence:
+def read_7scenes(root: Path, intrinsics=None, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
     """7-Scenes / tsdf-fusion: frame-N.color.(jpg|png), .depth.(png|pgm) (mm; 0 and 65535
     invalid), .pose.txt; flat or in color/ depth/ pose/ subfolders; camera-intrinsics.txt (a 3x3
     K). Frames are keyed by their number N. Without camera-intrinsics.txt (and no `intrinsics`),
@@ -155,7 +170,7 @@ def read_7scenes(root: Path, intrinsics=None, depth_scale: float = 1000.0) -> Se
         "colour": (folder["color"], r"frame-(\d+)\.color\.(?:jpg|jpeg|png)", "frame-{n:06d}.color.png"),
         "depth": (folder["depth"], r"frame-(\d+)\.depth\.(?:png|pgm)", "frame-{n:06d}.depth.png"),
         "pose": (folder["pose"], r"frame-(\d+)\.pose\.txt", "frame-{n:06d}.pose.txt"),
-    })
+    }, strict)
     poses = [_load_matrix(p, (4, 4), "pose") for p in files["pose"]]
     k_path = root / "camera-intrinsics.txt"
     if intrinsics is not None:
@@ -176,13 +191,14 @@ def read_7scenes(root: Path, intrinsics=None, depth_scale: float = 1000.0) -> Se
     names = [f"frame-{i:06d}" for i in numbers]
     return Sequence(
         root, "7scenes", names, files["colour"], np.asarray(poses), np.repeat(K[None], len(names), 0),
-        files["depth"], depth_scale, depth_invalid=(0, 65535),
+        files["depth"], depth_scale, depth_invalid=(0, 65535), strict=strict,
     )
 
 
-def read_dvmvs(root: Path, depth_scale: float = 1000.0) -> Sequence:
+def read_dvmvs(root: Path, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
     """DeepVideoMVS: images/*.png, depth/*.png (mm), K.txt, poses.txt (one flattened 4x4 per
-    line, camera-to-world, in sorted file-name order)."""
+    line, camera-to-world, in sorted file-name order). Frames whose depth map is missing are left
+    out with a warning (an error with `strict`)."""
     images = sorted(
         (p for p in (root / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
     )
@@ -193,13 +209,19 @@ def read_dvmvs(root: Path, depth_scale: float = 1000.0) -> Sequence:
     if len(flat) != len(images):
         raise ValueError(f"{poses_path} has {len(flat)} poses but {root / 'images'} has "
                          f"{len(images)} images")
+    poses = flat.reshape(-1, 4, 4)
     depth_paths = None
     if (root / "depth").is_dir():
-        depth_paths = _matching(images, root / "depth", (".png",), "depth")
+        depth_paths = [_matching(p, root / "depth", (".png",)) for p in images]
+        lacking = {p.stem: ["depth"] for p, d in zip(images, depth_paths) if d is None}
+        _leave_out(root, len(images), lacking, [str(root / "depth" / f"{n}.png") for n in lacking],
+                   "image, depth, pose", strict)
+        keep = [i for i, d in enumerate(depth_paths) if d is not None]
+        images, poses, depth_paths = [images[i] for i in keep], poses[keep], [depth_paths[i] for i in keep]
     K = _load_intrinsics(root / "K.txt")
     return Sequence(
-        root, "dvmvs", [p.stem for p in images], images, flat.reshape(-1, 4, 4),
-        np.repeat(K[None], len(images), 0), depth_paths, depth_scale,
+        root, "dvmvs", [p.stem for p in images], images, poses,
+        np.repeat(K[None], len(images), 0), depth_paths, depth_scale, strict=strict,
     )
 
 
@@ -270,7 +292,9 @@ def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02, depth_scale: flo
     elif (root / "K.txt").is_file():
         K = _load_intrinsics(root / "K.txt")
     else:
-        camera = next((c for c in TUM_INTRINSICS if c in root.resolve().name), None)
+        # The folder's name as given: a symlinked folder resolves to another name (os.path.abspath
+        # makes "." or "../x" absolute without following links).
+        camera = next((c for c in TUM_INTRINSICS if c in Path(os.path.abspath(root)).name), None)
         if camera is None:
             raise ValueError(f"{root}: TUM intrinsics unknown: pass intrinsics=K, add K.txt, or "
                              f"name the folder after the camera ({', '.join(TUM_INTRINSICS)})")
@@ -301,7 +325,7 @@ def _colmap_camera(model: str, params: list[float], where: str) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
-def read_colmap(root: Path, depth_scale: float = 1000.0) -> Sequence:
+def read_colmap(root: Path, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
     """COLMAP text model (cameras.txt, images.txt; world-to-camera quaternions) and images/.
 
     No depth (`depth_scale` is accepted and unused). COLMAP poses are up to an unknown scale
@@ -337,10 +361,11 @@ def read_colmap(root: Path, depth_scale: float = 1000.0) -> Sequence:
         entries.append((name, world_to_cam, cameras[camera_id]))
     entries.sort(key=lambda e: _natural_key(Path(e[0])))
     image_dir = root / "images"
-    images = [image_dir / name for name in (e[0] for e in entries)]
-    for path in images:
-        if not path.is_file():
-            raise FileNotFoundError(f"image listed in {img_path} not found: {path}")
+    absent = [e[0] for e in entries if not (image_dir / e[0]).is_file()]
+    _leave_out(root, len(entries), {name: ["image file"] for name in absent},
+               [str(image_dir / name) for name in absent], f"an image in {image_dir}", strict)
+    entries = [e for e in entries if e[0] not in set(absent)]
+    images = [image_dir / e[0] for e in entries]
     poses = []
     for _, world_to_cam, _ in entries:
         rot, trans = world_to_cam[:3, :3], world_to_cam[:3, 3]
@@ -350,6 +375,7 @@ def read_colmap(root: Path, depth_scale: float = 1000.0) -> Sequence:
     return Sequence(
         root, "colmap", [Path(e[0]).stem for e in entries], images,
         np.asarray(poses).reshape(-1, 4, 4), np.asarray([e[2] for e in entries]).reshape(-1, 3, 3),
+        strict=strict,
     )
 
 
@@ -395,14 +421,15 @@ def load_intrinsics(source) -> np.ndarray:
 
 def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 (public API name)
                   pose_convention: str = "cam_to_world", depth_scale: float | None = None,
-                  depth_intrinsics=None, **kwargs) -> Sequence:
+                  depth_intrinsics=None, strict: bool = False, **kwargs) -> Sequence:
     """Open a posed sequence folder; `format` is "auto" or one of FORMATS.
 
     Overrides for a user's own data: `intrinsics` (3x3, (fx, fy, cx, cy) or a file) for every
     frame; `pose_convention` "world_to_cam" when the pose files hold world-to-camera matrices;
     `depth_scale` (depth file values per metre; the layout's default otherwise);
-    `depth_intrinsics` ("scaled", a 3x3 K or a file). Extra keyword arguments go to the reader
-    (TUM: `max_dt`).
+    `depth_intrinsics` ("scaled", a 3x3 K or a file). Frames that lack a file, or whose pose has
+    non-finite entries, are left out with a warning; `strict=True` makes either an error. Extra
+    keyword arguments go to the reader (TUM: `max_dt`).
     """
     root = Path(path)
     if not root.is_dir():
@@ -419,6 +446,8 @@ def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 
         kwargs["intrinsics"] = K  # these readers would otherwise refuse or guess
     if depth_scale is not None:
         kwargs["depth_scale"] = float(depth_scale)
+    if fmt != "tum":  # TUM associates colour, depth and poses by time: unmatched frames are dropped
+        kwargs["strict"] = strict
     seq = readers[fmt](root, **kwargs)
     if depth_intrinsics is not None and str(depth_intrinsics) != "scaled":
         depth_intrinsics = load_intrinsics(depth_intrinsics)

@@ -20,8 +20,10 @@ from collections.abc import Sequence as SequenceABC
 import cv2
 import numpy as np
 
+from jaxmvd.data.reprojection import photometric
 from jaxmvd.data.sequence import Frame, Sequence
 from jaxmvd.geometry.camera import scale_intrinsics
+from jaxmvd.geometry.host import pixel_rays
 
 SAMPLE_KEYS = ("images", "K", "rel_poses", "gt_depth", "gt_valid", "cam_to_world", "frame_indices")
 
@@ -45,12 +47,9 @@ def depth_to_camera(depth: np.ndarray, depth_K: np.ndarray, K: np.ndarray, size)
     outside the depth map get 0 (invalid).
     """
     height, width = size
-    v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64),
-                       indexing="ij")
-    rays = np.linalg.solve(K, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
-    src = depth_K @ rays
-    su = np.floor(src[0] / src[2] + 0.5).astype(np.int64).reshape(height, width)
-    sv = np.floor(src[1] / src[2] + 0.5).astype(np.int64).reshape(height, width)
+    src = pixel_rays(K, height, width) @ np.asarray(depth_K, np.float64).T
+    su = np.floor(src[..., 0] / src[..., 2] + 0.5).astype(np.int64)
+    sv = np.floor(src[..., 1] / src[..., 2] + 0.5).astype(np.int64)
     inside = (su >= 0) & (su < depth.shape[1]) & (sv >= 0) & (sv < depth.shape[0])
     out = np.zeros((height, width), np.float32)
     out[inside] = depth[sv[inside], su[inside]]
@@ -105,8 +104,6 @@ def photometric_error(sample: dict, view: int = 0, invert_pose: bool = False) ->
     A sanity check of a pose convention: the right poses give a clearly lower error than the
     same poses inverted (`invert_pose=True`, i.e. read as world-to-camera).
     """
-    from jaxmvd.data.checks import photometric  # the pose check's warp (checks imports this module)
-
     cam = sample["cam_to_world"]
     if invert_pose:
         cam = np.linalg.inv(cam)

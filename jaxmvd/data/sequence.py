@@ -121,7 +121,7 @@ class Sequence:
 
     Poses and intrinsics are read and validated when the sequence is opened; frames whose pose
     has non-finite entries are left out with a warning naming them (an error when fewer than
-    two frames remain). Images and depth maps are read on access and checked against the
+    two frames remain, or with `strict`). Images and depth maps are read on access and checked against the
     sequence's image and depth sizes. `names` are the frames' own names (file numbers), so a
     left-out frame never renames the others.
 
@@ -142,6 +142,7 @@ class Sequence:
         depth_scale: float = 1000.0,
         depth_intrinsics: np.ndarray | str | None = None,
         depth_invalid: tuple[int, ...] = (0,),
+        strict: bool = False,
     ):
         n = len(names)
         counts = {"images": len(image_paths), "poses": len(cam_to_world)}
@@ -159,9 +160,10 @@ class Sequence:
         dropped = invalid_pose_frames(cam_to_world, names)
         if dropped:
             keep = [i for i, name in enumerate(names) if name not in set(dropped)]
-            if len(keep) < 2:
+            if len(keep) < 2 or strict:
+                remain = "fewer than 2 frames remain" if len(keep) < 2 else "strict: every frame needs a pose"
                 raise ValueError(f"{root}: {len(dropped)} of {n} frames have non-finite poses "
-                                 f"({_listing(dropped)}); fewer than 2 frames remain")
+                                 f"({_listing(dropped)}); {remain}")
             warnings.warn(f"{root}: left out {len(dropped)} frame(s) with non-finite poses: "
                           f"{_listing(dropped)}", stacklevel=3)
             names = [names[i] for i in keep]
@@ -251,9 +253,11 @@ class Sequence:
             depth_intrinsics = self.depth_intrinsics
         elif not isinstance(depth_intrinsics, str):
             depth_intrinsics = np.repeat(np.asarray(depth_intrinsics, np.float64)[None], n, 0)
-        return Sequence(self.root, self.format, self.names, self.image_paths, poses, K, self.depth_paths,
-                        self.depth_scale if depth_scale is None else depth_scale, depth_intrinsics,
-                        self.depth_invalid)
+        seq = Sequence(self.root, self.format, self.names, self.image_paths, poses, K, self.depth_paths,
+                       self.depth_scale if depth_scale is None else depth_scale, depth_intrinsics,
+                       self.depth_invalid)
+        seq.dropped_frames = self.dropped_frames  # left out when this sequence was opened
+        return seq
 
     @staticmethod
     def _check_size(shape, expected, path):

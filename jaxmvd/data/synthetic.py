@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxmvd.data.sequence import Frame, check_pose
+from jaxmvd.geometry.host import pixel_rays
 
 ROOM_HALF_EXTENT = np.array([2.5, 1.4, 2.5])
 
@@ -111,10 +112,8 @@ class SyntheticScene:
     def render(self, cam_to_world: np.ndarray, K: np.ndarray, size: tuple[int, int]):
         """(uint8 RGB [H, W, 3], float32 z-depth [H, W]) seen by a camera inside the room."""
         height, width = size
-        v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64),
-                           indexing="ij")
-        rays_cam = np.linalg.solve(K, np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
-        directions = (cam_to_world[:3, :3] @ rays_cam).T  # camera z = 1, so t is z-depth
+        rays_cam = pixel_rays(K, height, width).reshape(-1, 3)
+        directions = rays_cam @ cam_to_world[:3, :3].T  # camera z = 1, so t is z-depth
         origin = cam_to_world[:3, 3]
         t, surface = self.intersect(origin, directions)
         points = origin + t[:, None] * directions

@@ -1,13 +1,13 @@
 """Evaluation of the pipeline on any sequence: rows, uncertainty tables, figures."""
 
-from jaxmvd.data.keyframes import spread_keyframes
 from jaxmvd.evaluation.refined import (
     KeyframeResults,
+    evaluate_ranges,
     format_tables,
     json_summary,
     run_keyframes,
     summarize,
 )
 
-__all__ = ["KeyframeResults", "format_tables", "json_summary", "run_keyframes", "spread_keyframes",
+__all__ = ["KeyframeResults", "evaluate_ranges", "format_tables", "json_summary", "run_keyframes",
            "summarize"]

@@ -15,14 +15,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from jaxmvd.data import build_sample
 from jaxmvd.data.catalog import open_named
+from jaxmvd.data.keyframes import FrameRange, select_keyframes
 from jaxmvd.geometry import select_frames
-from jaxmvd.metrics import depth_metrics, sparsification
-from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, compute_flows, triangulate_sample
-from jaxmvd.train.data import FrameRange, select_keyframes
+from jaxmvd.metrics import depth_metrics, kept_rmse, sparsification
+from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, triangulate_sample
+from jaxmvd.pipeline.keyframe import keyframe_samples, sigma_metres
 
 KEPT = (100, 95, 90, 80, 70)
 PROTOCOL = (
@@ -81,9 +80,8 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
     keys = ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian", "normals", "depth", "sigma",
             "irm_cost", "irm_converged")
     out = {k: [] for k in keys}
-    for ref, views in tqdm(pairs, desc=f"evaluate {path.name}", disable=not progress, leave=False):
-        sample = build_sample(seq, ref, views, size)
-        flows, valid = compute_flows(sample, flow, raft)
+    samples = keyframe_samples(seq, pairs, size, flow, raft, progress, f"evaluate {path.name}")
+    for sample, flows, valid in samples:
         out["image"].append(sample["images"][0] / 255.0)
         out["gt_depth"].append(sample["gt_depth"])
         if refiner is None:
@@ -100,9 +98,7 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
         # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so
         # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
         out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
-        scale = np.exp(r["log_scale"][-1, 0])
-        # A relative-error model predicts sigma / depth: scale by the clipped (positive) depth.
-        out["sigma"].append(scale * out["depth"][-1][-1] if sigma_relative else scale)
+        out["sigma"].append(sigma_metres(r["log_scale"][-1, 0], out["depth"][-1][-1], sigma_relative))
     arrays = {k: np.stack(v) if v else None for k, v in out.items()}
     extra = {k: arrays.pop(k) for k in ("irm_cost", "irm_converged")}
     arrays["baseline"] = classical_baseline(arrays["tri_depth"], arrays["residual"], arrays["sqrt_hessian"],
@@ -112,14 +108,20 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                            extra={k: v for k, v in extra.items() if v is not None})
 
 
-def _kept_rmse(err: np.ndarray, rank: np.ndarray) -> dict[str, float]:
-    """RMSE of the p % of pixels with the lowest `rank`, for p in KEPT."""
-    order = np.argsort(rank, kind="stable")
-    out = {}
-    for p in KEPT:
-        keep = order[: max(int(round(p / 100 * len(order))), 1)]
-        out[str(p)] = float(np.sqrt(np.mean(np.square(err[keep]))))
-    return out
+def evaluate_ranges(refiner, ranges, *, size, policy: str, offsets, num_views: int, flow: str, baseline: dict,
+                    raft=None, sigma_relative: bool = False, progress: bool = True):
+    """(summaries {name: summary}, results) of a refiner (`jaxmvd.pipeline.make_refiner`) on frame
+    ranges of sequences; a range that is not the whole sequence is named NAME[START:STOP]."""
+    summaries, results = {}, []
+    for r in ranges:
+        res = run_keyframes(r.sequence, r, size=size, policy=policy, offsets=offsets, num_views=num_views,
+                            flow=flow, baseline=baseline, refiner=refiner, raft=raft,
+                            sigma_relative=sigma_relative, progress=progress)
+        if r.start > 0 or r.stop >= 0:
+            res.name = f"{res.name}[{r.start}:{r.stop}]"
+        summaries[res.name] = summarize(res)
+        results.append(res)
+    return summaries, results
 
 
 def summarize(res: KeyframeResults) -> dict:
@@ -146,9 +148,9 @@ def summarize(res: KeyframeResults) -> dict:
     sp = sparsification(refined, res.gt_depth, res.sigma, scored)
     sp_res = sparsification(refined, res.gt_depth, res.residual, scored)
     out["uncertainty"] = {
-        "rmse_kept": _kept_rmse(err, res.sigma[scored]),
-        "oracle_kept": _kept_rmse(err, err),
-        "residual_kept": _kept_rmse(err, res.residual[scored]),
+        "rmse_kept": kept_rmse(err, res.sigma[scored], KEPT),
+        "oracle_kept": kept_rmse(err, err, KEPT),
+        "residual_kept": kept_rmse(err, res.residual[scored], KEPT),
         "ause": sp["ause"],
         "ause_residual": sp_res["ause"],
         "curve": {"fractions": sp["fractions"].tolist(), "sigma": sp["curve"].tolist(),

@@ -58,3 +58,14 @@ def sparsification(pred, gt, sigma, mask=None, fractions=None, metric: str = "rm
         "oracle": oracle,
         "ause": float(np.trapezoid(curve - oracle, fractions)),
     }
+
+
+def kept_rmse(err: np.ndarray, rank: np.ndarray, kept=(100, 95, 90, 80, 70)) -> dict[str, float]:
+    """{str(p): RMSE of the p % of pixels with the lowest `rank`} for p in `kept` (pooled pixels;
+    ties broken by pixel order)."""
+    err, order = np.asarray(err, np.float64), np.argsort(rank, kind="stable")
+    out = {}
+    for p in kept:
+        keep = order[: max(int(round(p / 100 * len(order))), 1)]
+        out[str(p)] = float(np.sqrt(np.mean(np.square(err[keep]))))
+    return out

@@ -15,12 +15,37 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
+from jaxmvd.data.sample import build_sample
 from jaxmvd.geometry import Triangulation, triangulate
+from jaxmvd.pipeline.flow import compute_flows
 from jaxmvd.pipeline.normals import keyframe_normals
 
 DEPTH_RANGE = (0.1, 10.0)  # REFERENCE §2.3: triangulated depths outside it are dropped
 STEP_KEYS = ("depth", "log_scale", "irm_cost", "irm_converged")  # outputs with a leading IRM-step axis
+
+
+def keyframe_samples(seq, pairs, size, flow: str | None = None, raft=None, progress: bool = True,
+                     desc: str | None = None):
+    """Yield (sample, flows [V, H, W, 2], valid [V, H, W]) of every (keyframe, views) pair of a
+    sequence at the working size (`build_sample`, then the flow source `flow`); flows and valid
+    are None where `flow` is None (the samples alone are needed)."""
+    desc = desc or f"{seq.root.name} {flow or 'keyframes'}"
+    for ref, views in tqdm(pairs, desc=desc, disable=not progress, leave=False):
+        sample = build_sample(seq, ref, views, size)
+        if flow is None:
+            yield sample, None, None
+        else:
+            yield (sample, *compute_flows(sample, flow, raft))
+
+
+def sigma_metres(log_scale, depth, relative: bool):
+    """The Laplace scale in metres of a DRN log-scale output: a model trained on the relative
+    error predicts sigma / depth, so it is multiplied by the depth (the clipped one: the linear
+    depth head may go negative)."""
+    scale = np.exp(log_scale)
+    return scale * depth if relative else scale
 
 
 def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
@@ -87,8 +112,7 @@ def ensemble_outputs(outs: list[dict], relative: list[bool]) -> dict[str, Any]:
         steps = [o["depth"].shape[0] - 1 for o in outs]
         raise ValueError(f"ensemble members differ in their IRM steps: {steps}")
     depths = np.stack([np.clip(o["depth"], *DEPTH_RANGE) for o in outs])
-    scales = np.stack([np.exp(o["log_scale"]) * (d if rel else 1.0)
-                       for o, d, rel in zip(outs, depths, relative)])
+    scales = np.stack([sigma_metres(o["log_scale"], d, rel) for o, d, rel in zip(outs, depths, relative)])
     variance = np.mean(2.0 * np.square(scales), axis=0) + np.var(depths, axis=0)
     out = dict(outs[0])
     out["depth"] = np.mean(depths, axis=0)

@@ -4,62 +4,29 @@ deterministic, exactly resumable batch order.
 An example is one keyframe: its image, normals, triangulation (from the chosen flow source)
 and GT depth, as `jaxmvd.pipeline.drn_inputs` names them. Triangulations are cached on disk
 keyed by sequence, calibration, frames, views, size and flow source. The batch of step s is a
-pure function of (seed, s): a fresh permutation per epoch, and per-example horizontal flips, so
-that the data position restored from a checkpoint is just the step, and each process of a
-multi-host run reads its own contiguous share of the global batch.
+pure function of (seed, s): a fresh permutation per epoch, per-example horizontal flips and,
+when training on crops, per-example crop windows, so that the data position restored from a
+checkpoint is just the step, and each process of a multi-host run reads its own contiguous
+share of the global batch.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
-from jaxmvd.data import build_sample
 from jaxmvd.data.catalog import open_named
-from jaxmvd.geometry import select_frames
+from jaxmvd.data.keyframes import FrameRange, select_keyframes
 from jaxmvd.geometry.triangulation import MIN_VIEW_HESSIAN
-from jaxmvd.pipeline import compute_flows, keyframe_normals, triangulate_sample
+from jaxmvd.pipeline import keyframe_normals, triangulate_sample
+from jaxmvd.pipeline.keyframe import keyframe_samples
 
 DRN_KEYS = ("image", "normals", "tri_depth", "confidence", "gt_depth")
-
-
-@dataclass(frozen=True)
-class FrameRange:
-    """Keyframes of one sequence: frames [start, stop) of it (file order), every `stride`-th.
-
-    Neighbour views are chosen inside the same range, so two ranges never share a frame."""
-
-    sequence: str  # a catalogue name (`jaxmvd.data.catalog`) or a sequence folder
-    start: int = 0
-    stop: int = -1  # -1: the end of the sequence
-    stride: int = 1
-
-
-def select_keyframes(cam_to_world: np.ndarray, frames: FrameRange, policy: str, offsets, num_views: int,
-                     name: str) -> list[tuple[int, list[int]]]:
-    """(keyframe, views) pairs of a range; views from `select_frames` within the range only."""
-    n = len(cam_to_world)
-    stop = n if frames.stop < 0 else min(frames.stop, n)
-    start = max(frames.start, 0)
-    if stop - start < 2:
-        raise ValueError(f"{name}: frame range [{start}, {stop}) has fewer than 2 frames")
-    local = cam_to_world[start:stop]
-    margin = max(abs(o) for o in offsets) if policy == "fixed" else 0
-    pairs = []
-    for ref in range(margin, len(local) - margin, frames.stride):
-        views = select_frames(local, ref, policy, offsets, num_views)
-        if views:
-            pairs.append((start + ref, [start + v for v in views]))
-    if not pairs:
-        raise ValueError(f"{name}: no keyframe in [{start}, {stop}) has {policy} views {tuple(offsets)}")
-    return pairs
 
 
 def _calibration(seq) -> list:
@@ -89,15 +56,14 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     cached = dict(np.load(cache)) if cache is not None and cache.is_file() else None
 
     out = {k: [] for k in ("image", "gt_depth", "K", "tri_depth", "residual", "sqrt_hessian")}
-    for i, (ref, views) in enumerate(tqdm(pairs, desc=f"{Path(path).name} {flow} triangulation",
-                                          disable=not progress, leave=False)):
-        sample = build_sample(seq, ref, views, size)
+    samples = keyframe_samples(seq, pairs, size, flow if cached is None else None, raft, progress,
+                               desc=f"{Path(path).name} {flow} triangulation")
+    for i, (sample, flows, valid) in enumerate(samples):
         out["image"].append(sample["images"][0] / 255.0)
         out["gt_depth"].append(sample["gt_depth"])
         out["K"].append(sample["K"])
         if cached is None:
-            tri = triangulate_sample(sample, *compute_flows(sample, flow, raft))
-            tri = [np.asarray(x) for x in tri]
+            tri = [np.asarray(x) for x in triangulate_sample(sample, flows, valid)]
         else:
             tri = [cached[k][i] for k in ("tri_depth", "residual", "sqrt_hessian")]
         for k, x in zip(("tri_depth", "residual", "sqrt_hessian"), tri):
@@ -124,6 +90,23 @@ def _normals(source, arrays, network, chunk: int = 8):
 
 def concatenate(parts: list[dict]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def training_examples(ranges, d, cache_dir, progress, raft=None, normal_network=None) -> dict:
+    """The triangulated keyframes (DRN inputs and GT) of frame ranges (`d`: the run's
+    `DataSettings`), cached in cache_dir, once
+    per offset set of `d.train_offsets` (or with `d.offsets`); "range" holds each example's
+    index into `ranges`."""
+    parts = []
+    for i, r in enumerate(ranges):
+        for offsets in d.train_offsets or (d.offsets,):
+            part = triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=offsets,
+                                          num_views=d.num_views, flow=d.flow, normals=d.normals,
+                                          cache_dir=cache_dir, raft=raft, normal_network=normal_network,
+                                          progress=progress)
+            part["range"] = np.full(len(part["image"]), i)
+            parts.append(part)
+    return concatenate(parts)
 
 
 def epoch_order(seed: int, epoch: int, num_examples: int, groups: np.ndarray | None = None) -> np.ndarray:
@@ -162,6 +145,20 @@ def batch_indices(step: int, global_batch: int, num_examples: int, seed: int,
     return indices, flips
 
 
+def crop_windows(step: int, global_batch: int, size, crop, seed: int) -> np.ndarray:
+    """Top-left corners [B, 2] (row, column) of the random `crop` (h, w) windows of step `step`
+    in examples of `size` (H, W): uniform, a pure function of (seed, step)."""
+    rng = np.random.default_rng([seed, 2 << 30, step])
+    return np.stack([rng.integers(0, size[i] - crop[i] + 1, global_batch) for i in (0, 1)], axis=-1)
+
+
+def crop_examples(batch: dict, corners: np.ndarray, crop) -> dict:
+    """Each example's `crop` (h, w) window at its corner; every key is [B, H, W, ...]. A crop
+    keeps the pixels' scale and their calibration (the DRN sees no K), unlike a resize."""
+    h, w = crop
+    return {k: np.stack([x[i, r:r + h, c:c + w] for i, (r, c) in enumerate(corners)]) for k, x in batch.items()}
+
+
 def flip_horizontally(batch: dict, flips: np.ndarray) -> dict:
     """Mirror the flagged examples left-right; the normals' x component changes sign."""
     out = {}
@@ -175,16 +172,22 @@ def flip_horizontally(batch: dict, flips: np.ndarray) -> dict:
 
 class Batches:
     """`batches(step)` -> this process's share of the global batch of `step` (NumPy dict of the
-    examples' `keys`), optionally with random horizontal flips (DRN inputs only)."""
+    examples' `keys`), optionally with random horizontal flips and random `crop` (h, w) windows
+    (DRN inputs only: every key an image-shaped [N, H, W, ...] array)."""
 
     def __init__(self, examples: dict, global_batch: int, seed: int, flip: bool = False,
-                 process_index: int = 0, process_count: int = 1, keys=None, groups: np.ndarray | None = None):
+                 process_index: int = 0, process_count: int = 1, keys=None, groups: np.ndarray | None = None,
+                 crop: tuple[int, int] | None = None):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} does not split over {process_count} processes")
         self.examples = {k: examples[k] for k in (keys or examples)}
         self.num_examples = len(next(iter(self.examples.values())))
         self.global_batch, self.seed, self.flip = global_batch, seed, flip
         self.groups = None if groups is None else np.asarray(groups)  # balanced epochs (`epoch_order`)
+        self.size = next(iter(self.examples.values())).shape[1:3]
+        if crop is not None and not (0 < crop[0] <= self.size[0] and 0 < crop[1] <= self.size[1]):
+            raise ValueError(f"crop {tuple(crop)} does not fit examples of {tuple(self.size)}")
+        self.crop = None if crop is None or tuple(crop) == tuple(self.size) else tuple(crop)
         share = global_batch // process_count
         self.local = slice(process_index * share, (process_index + 1) * share)
 
@@ -192,11 +195,15 @@ class Batches:
         indices, flips = batch_indices(step, self.global_batch, self.num_examples, self.seed, self.groups)
         indices, flips = indices[self.local], flips[self.local]
         batch = {k: v[indices] for k, v in self.examples.items()}
+        if self.crop is not None:
+            corners = crop_windows(step, self.global_batch, self.size, self.crop, self.seed)[self.local]
+            batch = crop_examples(batch, corners, self.crop)
         return flip_horizontally(batch, flips) if self.flip else batch
 
 
 def DRNBatches(examples: dict, global_batch: int, seed: int, flip: bool = True, process_index: int = 0,
-               process_count: int = 1, groups: np.ndarray | None = None) -> Batches:
+               process_count: int = 1, groups: np.ndarray | None = None,
+               crop: tuple[int, int] | None = None) -> Batches:
     """Batches of DRN inputs (`DRN_KEYS`), flipped at random when `flip`, epochs balanced over
-    `groups` when given."""
-    return Batches(examples, global_batch, seed, flip, process_index, process_count, DRN_KEYS, groups)
+    `groups` when given, random `crop` (h, w) windows when given."""
+    return Batches(examples, global_batch, seed, flip, process_index, process_count, DRN_KEYS, groups, crop)

@@ -9,7 +9,6 @@ training keyframes. Either can start from imported weights (`init`: an orbax fol
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -19,27 +18,15 @@ from tqdm.auto import tqdm
 
 from jaxmvd.data import SyntheticSequence, build_sample
 from jaxmvd.data.catalog import open_named
+from jaxmvd.data.keyframes import FrameRange, select_keyframes
 from jaxmvd.models import RAFT
 from jaxmvd.models.raft import load_orbax_variables
 from jaxmvd.pipeline import RaftFlow, gt_flows
-from jaxmvd.train.data import Batches, FrameRange, select_keyframes
-from jaxmvd.train.loop import LoopSettings, fit
+from jaxmvd.pipeline.keyframe import keyframe_samples
+from jaxmvd.train.data import Batches
+from jaxmvd.train.loop import fit
 from jaxmvd.train.raft import raft_loss_fn, raft_optimizer
-
-
-@dataclass(frozen=True)
-class FlowSettings:
-    enabled: bool = False
-    variant: str = "small"  # RAFT variant
-    init: str = ""  # orbax folder of RAFT weights to start from ("": random init)
-    synthetic_steps: int = 0  # sequence loss on synthetic GT flow
-    synthetic_scenes: int = 16
-    real_steps: int = 0  # the paper's l_o on the posed training keyframes
-    batch_size: int = 4  # pairs (synthetic) or keyframes (l_o) per global batch
-    views: int = 2  # views per keyframe in an l_o batch
-    learning_rate: float = 4e-4
-    iters: int = 6  # RAFT iterations in training
-    eval_iters: int = 12  # RAFT iterations when computing flows for the DRN and evaluation
+from jaxmvd.train.settings import FlowSettings, LoopSettings
 
 
 def synthetic_pairs(num_scenes: int, size, seed: int, frames: int = 6, progress: bool = True) -> dict:
@@ -68,10 +55,10 @@ def posed_keyframes(ranges, *, size, policy, offsets, num_views, views: int | No
         path = seq.root
         offsets = tuple(offsets) or default_offsets
         pairs = select_keyframes(seq.cam_to_world, r, policy, offsets, num_views, str(path))
-        for ref, all_views in tqdm(pairs, desc=f"{path.name} {desc}", disable=not progress, leave=False):
-            chosen = all_views if views is None else \
-                [all_views[len(all_views) // 2], all_views[0], all_views[-1]][:views]
-            sample = build_sample(seq, ref, chosen, tuple(size))
+        if views is not None:  # the nearest, the first and the last view
+            pairs = [(ref, [v[len(v) // 2], v[0], v[-1]][:views]) for ref, v in pairs]
+        for sample, _, _ in keyframe_samples(seq, pairs, tuple(size), progress=progress,
+                                             desc=f"{path.name} {desc}"):
             for k in out:
                 out[k].append(sample[k])
     return {k: np.stack(v).astype(np.float32) for k, v in out.items()}

@@ -19,11 +19,10 @@ not flipped: mirroring a keyframe would need its views mirrored and its poses co
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import jax
 import optax
 
+from jaxmvd.checkpoint import JOINT_PARTS as PARTS
 from jaxmvd.geometry import triangulate
 from jaxmvd.losses import refinement_loss, triangulation_loss
 from jaxmvd.models.drn import DRN
@@ -31,41 +30,7 @@ from jaxmvd.models.raft import RAFT
 from jaxmvd.pipeline.keyframe import DEPTH_RANGE, drn_inputs
 from jaxmvd.pipeline.normals import keyframe_normals
 from jaxmvd.train.raft import keyframe_flows, raft_optimizer
-
-PARTS = ("raft", "drn")
-
-
-@dataclass(frozen=True)
-class JointSettings:
-    enabled: bool = False
-    steps: int = 0
-    batch_size: int = 2  # keyframes per global batch (each with all data.num_views views)
-    raft_learning_rate: float = 2e-5  # peak of RAFT's one-cycle schedule (REFERENCE §5.1's optimiser)
-    drn_learning_rate: float = 5e-5  # Adam, cosine decay from this
-    flow_weight: float = 1.0  # weight of l_o beside the DRN loss
-    # RAFT iterations in the joint step; 0: flow.eval_iters, the flows the DRN was trained on and
-    # is evaluated with (a first run at 6 against the DRN's 12 made both worse; see the README).
-    iters: int = 0
-    evaluate_before: bool = True  # also evaluate the stages before joint fine-tuning (eval_before_joint.*)
-
-
-def joint_variables(raft_variables: dict, drn_variables: dict) -> dict:
-    """One variables dict of both networks, as the train core and the checkpoint hold it."""
-    return {"params": {"raft": raft_variables["params"], "drn": drn_variables["params"]},
-            "batch_stats": {"raft": raft_variables.get("batch_stats", {}),
-                            "drn": drn_variables.get("batch_stats", {})}}
-
-
-def split_variables(variables: dict) -> tuple[dict, dict]:
-    """(RAFT variables, DRN variables) of `joint_variables`' dict."""
-    out = []
-    for part in PARTS:
-        v = {"params": variables["params"][part]}
-        stats = variables.get("batch_stats", {}).get(part, {})
-        if stats:
-            v["batch_stats"] = stats
-        out.append(v)
-    return tuple(out)
+from jaxmvd.train.settings import JointSettings
 
 
 def joint_optimizer(j: JointSettings) -> optax.GradientTransformation:
@@ -111,4 +76,4 @@ def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri
     return loss_fn
 
 
-__all__ = ["JointSettings", "joint_loss_fn", "joint_optimizer", "joint_variables", "split_variables"]
+__all__ = ["joint_loss_fn", "joint_optimizer"]

@@ -13,7 +13,6 @@ import itertools
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -22,7 +21,7 @@ import optax
 from orbax.checkpoint import multihost
 from tqdm.auto import tqdm
 
-from jaxmvd.train.checkpoint import Checkpointer
+from jaxmvd.checkpoint import Checkpointer
 from jaxmvd.train.core import (
     check_finite,
     create_train_state,
@@ -33,27 +32,10 @@ from jaxmvd.train.core import (
     variables_of,
 )
 from jaxmvd.train.logging import MetricsLog, loss_curve, read_metrics
+from jaxmvd.train.settings import LoopSettings
 
 AXIS = "batch"
 _BARRIERS = itertools.count()  # barrier keys must be unique per process and run
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    steps: int
-    checkpoint_every: int = 100
-    keep_checkpoints: int = 3
-    num_devices: int = 0  # 0: every local device
-    progress: bool = True
-    # Fault injection, for tests of resumption and of the non-finite guard (-1: off).
-    kill_at_step: int = -1  # the process exits abruptly after this step, as if killed
-    nan_at_step: int = -1  # this step's batch is made NaN
-
-    def for_stage(self, steps: int) -> LoopSettings:
-        """These settings for another stage of `steps` steps, without the fault injection."""
-        return LoopSettings(steps=steps, checkpoint_every=self.checkpoint_every,
-                            keep_checkpoints=self.keep_checkpoints, num_devices=self.num_devices,
-                            progress=self.progress)
 
 
 def _compile_then_meet(step_fn, state, batch, devices, name: str):

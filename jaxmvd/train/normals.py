@@ -9,7 +9,6 @@ experiments/train_normals.py.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -22,19 +21,12 @@ from jaxmvd.data.catalog import open_named
 from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import normals_from_depth
 from jaxmvd.models.normal_net import NormalNet, angular_error_deg, normal_loss
-from jaxmvd.train.checkpoint import Checkpointer
 from jaxmvd.train.core import check_finite, create_train_state, make_train_step, variables_of
 from jaxmvd.train.data import Batches
-from jaxmvd.train.loop import LoopSettings, fit
+from jaxmvd.train.loop import fit
+from jaxmvd.train.settings import LoopSettings, NormalSettings
 
 STAGE = "normals"
-
-
-@dataclass(frozen=True)
-class NormalSettings:
-    steps: int = 400
-    batch_size: int = 4
-    learning_rate: float = 1e-3  # Adam, cosine decay from this
 
 
 def normal_loss_fn(model: NormalNet):
@@ -131,16 +123,5 @@ def train_normal_stage(workdir: Path, n: NormalSettings, ranges, size, loop: Loo
     return model, variables
 
 
-def load_normal_network(meta: dict) -> tuple[NormalNet, dict] | None:
-    """(model, variables) of the normal net a DRN checkpoint's meta names, or None if it has none."""
-    info = meta.get("data", {}).get("normal_net")
-    if not info:
-        return None
-    ckpt = Checkpointer(Path(info["weights"]))
-    variables, saved = ckpt.restore_variables()
-    ckpt.close()
-    return NormalNet(widths=tuple(saved["widths"])), variables
-
-
-__all__ = ["NormalSettings", "evaluate_normals", "load_normal_network", "normal_examples", "normal_loss_fn",
+__all__ = ["NormalSettings", "evaluate_normals", "normal_examples", "normal_loss_fn",
            "normal_targets", "train_normal_net", "train_normal_stage"]

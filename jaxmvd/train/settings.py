@@ -1,25 +1,166 @@
-"""Run settings from a plain dict (a config's `to_dict()`): the library never sees the config."""
+"""Run settings: one frozen dataclass per config section, and `settings_from_dict`, which makes
+them from a plain dict (a config's `to_dict()`). The library never sees the config object."""
 
 from __future__ import annotations
 
-from jaxmvd.train.data import FrameRange
-from jaxmvd.train.experiment import DataSettings, ModelSettings, OptimSettings, RunSettings
-from jaxmvd.train.flow_stage import FlowSettings
-from jaxmvd.train.joint import JointSettings
-from jaxmvd.train.loop import LoopSettings
-from jaxmvd.train.normals import NormalSettings
+from dataclasses import dataclass, field
+
+from jaxmvd.data.keyframes import FrameRange, parse_ranges
+from jaxmvd.models.drn import DEPTH_SCALES
 
 
-def parse_ranges(spec: str) -> tuple[FrameRange, ...]:
-    """Frame ranges from "SEQ[:START[:STOP[:STRIDE]]],..." (a catalogue name or a folder per
-    range; STOP -1 = the end), e.g. "hololens_dvmvs:0:150,7scenes_redkitchen:0:400"; "" = none."""
-    out = []
-    for item in filter(None, (x.strip() for x in spec.split(","))):
-        name, *numbers = item.split(":")
-        if len(numbers) > 3 or not all(n.lstrip("-").isdigit() for n in numbers):
-            raise ValueError(f"frame range {item!r} is not SEQ[:START[:STOP[:STRIDE]]]")
-        out.append(FrameRange(name, *map(int, numbers)))
-    return tuple(out)
+@dataclass(frozen=True)
+class LoopSettings:
+    steps: int
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    num_devices: int = 0  # 0: every local device
+    progress: bool = True
+    # Fault injection, for tests of resumption and of the non-finite guard (-1: off).
+    kill_at_step: int = -1  # the process exits abruptly after this step, as if killed
+    nan_at_step: int = -1  # this step's batch is made NaN
+
+    def for_stage(self, steps: int) -> LoopSettings:
+        """These settings for another stage of `steps` steps, without the fault injection."""
+        return LoopSettings(steps=steps, checkpoint_every=self.checkpoint_every,
+                            keep_checkpoints=self.keep_checkpoints, num_devices=self.num_devices,
+                            progress=self.progress)
+
+
+@dataclass(frozen=True)
+class FlowSettings:
+    enabled: bool = False
+    variant: str = "small"  # RAFT variant
+    init: str = ""  # orbax folder of RAFT weights to start from ("": random init)
+    synthetic_steps: int = 0  # sequence loss on synthetic GT flow
+    synthetic_scenes: int = 16
+    real_steps: int = 0  # the paper's l_o on the posed training keyframes
+    batch_size: int = 4  # pairs (synthetic) or keyframes (l_o) per global batch
+    views: int = 2  # views per keyframe in an l_o batch
+    learning_rate: float = 4e-4
+    iters: int = 6  # RAFT iterations in training
+    eval_iters: int = 12  # RAFT iterations when computing flows for the DRN and evaluation
+
+
+@dataclass(frozen=True)
+class JointSettings:
+    enabled: bool = False
+    steps: int = 0
+    batch_size: int = 2  # keyframes per global batch (each with all data.num_views views)
+    raft_learning_rate: float = 2e-5  # peak of RAFT's one-cycle schedule (REFERENCE §5.1's optimiser)
+    drn_learning_rate: float = 5e-5  # Adam, cosine decay from this
+    flow_weight: float = 1.0  # weight of l_o beside the DRN loss
+    # RAFT iterations in the joint step; 0: flow.eval_iters, the flows the DRN was trained on and
+    # is evaluated with (a first run at 6 against the DRN's 12 made both worse; see the README).
+    iters: int = 0
+    evaluate_before: bool = True  # also evaluate the stages before joint fine-tuning (eval_before_joint.*)
+
+
+@dataclass(frozen=True)
+class NormalSettings:
+    steps: int = 400
+    batch_size: int = 4
+    learning_rate: float = 1e-3  # Adam, cosine decay from this
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    train: tuple[FrameRange, ...]
+    eval: tuple[FrameRange, ...]
+    size: tuple[int, int] = (240, 320)
+    policy: str = "fixed"
+    offsets: tuple[int, ...] = ()  # (): each sequence's default (`jaxmvd.data.catalog`)
+    num_views: int = 4
+    flow: str = "dis"
+    normals: str = "tri_depth"
+    flip: bool = True
+    cache: bool = True
+    balance: str = "none"  # none: every keyframe equally often | range: every training range equally often
+    # DRN training only: each training keyframe triangulated once per offset set (views at
+    # other baselines give other errors on the same image); (): `offsets` alone. Evaluation
+    # always uses `offsets`.
+    train_offsets: tuple[tuple[int, ...], ...] = ()
+    # DRN training only: random (h, w) crops of the training keyframes at `size` (same pixel
+    # scale, fewer pixels per step); (): whole keyframes. Evaluation always sees whole keyframes.
+    train_crop: tuple[int, ...] = ()
+
+    def __post_init__(self):
+        if self.train_crop:
+            h, w = self.train_crop
+            if h % 16 or w % 16 or not (0 < h <= self.size[0] and 0 < w <= self.size[1]):
+                raise ValueError(f"config.data.train_crop={tuple(self.train_crop)} must fit inside "
+                                 f"config.data.size={tuple(self.size)}, each side divisible by 16 (the DRN's "
+                                 f"stride)")
+        if self.balance not in ("none", "range"):
+            raise ValueError(f"config.data.balance={self.balance!r}; use 'none' or 'range'")
+        for o in self.train_offsets:
+            if len(o) != self.num_views or 0 in o or len(set(o)) != len(o):
+                raise ValueError(f"config.data.train_offsets: {tuple(o)} must be {self.num_views} distinct "
+                                 f"non-zero frame offsets (config.data.num_views)")
+        if self.train_offsets and self.policy != "fixed":
+            raise ValueError("config.data.train_offsets needs config.data.policy='fixed' (the adaptive "
+                             "policy chooses its views by baseline, not by offset)")
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    irm: str = "surrogate"
+    iterations: int = 3  # K in training
+    eval_iterations: int = 0  # K at evaluation (0: as in training)
+    width: str = "small"  # a DRN config name: tiny | small | reference
+    remat: bool = False
+    solver_steps: int = 4  # the `solver` IRM: optimistix steps per IRM step, and its adjoint
+    solver_adjoint: str = "recursive"  # recursive (unrolled) | implicit (IFT)
+    # none: metric inputs (the reference) | median: inputs in units of each keyframe's median
+    # triangulated depth, outputs scaled back | median_global: median plus one learned scale
+    # correction per keyframe (see jaxmvd.models.DRN)
+    depth_scale: str = "none"
+    global_log_scale: bool = False  # median_global: also one learned log-scale offset per keyframe
+
+    def __post_init__(self):
+        if self.depth_scale not in DEPTH_SCALES:
+            raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
+        if self.global_log_scale and self.depth_scale != "median_global":
+            raise ValueError("config.model.global_log_scale=True needs "
+                             "config.model.depth_scale=median_global")
+
+
+@dataclass(frozen=True)
+class OptimSettings:
+    steps: int = 1000
+    batch_size: int = 4  # global
+    learning_rate: float = 1e-4
+    schedule: str = "constant"  # constant (the reference) | cosine (with warm-up)
+    warmup_steps: int = 0
+    grad_clip: float = 0.0  # 0: none (the reference)
+    loss: str = "laplace"  # laplace | l1 | laplace_decoupled (see jaxmvd.losses.refinement_loss)
+    loss_error: str = "absolute"  # absolute (the reference) | relative
+    # > 0: weight of `keyframe_scale_loss` on median_global's per-keyframe scale (DRN stage only)
+    scale_loss_weight: float = 0.0
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    data: DataSettings
+    model: ModelSettings = field(default_factory=ModelSettings)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    loop: LoopSettings = field(default_factory=lambda: LoopSettings(steps=0))
+    flow: FlowSettings = field(default_factory=FlowSettings)
+    joint: JointSettings = field(default_factory=JointSettings)
+    normal_net: NormalSettings = field(default_factory=NormalSettings)
+    seed: int = 0
+    baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
+    figures: bool = True
+
+    def __post_init__(self):
+        if self.optim.scale_loss_weight < 0:
+            raise ValueError(f"config.optim.scale_loss_weight={self.optim.scale_loss_weight} must be >= 0")
+        if self.optim.scale_loss_weight > 0 and self.model.depth_scale != "median_global":
+            raise ValueError("config.optim.scale_loss_weight > 0 needs "
+                             "config.model.depth_scale=median_global (it supervises that head's scale)")
+        if self.optim.scale_loss_weight > 0 and self.joint.enabled:
+            raise ValueError("config.optim.scale_loss_weight applies to the DRN stage only; "
+                             "the joint stage does not use it")
 
 
 def settings_from_dict(c: dict) -> RunSettings:
@@ -33,7 +174,7 @@ def settings_from_dict(c: dict) -> RunSettings:
     data["train"], data["eval"] = parse_ranges(data["train"]), parse_ranges(data["eval"])
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
-    for key in ("size", "offsets"):
+    for key in ("size", "offsets", "train_crop"):
         if key in data:
             data[key] = tuple(data[key])
     if "train_offsets" in data:

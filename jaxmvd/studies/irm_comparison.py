@@ -22,10 +22,100 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmvd.checkpoint import Checkpointer
+from jaxmvd.evaluation.refined import evaluate_ranges
+from jaxmvd.inference.load import load_trained
 from jaxmvd.metrics import depth_metrics
+from jaxmvd.models import DRN
+from jaxmvd.pipeline import make_refiner
+from jaxmvd.train.core import create_train_state, make_train_step
+from jaxmvd.train.data import DRNBatches, training_examples
+from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
+from jaxmvd.train.experiment import run_experiment
+from jaxmvd.train.logging import read_metrics
+from jaxmvd.train.settings import settings_from_dict
 
 TABLE_METRICS = ("rmse", "abs_rel", "delta_1.25", "ause")
 COST_METRICS = ("train_step_s", "peak_mib", "inference_s")
+
+
+VARIANTS = ("surrogate", "grad", "grad_fo", "solver", "solver_implicit", "none")
+
+
+def compare_section(config: dict) -> dict:
+    """The comparison's settings: config["compare"] (popped), or for a config without one (e.g.
+    smoke) every variant once at the config's K with one seed."""
+    compare = config.pop("compare", None)
+    if compare is None:
+        k = config["model"]["iterations"]
+        compare = dict(variants=VARIANTS, ks=(k,), extra_ks={}, seeds=(config.get("seed", 0),),
+                       timing_ks=(k,), remat=(False,), timing_repeats=1, gradient_batches=2)
+    return compare
+
+
+def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool = True) -> Path:
+    """Train and evaluate every (variant, K, seed) of `compare` on `config`'s data, measure costs
+    and gradients, and write WORKDIR/compare_irm.md, compare_irm.json and the plots. Finished
+    runs, costs and gradients are cached in WORKDIR: a re-run does only what is missing."""
+    workdir = Path(workdir)
+    t_start = time.perf_counter()
+    pairs = runs_of(compare)
+    print(f"{len(pairs)} (variant, K) pairs x {len(compare['seeds'])} seed(s) -> {workdir}", flush=True)
+    runs = []
+    for seed in compare["seeds"]:
+        for variant, k in pairs:
+            runs.append(train_and_evaluate(workdir, config, variant, k, seed,
+                                           checkpoints=compare.get("checkpoint_curve", False)))
+    table = aggregate(runs)
+
+    # Costs and gradients on training batches of the same data.
+    settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
+    examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
+    batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
+    width = config["model"]["width"]
+    # Costs and gradients are cached in WORKDIR like the runs: a re-run measures only what is missing.
+    costs_file, gradients_file = workdir / "costs.json", workdir / "gradients.json"
+    cached = json.loads(costs_file.read_text()) if costs_file.is_file() else {}
+    costs = {}
+    for variant in compare["variants"] if with_costs else ():
+        ks = (0,) if variant == "none" else (
+            compare["timing_ks"] if variant in ("surrogate", "grad") else tuple(compare["ks"]))
+        for k in ks:
+            for remat in ([False] if variant == "none" else compare["remat"]):
+                key = f"{variant}_K{k}_{'remat' if remat else 'plain'}"
+                if key in cached:
+                    c = {m: cached[key][m] for m in COST_METRICS}
+                else:
+                    c = measure_costs(variant, k, batches(0), width, remat, compare["timing_repeats"])
+                    print(f"cost {variant} K={k} remat={remat}: {c}", flush=True)
+                costs[key] = {"variant": variant, "K": k, "remat": remat, **c}
+                costs_file.write_text(json.dumps({**cached, **costs}, indent=2) + "\n")
+                entry = table.get(variant, {}).get(str(k))
+                if entry is not None and not remat:
+                    entry.update(c)
+    gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
+    if not gradients:
+        grad_batches = [batches(i) for i in range(compare["gradient_batches"])]
+        k0 = compare["ks"][0]
+        for a, b in (("grad", "grad_fo"), ("solver", "solver_implicit")):
+            if a in compare["variants"] and b in compare["variants"]:
+                _, variables, _, _ = load_trained(workdir / "runs" / f"{a}_K{k0}_seed{compare['seeds'][0]}")
+                gradients.append(gradient_agreement(variables, a, b, k0, width, grad_batches))
+        gradients_file.write_text(json.dumps(gradients, indent=2, default=float) + "\n")
+    elapsed = time.perf_counter() - t_start
+    header = (f"IRM variants: {width} DRN at {config['data']['size'][0]}x{config['data']['size'][1]}, "
+              f"{config['optim']['steps']} steps of batch {config['optim']['batch_size']}, "
+              f"train {config['data']['train']}, held-out {config['data']['eval']}, seeds "
+              f"{list(compare['seeds'])}, {jax.device_count()} device(s); this invocation "
+              f"{elapsed / 60:.1f} min. Mean ± standard deviation over seeds.")
+    report = markdown(table, costs, gradients, header)
+    (workdir / "compare_irm.md").write_text(report)
+    (workdir / "compare_irm.json").write_text(json.dumps(
+        {**table, "_costs": costs, "_gradients": gradients}, indent=2, default=float) + "\n")
+    figures = plots(table, costs, gradients, workdir)
+    print(report)
+    print(f"wrote {workdir}/compare_irm.md, compare_irm.json and {len(figures)} plots")
+    return workdir / "compare_irm.json"
 
 
 def model_settings(variant: str) -> dict:
@@ -57,21 +147,18 @@ def _run_config(base: dict, variant: str, k: int, seed: int) -> dict:
 
 def _held_out(run_dir: Path, c: dict, base: dict, step: int | None = None):
     """(summaries, results) of the checkpoint `step` (default: the last) on the held-out ranges."""
-    from jaxmvd.train.experiment import evaluate_ranges, load_trained
-    from jaxmvd.train.settings import settings_from_dict
-
     model, variables, meta, raft = load_trained(run_dir, step)
-    eval_settings = settings_from_dict({**c, "data": {**c["data"], "eval": base["data"]["eval"]}})
-    return evaluate_ranges(model, variables, meta, eval_settings.data.eval, eval_settings.data,
-                           progress=False, raft=raft)
+    d = settings_from_dict({**c, "data": {**c["data"], "eval": base["data"]["eval"]}}).data
+    refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
+    return evaluate_ranges(refiner, d.eval, size=d.size, policy=d.policy, offsets=d.offsets,
+                           num_views=d.num_views, flow=d.flow, baseline=meta["baseline"], raft=raft,
+                           sigma_relative=meta["optim"]["loss_error"] == "relative", progress=False)
 
 
 def _rmse_during_training(run_dir: Path, c: dict, base: dict, final: dict) -> dict:
     """{step: held-out RMSE (mean over sequences)} of every checkpoint the run kept: whether the
     held-out error had stopped moving when training ended (the training loss alone cannot say:
     its log-sigma term keeps falling as the network grows confident)."""
-    from jaxmvd.train.checkpoint import Checkpointer
-
     ckpt = Checkpointer(run_dir / "checkpoints")
     steps = sorted(ckpt.manager.all_steps())
     ckpt.close()
@@ -88,9 +175,6 @@ def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: in
     """Train one (variant, K, seed) in WORKDIR/runs/NAME (resumable) and evaluate it on the
     held-out ranges (with `checkpoints`, also at every kept checkpoint); the result is cached in
     NAME/compare.json."""
-    from jaxmvd.train.experiment import run_experiment
-    from jaxmvd.train.settings import settings_from_dict
-
     name = f"{variant}_K{k}_seed{seed}"
     run_dir = Path(workdir) / "runs" / name
     done = run_dir / "compare.json"
@@ -133,8 +217,6 @@ def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: in
 
 
 def _final_loss(run_dir: Path) -> float:
-    from jaxmvd.train.logging import read_metrics
-
     records = read_metrics(run_dir / "metrics.jsonl")
     tail = [r["loss"] for r in records[-50:]]
     return float(np.mean(tail)) if tail else float("nan")
@@ -184,10 +266,6 @@ def _timed(fn, repeats: int) -> float:
 def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, repeats: int = 3) -> dict:
     """Median train-step time (global batch of `batch`), XLA's peak temporaries of that step
     (MiB) and the median inference time of one keyframe, for a variant at K."""
-    from jaxmvd.models import DRN
-    from jaxmvd.train.core import create_train_state, make_train_step
-    from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
-
     m = model_settings(variant)
     kwargs = {"solver_adjoint": m.get("solver_adjoint", "recursive")}
     model = DRN(irm=m["irm"], iterations=max(k, 1), config=width, remat=remat, **kwargs)
@@ -216,9 +294,6 @@ def gradient_agreement(variables, variant_a: str, variant_b: str, k: int, width:
     """Cosine similarity and norm ratio |g_b| / |g_a| of the outer-loss gradients of two variants
     with the same parameters (grad vs grad_fo; solver vs solver_implicit), per batch, and their
     medians."""
-    from jaxmvd.models import DRN
-    from jaxmvd.train.drn import drn_loss_fn
-
     grads = {}
     for v in (variant_a, variant_b):
         m = model_settings(v)
@@ -298,8 +373,6 @@ def markdown(table: dict, costs: dict, gradients: list[dict], header: str) -> st
 
 def _smoothed_losses(run_dirs: list[Path], window: int = 50) -> np.ndarray | None:
     """The seed-mean training loss of runs, as a moving average over `window` steps."""
-    from jaxmvd.train.logging import read_metrics
-
     curves = [[r["loss"] for r in read_metrics(d / "metrics.jsonl")] for d in run_dirs
               if (d / "metrics.jsonl").is_file()]
     n = min((len(c) for c in curves), default=0)

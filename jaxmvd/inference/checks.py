@@ -21,11 +21,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
+from jaxmvd.data.reprojection import geometric, photometric
 from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import select_frames
+from jaxmvd.pipeline.flow import dis_flow  # the pipeline's DIS settings
 
 BETTER_RATIO = 0.7  # another pose hypothesis must beat the given one by 30 % to be flagged
 PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # cx / W and cy / H of any ordinary camera
@@ -34,7 +35,6 @@ FOV_RANGE_DEG = (20.0, 150.0)  # horizontal field of view
 # 0.1-10 m, as the reference); beyond, the depth scale is wrong or the scene is out of range.
 DEPTH_MEDIAN_RANGE = (0.2, 10.0)
 POOR_FIT = {"geometric": 0.05, "epipolar": 2.0}  # median error of poses that do not explain the data
-MIN_PIXELS = 200  # fewer scored pixels than this: the hypothesis leaves the view (error = inf)
 
 
 def _transposed(pose: np.ndarray) -> np.ndarray:
@@ -55,45 +55,8 @@ ADVICE = {
 }
 
 
-def _project(depth, K, rel):
-    """Keyframe pixels with depth, moved into the view: (u, v, z) [H, W] each and a validity mask."""
-    height, width = depth.shape
-    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    pts = (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])) * depth.ravel()
-    pts = rel[:3, :3] @ pts + rel[:3, 3:]
-    z = pts[2]
-    ok = (depth.ravel() > 0) & (z > 1e-3)  # guard: points behind or at the view camera
-    proj = K @ (pts / np.where(ok, z, 1.0))
-    pu, pv = proj[0].reshape(height, width), proj[1].reshape(height, width)
-    ok = ok.reshape(height, width) & (pu >= 0) & (pu <= width - 1) & (pv >= 0) & (pv <= height - 1)
-    return pu, pv, z.reshape(height, width), ok
-
-
-def photometric(image_key, image_view, depth_key, K, rel) -> float:
-    """Mean |RGB| (0-255) of the view warped into the keyframe by depth and pose."""
-    pu, pv, _, ok = _project(depth_key, K, rel)
-    if ok.sum() < MIN_PIXELS:
-        return float("inf")
-    warped = cv2.remap(image_view, pu.astype(np.float32), pv.astype(np.float32), cv2.INTER_LINEAR)
-    return float(np.mean(np.abs(warped[ok] - image_key[ok])))
-
-
-def geometric(depth_key, depth_view, K, rel) -> float:
-    """Median relative disagreement between reprojected keyframe depth and the view's depth."""
-    pu, pv, z, ok = _project(depth_key, K, rel)
-    iu, iv = np.round(pu).astype(int).clip(0, depth_key.shape[1] - 1), np.round(pv).astype(int).clip(
-        0, depth_key.shape[0] - 1)
-    d_view = depth_view[iv, iu]
-    ok &= d_view > 0
-    if ok.sum() < MIN_PIXELS:
-        return float("inf")
-    return float(np.median(np.abs(z[ok] - d_view[ok]) / d_view[ok]))
-
-
 def epipolar(image_key, image_view, K, rel) -> float:
     """Median Sampson distance (pixels) of DIS flow matches under the pose's essential matrix."""
-    from jaxmvd.pipeline.flow import dis_flow  # the pipeline's DIS settings
-
     flow = dis_flow(image_key, image_view)
     height, width = flow.shape[:2]
     v, u = np.mgrid[0:height:4, 0:width:4]

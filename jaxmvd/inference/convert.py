@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from jaxmvd.train.checkpoint import Checkpointer
+from jaxmvd.checkpoint import Checkpointer, portable_path
 
 # The reference's inference setup (REFERENCE §5, DESIGN "IRM variants"): the surrogate IRM,
 # trained with K = 5 and run with K = 7, the absolute-error Laplace loss, 240x320, RAFT flow.
@@ -25,7 +25,7 @@ def convert_reference_drn(ckpt_path, out_dir, raft_dir=None, raft_variant: str =
     variables = load_reference_checkpoint(ckpt_path)
     out = Path(out_dir).resolve()
     raft = None if raft_dir is None else {"variant": raft_variant, "eval_iters": raft_iters,
-                                          "weights": str(Path(raft_dir).resolve()), "from_checkpoint": False}
+                                          "weights": portable_path(raft_dir, out), "from_checkpoint": False}
     meta = {**REFERENCE_META, "data": {"normals": normals, "flow": "raft" if raft else "dis",
                                        "size": [240, 320], "raft": raft},
             "converted_from": str(Path(ckpt_path).resolve())}

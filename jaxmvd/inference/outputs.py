@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from jaxmvd.geometry.host import transform, unproject
+
 MM_PER_M = 1000.0
 UINT16_MAX = 65535
 
@@ -64,11 +66,7 @@ def write_colour_map(path: Path, values: np.ndarray, vmax: float, cmap: str = "m
 
 def backproject(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """World points [N, 3] (float64) of the pixels `keep` [H, W] of a z-depth map."""
-    v, u = np.nonzero(keep)
-    z = depth[v, u].astype(np.float64)
-    rays = np.linalg.solve(K, np.stack([u, v, np.ones_like(u)]).astype(np.float64))
-    cam = rays * z
-    return (cam_to_world[:3, :3] @ cam + cam_to_world[:3, 3:]).T
+    return transform(unproject(depth, K)[keep], cam_to_world)
 
 
 def write_point_cloud(path: Path, points: np.ndarray, colours: np.ndarray, sigma: np.ndarray | None = None,

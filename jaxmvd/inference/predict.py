@@ -26,14 +26,14 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxmvd import outputs
-from jaxmvd.data import build_sample
+from jaxmvd.data import build_sample, prepare_frame
 from jaxmvd.data.keyframes import parse_keyframes
 from jaxmvd.geometry import select_frames
+from jaxmvd.inference import outputs
+from jaxmvd.inference.load import Member
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
-from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, make_refiner
-from jaxmvd.train.normals import load_normal_network
+from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, sigma_metres
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
 
@@ -57,13 +57,6 @@ def _settings_key(settings: PredictSettings) -> str:
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 
-def _sigma_metres(out: dict, depth: np.ndarray, relative: bool) -> np.ndarray:
-    """The Laplace scale in metres: a relative-error model predicts sigma / depth (of the
-    clipped depth: the linear head may go negative)."""
-    scale = np.exp(out["log_scale"][-1])
-    return scale * depth if relative else scale
-
-
 # Executables by (jitted function, argument shapes): ensemble members that share a model config
 # share `make_refiner`'s jitted function, and so one compilation.
 _EXECUTABLES: dict = {}
@@ -80,22 +73,21 @@ def _compiled(fn, args):
 class Predictor:
     """A trained DRN (and RAFT, when the flow is RAFT's) compiled once for a working size."""
 
-    def __init__(self, model, variables, meta: dict, raft, flow: str):
-        self.meta, self.flow, self.raft = meta, flow, raft
-        normal_source = meta["data"]["normals"]
-        normals = load_normal_network(meta)  # the normal net, for the "network" source
-        self.relative = meta["optim"].get("loss_error") == "relative"
+    def __init__(self, member: Member, flow: str):
+        self.meta, self.flow, self.raft = member.meta, flow, member.raft
+        self.relative = member.sigma_relative
+        variables, raft = member.variables, member.raft
         if flow.startswith("raft"):
             if raft is None:
                 raise ValueError(f"flow {flow!r} needs RAFT weights: a checkpoint trained with RAFT "
                                  "flow, or --raft-weights (an orbax folder from `jaxmvd convert`)")
-            self._keyframe = make_keyframe_predictor(model, variables, raft, flip=flow == "raft_flip",
-                                                     normal_source=normal_source, normal_network=normals)
+            self._keyframe = make_keyframe_predictor(member.model, variables, raft, flip=flow == "raft_flip",
+                                                     normal_source=member.normal_source,
+                                                     normal_network=member.normal_network)
             self._args = lambda s: (variables, raft.variables, s["images"], s["K"], s["rel_poses"])
             self._fn = self._keyframe.jitted
         else:
-            self._fn = make_refiner(model, variables, normal_source=normal_source,
-                                    normal_network=normals).jitted
+            self._fn = member.refiner().jitted
             self._args = None
             self._variables = variables
         self._compiled = None
@@ -200,7 +192,7 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         timings.update(net_timings)
         t = time.perf_counter()
         depth = np.clip(out["depth"][-1], *DEPTH_RANGE)  # the linear head's output, in the valid range
-        sigma = _sigma_metres(out, depth, predictor.relative).astype(np.float32)
+        sigma = sigma_metres(out["log_scale"][-1], depth, predictor.relative).astype(np.float32)
         outputs.write_depth_png(out_dir / "depth" / f"{name}.png", depth)
         outputs.write_npy(out_dir / "depth" / f"{name}.npy", depth)
         outputs.write_npy(out_dir / "uncertainty" / f"{name}.npy", sigma)
@@ -261,8 +253,6 @@ def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, comp
 
 def fuse_point_cloud(seq, out_dir: Path, frames: list[str], settings: PredictSettings) -> dict:
     """OUT/points.ply from every finished keyframe's depth and sigma NPY files."""
-    from jaxmvd.data.sample import prepare_frame
-
     points, colours, sigmas = [], [], []
     index = {name: i for i, name in enumerate(seq.names)}
     for name in frames:

@@ -1,9 +1,14 @@
-"""Checkpoints of the whole train state with orbax's CheckpointManager (one folder per step).
+"""Checkpoints: the whole train state with orbax's CheckpointManager (one folder per step), and
+what a checkpoint's meta means (the DRN it rebuilds, where its other weights are).
 
 Each checkpoint holds the train state (parameters, optimiser state, BatchNorm statistics, step)
 and a JSON `meta` item (the data position and whatever the run needs to rebuild its model).
 Saving is synchronous: a run killed at any moment leaves only finished checkpoints behind
 (orbax writes to a temporary folder and renames it when complete).
+
+Weight folders a DRN checkpoint's meta names (its RAFT, its normal net) are stored relative to
+the WORKDIR when they lie inside it (`portable_path`), so that a moved or copied WORKDIR loads;
+`resolve_path` reads both those and absolute paths (older checkpoints, weights elsewhere).
 """
 
 from __future__ import annotations
@@ -13,6 +18,10 @@ from pathlib import Path
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from jaxmvd.models.drn import DRN
+
+JOINT_PARTS = ("raft", "drn")  # the joint stage's variables: {"params": {"raft", "drn"}, ...}
 
 
 class Checkpointer:
@@ -62,3 +71,48 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+def portable_path(path: Path, workdir: Path) -> str:
+    """`path` as a checkpoint's meta stores it: relative to `workdir` when inside it, else absolute."""
+    path, workdir = Path(path).resolve(), Path(workdir).resolve()
+    try:
+        return path.relative_to(workdir).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def resolve_path(stored: str, workdir: Path) -> Path:
+    """The folder a meta entry of `portable_path` names, for a checkpoint in `workdir`."""
+    path = Path(stored)
+    return path if path.is_absolute() else Path(workdir) / path
+
+
+def drn_model(meta: dict, evaluation: bool) -> DRN:
+    """The DRN a checkpoint's meta describes, for training (K of training, remat as trained) or
+    for evaluation (`eval_iterations` when set, never remat)."""
+    m = meta["model"]
+    k = m["eval_iterations"] if evaluation and m["eval_iterations"] else m["iterations"]
+    return DRN(irm=m["irm"], iterations=k, config=m["width"], remat=m["remat"] and not evaluation,
+               solver_steps=m.get("solver_steps", 4), solver_adjoint=m.get("solver_adjoint", "recursive"),
+               depth_scale=m.get("depth_scale", "none"), global_log_scale=m.get("global_log_scale", False),
+               relative_log_scale=meta["optim"]["loss_error"] == "relative")
+
+
+def joint_variables(raft_variables: dict, drn_variables: dict) -> dict:
+    """One variables dict of both networks, as the train core and the checkpoint hold it."""
+    return {"params": {"raft": raft_variables["params"], "drn": drn_variables["params"]},
+            "batch_stats": {"raft": raft_variables.get("batch_stats", {}),
+                            "drn": drn_variables.get("batch_stats", {})}}
+
+
+def split_variables(variables: dict) -> tuple[dict, dict]:
+    """(RAFT variables, DRN variables) of `joint_variables`' dict."""
+    out = []
+    for part in JOINT_PARTS:
+        v = {"params": variables["params"][part]}
+        stats = variables.get("batch_stats", {}).get(part, {})
+        if stats:
+            v["batch_stats"] = stats
+        out.append(v)
+    return tuple(out)
