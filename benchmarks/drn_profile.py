@@ -10,8 +10,8 @@ feature map) and by shape, and all other fusions by kind. FLOPs of a convolution
 its GFLOP/s (op time: XLA:CPU runs independent ops side by side on its threads, so op times add
 up to more than the wall time). Also prints the step's wall time, each XLA thread's busy time,
 the convolutions' FLOPs per second of wall time and, for scale, a float32 matrix product's rate.
-`--tap` forces per-tap kernel gradients (`layers.TAP_GRAD_DEFAULT`) first. README,
-"Depth-refinement network", has the figures.
+`--tap` forces per-tap kernel gradients (`layers.TAP_GRAD_DEFAULT`) first. docs/benchmarks.md,
+"The DRN training step", has the figures.
 """
 
 from __future__ import annotations

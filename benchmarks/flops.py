@@ -5,7 +5,7 @@ scan reads as one iteration), so the benchmarks count on the jaxpr instead: ever
 `conv_general_dilated` and `dot_general` at 2 FLOPs per multiply-add, times the length of
 every enclosing `scan`. The same convention as `torch.utils.flop_counter.FlopCounterMode`,
 which counts the PyTorch side. Elementwise work, gathers and reductions are not counted: in
-RAFT and the DRN they are a few percent of the time (see the README's benchmark section).
+RAFT and the DRN they are a few percent of the time (docs/benchmarks.md).
 Both branches of a `cond` are counted (an upper bound); a `while_loop` counts its body once.
 """
 

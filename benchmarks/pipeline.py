@@ -15,7 +15,7 @@ converted with `from_torch_state_dict` / `from_reference_state_dict`).
   triangulation and normals (jaxmvd's jitted code: the reference's is NumPy/PyTorch and takes
   a few ms either way), then the PyTorch DRN; same thread count, timings interleaved.
 
-Target (issue 11): jaxmvd <= 0.6x the reference path. Medians of --repeats runs.
+Goal: jaxmvd <= 0.6x the reference path. Medians of --repeats runs.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ Same random weights for both (torchvision weights=None, converted with from_torc
 12 iterations, batch 1, the same thread count for XLA and torch. Prints a table with medians
 and the ratio jaxmvd / torchvision; compile time is reported apart. --memory adds the peak
 XLA memory (temporaries, arguments) of one jaxmvd inference at 480x640.
-Targets (issue 3): ratio <= 1.0 for both variants, goal <= 0.75.
+Goal: ratio <= 1.0 for both variants, <= 0.75 ideally.
 """
 
 from __future__ import annotations

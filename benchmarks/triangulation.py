@@ -2,7 +2,7 @@
 
     python benchmarks/triangulation.py [--repeats 50]
 
-Target (issue 2): under 5 ms per keyframe on the 2-core CPU. Prints the median and quartiles.
+Goal: under 5 ms per keyframe on the 2-core CPU. Prints the median and quartiles.
 """
 
 from __future__ import annotations

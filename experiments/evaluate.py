@@ -57,7 +57,7 @@ def main() -> None:
                         "'scaled' (depth registered to colour at another size)")
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
     parser.add_argument("--strict", action="store_true",
-                        help="frames that lack a file or a finite pose are an error (default: left out, warned)")
+                        help="frames that lack a file or a finite pose are an error (default: left out)")
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()

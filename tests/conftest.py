@@ -11,12 +11,21 @@ import tempfile
 EXACT_MATH = "--xla_cpu_enable_platform_dependent_math=false"
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=4 {EXACT_MATH}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Most of the suite's time is XLA compiling networks that then run once on tiny inputs, so the
+# tests compile with XLA's optimisation passes off (as Flax's example tests do): compiles about
+# 1.5x faster, the numbers unchanged beyond float32 round-off. Training and benchmarks keep them.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# Parameter initialisation with threefry compiles hundreds of random-bit kernels (the tiny DRN's
+# jitted init: 26 s against 8 s with RBG on this CPU). The tests check the networks, not the
+# random bits of their initial weights; training keeps JAX's default threefry.
+os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "unsafe_rbg")
 # One persistent compilation cache for the whole run, shared with the subprocesses that tests
 # start (the smoke runs compile the same train and inference steps several times).
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), "jaxmvd_test_jit_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
+import functools  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
@@ -25,6 +34,12 @@ import pytest  # noqa: E402
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def jit_init(model, key, *args, **kwargs):
+    """`model.init(key, *args, **kwargs)`, jitted: run eagerly, init compiles each of its
+    hundreds of ops on its own (the tiny DRN: ~50 s eagerly here)."""
+    return jax.jit(functools.partial(model.init, **kwargs))(key, *args)
 
 
 def shared_sequence(name: str) -> Path:
@@ -36,14 +51,38 @@ def shared_sequence(name: str) -> Path:
 
 
 @pytest.fixture(scope="session")
-def smoke_run(tmp_path_factory):
-    """(workdir, eval summary) of one `--config smoke` training run on 1 device, shared by the
-    tests that need a trained checkpoint (read-only)."""
+def smoke_run(tmp_path_factory, worker_id):
+    """(workdir, eval summary as run_experiment returned it) of one `--config smoke` training run
+    on 1 device, shared read-only by the tests that need a trained checkpoint: trained once per
+    test run, by the first pytest-xdist worker that asks; the others wait for it and reuse it."""
+    import json
+    import shutil
+
+    from filelock import FileLock
+
     from experiments.configs import smoke
     from jaxmvd.train.experiment import run_experiment
     from jaxmvd.train.settings import settings_from_dict
 
-    workdir = tmp_path_factory.mktemp("smoke1")
-    c = smoke.get_config().to_dict()
-    c["loop"].update(progress=False, num_devices=1)
-    return workdir, run_experiment(workdir, settings_from_dict(c))
+    root = tmp_path_factory.getbasetemp()
+    root = root if worker_id == "master" else root.parent  # the workers' common folder
+    workdir, returned = root / "smoke_run", root / "smoke_run.json"
+    with FileLock(str(root / "smoke_run.lock")):
+        if not returned.is_file():
+            shutil.rmtree(workdir, ignore_errors=True)  # a half-finished run of an earlier worker
+            c = smoke.get_config().to_dict()
+            c["loop"].update(progress=False, num_devices=1)
+            out = run_experiment(workdir, settings_from_dict(c))
+            returned.write_text(json.dumps(out))
+    return workdir, json.loads(returned.read_text())
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """The end-to-end tier (`-m slow`) is a few long tests, most of them in one file: spread them
+    test by test instead of file by file (the training run they share is made once, under a
+    lock). Every other run keeps pyproject's --dist loadfile."""
+    if config.getoption("markexpr") == "slow":
+        from xdist.scheduler import LoadScheduling
+
+        return LoadScheduling(config, log)
+    return None

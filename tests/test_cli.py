@@ -1,6 +1,7 @@
 """The `jaxmvd` command on the embedded sample: predict's files, the fused point cloud, resuming,
 the pose check on real poses, whole-keyframe inference and checkpoint conversion."""
 
+import functools
 import json
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 from plyfile import PlyData
 
 from jaxmvd.cli import main
@@ -146,6 +148,23 @@ def test_check_flags_intrinsics_for_another_resolution_and_wrong_depth_scale(cap
     assert "wrong --depth-scale" in capsys.readouterr().out
 
 
+def test_strict_refuses_a_folder_whose_frames_lack_a_file(tmp_path, capsys):
+    """A frame without its depth map is left out with a warning; --strict makes it an error
+    naming the file, before anything is loaded (predict's checkpoint is never opened)."""
+    from jaxmvd.data import SyntheticSequence
+
+    folder = SyntheticSequence(num_frames=8, size=(96, 128), seed=3).write_dvmvs(tmp_path / "seq")
+    (folder / "depth" / "00003.png").unlink()
+    with pytest.warns(UserWarning, match="left out 1 of 8 frames"):
+        assert main(["check", str(folder), "--offsets", "-1", "1"]) in (0, 1)
+    assert "7 frames" in capsys.readouterr().out
+    assert main(["check", str(folder), "--strict"]) == 2
+    assert "depth/00003.png" in capsys.readouterr().err
+    assert main(["predict", str(folder), "--strict", "--checkpoint", str(tmp_path / "no_such_run"),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "depth/00003.png" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
 def test_predict_rejects_a_bad_keyframe_spec_before_loading_anything(tmp_path, capsys):
     missing = tmp_path / "no_such_run"  # never opened: the spec is checked first
     for spec, message in (("300,", "[300] outside the sequence's 200 frames"),
@@ -176,12 +195,13 @@ def test_whole_keyframe_predictor_equals_pairwise_raft_and_refiner():
     sample = build_sample(seq, 60, [58, 59, 61, 62], (64, 96))
     z = jnp.zeros((1, 64, 96, 3))
     raft_model = RAFT("small")
-    raft = RaftFlow(raft_model, raft_model.init(jax.random.key(0), z, z, iters=1), iters=3)
+    raft = RaftFlow(raft_model, jit_init(raft_model, jax.random.key(0), z, z, iters=1), iters=3)
     drn = DRN(irm="surrogate", iterations=2, config="tiny")
-    variables = drn.init(jax.random.key(1), z, z, jnp.ones((1, 64, 96, 1)), jnp.zeros((1, 64, 96, 2)))
+    variables = jit_init(drn, jax.random.key(1), z, z, jnp.ones((1, 64, 96, 1)),
+                         jnp.zeros((1, 64, 96, 2)))
     images = jnp.asarray(sample["images"])
-    pairs = raft_model.apply(raft.variables, jnp.broadcast_to(images[:1], images[1:].shape), images[1:],
-                             iters=3)
+    pairs = jax.jit(functools.partial(raft_model.apply, iters=3))(
+        raft.variables, jnp.broadcast_to(images[:1], images[1:].shape), images[1:])
     for flip in (False, True):
         out = make_keyframe_predictor(drn, variables, raft, flip=flip)(sample["images"], sample["K"],
                                                                        sample["rel_poses"])
@@ -224,7 +244,7 @@ def test_convert_reference_drn_and_raft_into_a_checkpoint(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, raft_moved.variables, raft.variables)
 
 
-@pytest.mark.parametrize("key, value, option", [("flow", "raft", "--flow"), ("size", [64, 96], "--size")])
+@pytest.mark.parametrize("key, value, option", [("flow", "raft", "--flow"), ("size", [96, 128], "--size")])
 def test_predict_ensemble_refuses_members_trained_on_other_flows_or_sizes(smoke_run, tmp_path, monkeypatch,
                                                                           key, value, option):
     """An ensemble runs every member on one flow at one size: a member trained otherwise stops the

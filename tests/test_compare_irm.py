@@ -1,4 +1,4 @@
-"""compare_irm.py at smoke size (issue 10): the table has one finite row per variant."""
+"""compare_irm.py at smoke size: the table has one finite row per variant."""
 
 import json
 import math
@@ -7,10 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = ("surrogate", "grad", "grad_fo", "solver", "solver_implicit", "none")
 
 
+@pytest.mark.slow
 def test_compare_irm_smoke_writes_one_finite_row_per_variant(tmp_path):
     cmd = [sys.executable, str(ROOT / "experiments" / "compare_irm.py"), "--config", "smoke",
            "--workdir", str(tmp_path), "--config.model.iterations=1", "--config.optim.steps=2",

@@ -339,7 +339,7 @@ def test_sample_without_neighbours(synthetic):
         build_sample(synthetic, 2, [])
 
 
-# --- Silent failures that became messages or correct results (issue 11, section 4) ---------------
+# --- Silent failures that became messages or correct results ----------------------------------
 
 
 def test_non_finite_poses_are_skipped_with_a_warning(dvmvs_copy):
@@ -419,7 +419,8 @@ def test_scannet_release_with_more_depth_maps_than_colour_images(tmp_path, synth
     for n in (5, 6):
         (root / "color" / f"{n}.jpg").unlink()
         (root / "pose" / f"{n}.txt").unlink()
-    with pytest.warns(UserWarning, match=r"left out 2 of 8 frames.*5 \(no colour/pose\), 6 \(no colour/pose\)"):
+    lacking = r"5 \(no colour/pose\), 6 \(no colour/pose\)"
+    with pytest.warns(UserWarning, match=rf"left out 2 of 8 frames.*{lacking}"):
         seq = open_sequence(root)
     assert seq.names == ["0", "1", "2", "3", "4", "7"]
     np.testing.assert_allclose(seq[5].cam_to_world, synthetic.cam_to_world[7], atol=1e-6)

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.data import SyntheticSequence, build_sample
 from jaxmvd.geometry import flow_from_depth
@@ -51,7 +52,7 @@ def test_train_step_lowers_loss(loss):
         batch = {"image1": batch["images"][:, 0], "image2": batch["images"][:, 1],
                  "flow": gt_flows[:, 0], "valid": jnp.ones(gt_flows.shape[:1] + gt_flows.shape[2:4])}
     im = batch["image1"] if loss == "sequence" else batch["images"][:, 0]
-    variables = model.init(jax.random.key(0), im, im, iters=1)
+    variables = jit_init(model, jax.random.key(0), im, im, iters=1)
     optimizer = raft_optimizer(learning_rate=2e-4, total_steps=20)
     step = make_raft_train_step(model, optimizer, loss=loss, iters=2)
     state = create_train_state(variables, optimizer)

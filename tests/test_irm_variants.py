@@ -1,10 +1,11 @@
-"""IRM variants (issue 10): per-sample steps, the `grad` outer-loss gradient against finite
+"""IRM variants: per-sample steps, the `grad` outer-loss gradient against finite
 differences, the solver's two adjoints, and the registry."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.losses import refinement_loss
 from jaxmvd.models import DRN
@@ -60,7 +61,7 @@ def test_grad_outer_loss_gradient_equals_finite_differences_in_float64():
     with jax.enable_x64(True):
         model = DRN(irm="grad", iterations=2, config="tiny")
         args, gt = _inputs(1, dtype=np.float64)
-        variables = model.init(jax.random.key(0), *args)
+        variables = jit_init(model, jax.random.key(0), *args)
         variables = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), variables)
 
         def loss(params):
@@ -89,7 +90,7 @@ def test_solver_adjoints_agree_when_converged():
     for adjoint in ("recursive", "implicit"):
         model = DRN(irm="solver", iterations=1, config="tiny", solver_adjoint=adjoint, solver_steps=1000,
                     solver_rtol=1e-3, solver_atol=1e-5, solver_prox=1.0)
-        variables = model.init(jax.random.key(0), *args)
+        variables = jit_init(model, jax.random.key(0), *args)
 
         def loss(params, model=model, variables=variables):
             out = model.apply({"params": params, "batch_stats": variables["batch_stats"]}, *args)
@@ -112,8 +113,8 @@ def test_solver_reports_non_convergence():
     args, _ = _inputs(2)
     model = DRN(irm="solver", iterations=2, config="tiny", solver_steps=1, solver_rtol=1e-9,
                 solver_atol=1e-12)
-    variables = model.init(jax.random.key(0), *args)
+    variables = jit_init(model, jax.random.key(0), *args)
     out = jax.jit(model.apply)(variables, *args)
     assert out["irm_converged"].shape == (2, 2) and not np.any(out["irm_converged"])
     learned = DRN(irm="grad", iterations=2, config="tiny")
-    assert np.all(jax.jit(learned.apply)(learned.init(jax.random.key(0), *args), *args)["irm_converged"])
+    assert np.all(jax.jit(learned.apply)(jit_init(learned, jax.random.key(0), *args), *args)["irm_converged"])

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.models.layers import conv2d, conv_tap_kernel_grad, fast_conv
 from jaxmvd.models.raft import ConvGRU
@@ -83,7 +84,7 @@ def test_gru_with_precomputed_context_equals_the_original_formula(kernel):
     ctx = jax.random.normal(keys[1], (1, 7, 9, context))
     m = jax.random.normal(keys[2], (1, 7, 9, motion))
     gru = ConvGRU(hidden, kernel, context, motion)
-    variables = gru.init(keys[3], ctx, method=ConvGRU.context_terms)  # creates every kernel
+    variables = jit_init(gru, keys[3], ctx, method=ConvGRU.context_terms)  # creates every kernel
     p = variables["params"]
     terms = gru.apply(variables, ctx, method=ConvGRU.context_terms)
     out = gru.apply(variables, h, m, terms)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.metrics import depth_metrics, sparsification, uncertainty_table
 
@@ -107,10 +108,11 @@ def test_uncertainty_head_refit_moves_only_the_head_and_lowers_its_loss(depth_sc
          "normals": rng.normal(size=(1, 64, 64, 3)).astype(np.float32), "tri_depth": depth,
          "confidence": np.abs(rng.normal(size=(1, 64, 64, 2))).astype(np.float32),
          "gt_depth": (depth[..., 0] * rng.uniform(0.7, 1.3, (1, 64, 64))).astype(np.float32)}
-    variables = model.init(jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
-    out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    variables = jit_init(model, jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    apply = jax.jit(model.apply)
+    out = apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
     example = jax.tree.map(np.asarray, jax.jit(lambda v: head_examples(model, v, x))(variables))
-    np.testing.assert_allclose(example["depth"], out["depth"], rtol=1e-5, atol=1e-6)  # jit vs eager
+    np.testing.assert_allclose(example["depth"], out["depth"], rtol=1e-5, atol=1e-6)  # two compilations
 
     same, _ = refit_uncertainty_head(model, variables, [example], 0, "absolute")
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(variables)))
@@ -120,6 +122,6 @@ def test_uncertainty_head_refit_moves_only_the_head_and_lowers_its_loss(depth_sc
         moved = not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(leaf),
                                                              jax.tree.leaves(refitted["params"][name])))
         assert moved == (name == "depth_output_uncertainty"), name
-    new_out = model.apply(refitted, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    new_out = apply(refitted, x["image"], x["normals"], x["tri_depth"], x["confidence"])
     np.testing.assert_array_equal(new_out["depth"], out["depth"])
     assert not np.allclose(new_out["log_scale"], out["log_scale"])

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.data import SyntheticSequence
 from jaxmvd.data.normals import (
@@ -71,7 +72,8 @@ def test_normal_net_learns_synthetic_normals():
     images = np.stack([f[0] / 255.0 for f in frames]).astype(np.float32)
     targets = np.stack([normal_targets(f[2], f[1]) for f in frames])
     model = NormalNet(widths=(8, 16, 16, 16))
-    out = model.apply(model.init(jax.random.key(0), jnp.asarray(images[:1])), jnp.asarray(images[:1]))
+    out = jax.jit(model.apply)(jit_init(model, jax.random.key(0), jnp.asarray(images[:1])),
+                               jnp.asarray(images[:1]))
     assert out.shape == (1, 64, 64, 3)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(out), axis=-1), 1.0, atol=1e-5)
     model, variables, losses = train_normal_net(images, targets, steps=40, batch_size=2, learning_rate=3e-3,

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.data import EMBEDDED_SAMPLE, SyntheticSequence, build_sample, open_sequence
 from jaxmvd.geometry import select_frames, triangulate
@@ -100,8 +101,9 @@ def test_refiner_is_the_chain_of_stages():
     normals = keyframe_normals("tri_depth", jnp.asarray(sample["images"][None, 0] / 255.0), tri.depth[None],
                                jnp.asarray(sample["K"])[None])
     x = drn_inputs({k: v[None] for k, v in sample.items()}, jax.tree.map(lambda a: a[None], tri), normals)
-    variables = model.init(jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
-    expected = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    variables = jit_init(model, jax.random.key(0), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    apply = jax.jit(model.apply)
+    expected = apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
     refine = make_refiner(model, variables, "tri_depth")
     out = refine(sample["images"][None], flows[None], valid[None], sample["K"][None],
                  sample["rel_poses"][None])
@@ -110,12 +112,12 @@ def test_refiner_is_the_chain_of_stages():
     np.testing.assert_allclose(out["tri_depth"][0], tri.depth, rtol=1e-6)
     # A second refiner of an equal model (an ensemble member) shares the jitted function, and
     # so its compilations, while its own variables give its own outputs.
-    other = model.init(jax.random.key(1), x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    other = jit_init(model, jax.random.key(1), x["image"], x["normals"], x["tri_depth"], x["confidence"])
     refine_other = make_refiner(DRN(irm="surrogate", iterations=2, config="tiny"), other, "tri_depth")
     assert refine_other.jitted is refine.jitted
     out_other = refine_other(sample["images"][None], flows[None], valid[None], sample["K"][None],
                              sample["rel_poses"][None])
-    expected_other = model.apply(other, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    expected_other = apply(other, x["image"], x["normals"], x["tri_depth"], x["confidence"])
     np.testing.assert_allclose(out_other["depth"], expected_other["depth"][..., 0], rtol=1e-5, atol=1e-5)
     assert not np.allclose(out_other["depth"], out["depth"])
 
@@ -149,6 +151,38 @@ def test_batch_order_is_a_pure_function_of_the_step():
     np.testing.assert_array_equal(out["normals"][0, ..., 0], -1.0)
     np.testing.assert_array_equal(out["tri_depth"][0, :, :, 0], batch["tri_depth"][0, :, ::-1, 0])
     np.testing.assert_array_equal(out["tri_depth"][1], batch["tri_depth"][1])
+
+
+def test_training_crops_are_windows_of_the_examples_chosen_by_the_step():
+    """config.data.train_crop: every key of an example is cut at the same window, a uniform,
+    in-bounds pure function of (seed, step), split over processes like the batch itself."""
+    from jaxmvd.train.data import DRNBatches
+
+    rng = np.random.default_rng(0)
+    n, h, w = 6, 48, 64
+    examples = {"image": rng.uniform(size=(n, h, w, 3)).astype(np.float32),
+                "normals": rng.normal(size=(n, h, w, 3)).astype(np.float32),
+                "tri_depth": rng.uniform(1, 2, (n, h, w, 1)).astype(np.float32),
+                "confidence": rng.uniform(size=(n, h, w, 2)).astype(np.float32),
+                "gt_depth": np.tile(np.arange(h * w, dtype=np.float32).reshape(1, h, w), (n, 1, 1))}
+    batches = DRNBatches(examples, 4, seed=3, flip=False, crop=(16, 32))
+    corners = set()
+    for step in range(20):
+        batch = batches(step)
+        assert {k: v.shape[1:3] for k, v in batch.items()} == {k: (16, 32) for k in examples}
+        indices, _ = batch_indices(step, 4, n, seed=3)
+        for i, gt in enumerate(batch["gt_depth"]):  # gt_depth holds each pixel's flat index
+            r, c = divmod(int(gt[0, 0]), w)
+            assert 0 <= r <= h - 16 and 0 <= c <= w - 32
+            corners.add((r, c))
+            for key in ("image", "tri_depth"):
+                np.testing.assert_array_equal(batch[key][i], examples[key][indices[i], r:r + 16, c:c + 32])
+        np.testing.assert_array_equal(batches(step)["image"], batch["image"])  # pure function
+    assert len(corners) > 40  # the windows move
+    halves = [DRNBatches(examples, 4, 3, False, p, 2, crop=(16, 32))(7) for p in (0, 1)]
+    np.testing.assert_array_equal(np.concatenate([x["image"] for x in halves]), batches(7)["image"])
+    with pytest.raises(ValueError, match="does not fit"):
+        DRNBatches(examples, 4, 0, crop=(64, 64))
 
 
 def test_balanced_epochs_draw_every_range_equally_often():

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import jit_init
 
 from jaxmvd.data import SyntheticSequence, build_sample
 from jaxmvd.models import RAFT
@@ -171,8 +172,8 @@ def test_pth_to_orbax_round_trip(tmp_path, converted):
 def test_flip_tta_runs_three_passes():
     model = RAFT("small")
     im1, im2 = _pair(64, 96)
-    variables = model.init(jax.random.key(0), im1, im2, iters=1)
-    plain = model.apply(variables, im1, im2, iters=2)
-    tta = raft_lib.flip_tta_flow(model, variables, im1, im2, iters=2)
+    variables = jit_init(model, jax.random.key(0), im1, im2, iters=1)
+    plain = jax.jit(functools.partial(model.apply, iters=2))(variables, im1, im2)
+    tta = jax.jit(functools.partial(raft_lib.flip_tta_flow, model, iters=2))(variables, im1, im2)
     assert tta.shape == plain.shape and bool(jnp.isfinite(tta).all())
     assert not np.allclose(tta, plain)

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import jit_init
 
 from jaxmvd.models import DRN, RAFT
 from jaxmvd.train import (
@@ -68,7 +69,7 @@ def test_drn_pmap_step_equals_single_device_step():
     assert jax.local_device_count() >= DEVICES, "conftest fakes 4 CPU devices"
     model = DRN(irm="surrogate", iterations=2, config="tiny")
     batch = _drn_batch(size=(64, 64))
-    variables = model.init(jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
+    variables = jit_init(model, jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
                                                                          "confidence")))
     (s, sm), (p, pm) = _one_step_both_ways(
         lambda axis: drn_loss_fn(model.clone(axis_name=axis)), _SGD, variables, batch, "sum")
@@ -89,7 +90,7 @@ def test_raft_pmap_step_equals_single_device_step():
              "image2": rng.uniform(0, 255, (4, 32, 32, 3)).astype(np.float32),
              "flow": rng.normal(size=(4, 32, 32, 2)).astype(np.float32),
              "valid": np.ones((4, 32, 32), np.float32)}
-    variables = model.init(jax.random.key(0), batch["image1"][:1], batch["image2"][:1], iters=1)
+    variables = jit_init(model, jax.random.key(0), batch["image1"][:1], batch["image2"][:1], iters=1)
     (s, sm), (p, pm) = _one_step_both_ways(
         lambda axis: raft_loss_fn(model.clone(axis_name=axis), "sequence", iters=2),
         _SGD, variables, batch, "mean")
@@ -101,7 +102,7 @@ def test_raft_pmap_step_equals_single_device_step():
 def test_nonfinite_step_leaves_the_state_and_raises():
     model = DRN(irm="none", config="tiny")
     batch = _drn_batch(2)
-    variables = model.init(jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
+    variables = jit_init(model, jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
                                                                          "confidence")))
     optimizer = drn_optimizer()
     step = make_train_step(drn_loss_fn(model), optimizer, loss_reduction="sum", donate=False)

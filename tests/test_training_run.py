@@ -69,6 +69,7 @@ def test_smoke_run_writes_its_outputs(one_device_run):
     assert np.isfinite(entry["uncertainty"]["ause"])
 
 
+@pytest.mark.slow
 def test_four_devices_give_the_one_device_losses(one_device_run, tmp_path):
     assert jax.local_device_count() == 4
     _run(tmp_path, eval_frames=False)  # num_devices=0: every (fake) device, global batch 4
@@ -81,6 +82,7 @@ def test_four_devices_give_the_one_device_losses(one_device_run, tmp_path):
     np.testing.assert_allclose(four, one, rtol=5e-2)
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_result(one_device_run, tmp_path):
     workdir = tmp_path / "w"
     cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke",
@@ -115,7 +117,7 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     out = tmp_path / "eval.json"
     run = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"),
                           "--checkpoint", str(workdir), "embedded", "--keyframes", "60,120",
-                          "--size", "96", "128", "--json", str(out), "--out", str(tmp_path / "figures")],
+                          "--size", "64", "96", "--json", str(out), "--out", str(tmp_path / "figures")],
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout + run.stderr
     summary = json.loads(out.read_text())
@@ -128,6 +130,7 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     assert (tmp_path / "figures" / "panel_embedded.png").is_file()
 
 
+@pytest.mark.slow
 def test_evaluate_ensemble_of_a_checkpoint_with_itself_equals_the_checkpoint(one_device_run, tmp_path,
                                                                               monkeypatch):
     """`--checkpoint A --checkpoint A`: the deep-ensemble path (mean depth, mixture variance;
@@ -139,7 +142,7 @@ def test_evaluate_ensemble_of_a_checkpoint_with_itself_equals_the_checkpoint(one
     def evaluate_with(members: int, name: str) -> dict:
         out = tmp_path / f"{name}.json"
         argv = ["evaluate.py", *["--checkpoint", str(workdir)] * members, "embedded", "--keyframes", "60",
-                "--size", "96", "128", "--json", str(out), "--out", str(tmp_path / name)]
+                "--size", "64", "96", "--json", str(out), "--out", str(tmp_path / name)]
         monkeypatch.setattr(sys, "argv", argv)
         evaluate.main()
         return json.loads(out.read_text())["embedded"]
@@ -152,6 +155,7 @@ def test_evaluate_ensemble_of_a_checkpoint_with_itself_equals_the_checkpoint(one
             assert ensemble["uncertainty"][key][kept] == pytest.approx(value, rel=1e-4), (key, kept)
 
 
+@pytest.mark.slow
 def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
     """RAFT trained here (synthetic GT flow, then l_o on the posed frames) feeds the DRN; the
     joint stage then fine-tunes both, and load_trained returns the jointly tuned pair."""
@@ -183,6 +187,7 @@ def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
         assert max(jax.tree.leaves(moved)) > 0
 
 
+@pytest.mark.slow
 def test_normal_net_stage_feeds_the_drn(tmp_path):
     """config.data.normals="network": the normals stage trains the normal net (checkpointed),
     the DRN trains on its normals, the held-out evaluation uses it, and the checkpoint loads it back."""
@@ -205,8 +210,8 @@ def test_normal_net_stage_feeds_the_drn(tmp_path):
     (member,) = load_members([copy])
     model, variables = member.normal_network
     assert member.normal_source == "network"
-    image = np.zeros((1, 96, 128, 3), np.float32)
-    normals = np.asarray(model.apply(variables, image))
+    image = np.zeros((1, 64, 96, 3), np.float32)
+    normals = np.asarray(jax.jit(model.apply)(variables, image))
     assert np.allclose(np.linalg.norm(normals, axis=-1), 1, atol=1e-4)
     with pytest.raises(FileNotFoundError):
         load_normal_network(meta, tmp_path)

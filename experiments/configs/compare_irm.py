@@ -6,8 +6,7 @@ The `tiny` DRN (0.74 M parameters) at 64x96 on DIS triangulations of embedded fr
 evaluated on the held-out frames 150-199, 1,000 steps; every variant at K = 3, `surrogate`
 and `grad` also at K = 1 and 5; 2 seeds each; the same steps, batch, schedule and relative-error Laplace loss
 for all. Sized (resolution, width, steps) so that the whole comparison fits about 2 hours on
-this project's 2-core CPU; the measured time and results are in the README ("Comparing IRM
-variants").
+this project's 2-core CPU; the measured time and results are in docs/irm_comparison.md.
 """
 
 from ml_collections import config_dict

@@ -9,8 +9,7 @@ the triangulation (`jaxmvd.train.joint`). It evaluates the held-out frames 150-1
 `eval_before_joint.*` (the stages trained separately, as the reference does) and `eval.*`
 (after the joint stage).
 
-Hardware: this project's 2-core CPU. Time and what it reaches: see the README ("Joint
-fine-tuning").
+Hardware: this project's 2-core CPU. Time and what it reaches: docs/results/raft_and_joint.md.
 """
 
 from ml_collections import config_dict

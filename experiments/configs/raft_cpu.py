@@ -11,7 +11,7 @@ RAFT exists here; what a few CPU minutes of RAFT training give is the question.
 
 Hardware: this project's 2-core CPU. Measured: flow stage 17 min, DRN 5 min (other jobs sharing
 the CPU for the first 12 min); its triangulation is twice as wrong as DIS's (held-out RMSE 1.651
-against 0.811): see the README ("Which flow the CPU configs use, and why").
+against 0.811): docs/results/raft_and_joint.md.
 """
 
 from ml_collections import config_dict

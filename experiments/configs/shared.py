@@ -8,7 +8,7 @@ HoloLens 150-199 and 7-Scenes 400-499 (views inside each range: no frame is shar
 2,500 steps of global batch 4, about 55 minutes on this project's 2-core CPU with nothing else
 running (training 3,006 s, 1.1-1.3 s per step at 240x320; data 93 s, evaluation 207 s).
 
-What it reaches on the held-out ranges (7-Scenes with the colour camera's K; README, "7-Scenes
+What it reaches on the held-out ranges (7-Scenes with the colour camera's K; docs/results/shared.md, "7-Scenes
 intrinsics"): 7-Scenes RMSE 0.311 m (0.64x the DIS triangulation's), abs_rel 0.095, δ<1.25
 92.3 %; HoloLens RMSE 0.543 m (0.65x), abs_rel 0.223, but δ<1.25 61.4 % against the
 triangulation's 65.3 % (64.2 % with `--config.data.balance=range

@@ -140,7 +140,7 @@ class DRN(nn.Module):
     MAX_LOG_CORRECTION), and the outputs are multiplied by s * c. It is for triangulations whose
     median is itself wrong (near-pure rotation: the triangulated median can be a third of the
     true one). Measured on the `shared` config it did not help: the per-pixel path fits the scale
-    of training keyframes itself, and neither generalises to held-out ones (README).
+    of training keyframes itself, and neither generalises to held-out ones (docs/results/shared.md).
     `outputs["log_correction"]` [B] holds log c. With `global_log_scale` the same head also
     predicts one log-scale offset per keyframe, added to every pixel's log-scale: a keyframe
     whose scale is in doubt is uncertain as a whole, which a per-pixel head with a local view

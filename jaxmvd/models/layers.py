@@ -7,6 +7,7 @@ import functools
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # PyTorch's default conv init (kaiming_uniform with a = sqrt(5)) is uniform(+-1/sqrt(fan_in))
 # for weights and biases alike; it matters only when training from scratch.
@@ -184,17 +185,27 @@ def instance_norm(x, eps: float = 1e-5):
     return (x - mean) / jnp.sqrt(var + eps)
 
 
-def _align_corners_matrix(n_in: int, n_out: int):
+# The interpolation matrices depend only on the shapes: built with NumPy (float32, as the jnp
+# arithmetic they replace) when traced, so that they enter the graph as constants rather than
+# as dozens of iota / gather ops per resize for XLA to compile.
+
+
+def _interpolation_matrix(src: np.ndarray, n_in: int, lo_max: int) -> np.ndarray:
+    """[n_out, n_in] linear-interpolation weights for float32 source coordinates `src` [n_out]."""
+    lo = np.clip(np.floor(src), 0, lo_max).astype(np.int32)
+    frac = (src - lo.astype(np.float32)).astype(np.float32)
+    hi = np.minimum(lo + 1, n_in - 1)
+    eye = np.eye(n_in, dtype=np.float32)
+    return ((1 - frac)[:, None] * eye[lo] + frac[:, None] * eye[hi]).astype(np.float32)
+
+
+def _align_corners_matrix(n_in: int, n_out: int) -> np.ndarray:
     """[n_out, n_in] linear-interpolation weights with source = dst * (in - 1) / (out - 1)."""
     if n_out == 1:
-        src = jnp.zeros((1,))
+        src = np.zeros((1,), np.float32)
     else:
-        src = jnp.arange(n_out, dtype=jnp.float32) * ((n_in - 1) / (n_out - 1))
-    lo = jnp.clip(jnp.floor(src), 0, max(n_in - 2, 0)).astype(jnp.int32)
-    frac = src - lo
-    eye = jnp.eye(n_in, dtype=jnp.float32)
-    hi = jnp.minimum(lo + 1, n_in - 1)
-    return (1 - frac)[:, None] * eye[lo] + frac[:, None] * eye[hi]
+        src = np.arange(n_out, dtype=np.float32) * np.float32((n_in - 1) / (n_out - 1))
+    return _interpolation_matrix(src, n_in, max(n_in - 2, 0))
 
 
 def resize_align_corners(x, size: tuple[int, int]):
@@ -204,16 +215,11 @@ def resize_align_corners(x, size: tuple[int, int]):
     return jnp.einsum("oh,bhwc,pw->bopc", my, x, mx)
 
 
-def _half_pixel_matrix(n_in: int, n_out: int):
+def _half_pixel_matrix(n_in: int, n_out: int) -> np.ndarray:
     """[n_out, n_in] weights of PyTorch's bilinear resize with align_corners=False and no
     anti-aliasing: source = (dst + 0.5) * in / out - 0.5, clamped at 0, edge-replicated."""
-    src = (jnp.arange(n_out, dtype=jnp.float32) + 0.5) * (n_in / n_out) - 0.5
-    src = jnp.maximum(src, 0.0)
-    lo = jnp.minimum(jnp.floor(src), n_in - 1).astype(jnp.int32)
-    frac = src - lo
-    hi = jnp.minimum(lo + 1, n_in - 1)
-    eye = jnp.eye(n_in, dtype=jnp.float32)
-    return (1 - frac)[:, None] * eye[lo] + frac[:, None] * eye[hi]
+    src = (np.arange(n_out, dtype=np.float32) + np.float32(0.5)) * np.float32(n_in / n_out) - np.float32(0.5)
+    return _interpolation_matrix(np.maximum(src, np.float32(0.0)), n_in, n_in - 1)
 
 
 def resize_bilinear(x, size: tuple[int, int], align_corners: bool = False):

@@ -156,7 +156,8 @@ def crop_examples(batch: dict, corners: np.ndarray, crop) -> dict:
     """Each example's `crop` (h, w) window at its corner; every key is [B, H, W, ...]. A crop
     keeps the pixels' scale and their calibration (the DRN sees no K), unlike a resize."""
     h, w = crop
-    return {k: np.stack([x[i, r:r + h, c:c + w] for i, (r, c) in enumerate(corners)]) for k, x in batch.items()}
+    return {k: np.stack([x[i, r:r + h, c:c + w] for i, (r, c) in enumerate(corners)])
+            for k, x in batch.items()}
 
 
 def flip_horizontally(batch: dict, flips: np.ndarray) -> dict:

@@ -58,7 +58,9 @@ def train_normal_net(images: np.ndarray, targets: np.ndarray, steps: int = 300, 
     model = model or NormalNet()
     schedule = optax.cosine_decay_schedule(learning_rate, steps)
     optimizer = optax.adam(schedule)
-    variables = model.init(jax.random.key(seed), jnp.zeros((batch_size,) + images.shape[1:], jnp.float32))
+    # Jitted: run eagerly, init would compile each of its ops on its own.
+    x = jnp.zeros((batch_size,) + images.shape[1:], jnp.float32)
+    variables = jax.jit(model.init)(jax.random.key(seed), x)
     state = create_train_state(variables, optimizer)
     step = make_train_step(normal_loss_fn(model), optimizer)
     rng = np.random.default_rng(seed)

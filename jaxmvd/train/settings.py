@@ -51,7 +51,8 @@ class JointSettings:
     drn_learning_rate: float = 5e-5  # Adam, cosine decay from this
     flow_weight: float = 1.0  # weight of l_o beside the DRN loss
     # RAFT iterations in the joint step; 0: flow.eval_iters, the flows the DRN was trained on and
-    # is evaluated with (a first run at 6 against the DRN's 12 made both worse; see the README).
+    # is evaluated with (a first run at 6 against the DRN's 12 made both worse;
+    # docs/results/raft_and_joint.md).
     iters: int = 0
     evaluate_before: bool = True  # also evaluate the stages before joint fine-tuning (eval_before_joint.*)
 
