@@ -16,7 +16,8 @@ Each setting runs in its own process (XLA reads XLA_FLAGS once), alternated `--r
    Per parameter leaf: max |g32 - g64| / max |g64| (leaves with max |g64| < 1e-5 left out: the
    conv biases that a BatchNorm follows have a zero gradient up to round-off), and the leaf
    on which tests/test_train_core.py's pmap check failed without exact math (resnet_depth bn1 bias).
-docs/benchmarks.md ("Float32 accuracy", "The DRN training step") has the figures and why jaxmvd keeps XLA's defaults.
+docs/benchmarks.md ("Float32 accuracy", "The DRN training step") has the figures and why jaxmvd
+keeps XLA's defaults.
 """
 
 from __future__ import annotations
