@@ -25,10 +25,10 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), "jaxmvd_test_jit_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
-import functools  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -38,8 +38,20 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 def jit_init(model, key, *args, **kwargs):
     """`model.init(key, *args, **kwargs)`, jitted: run eagerly, init compiles each of its
-    hundreds of ops on its own (the tiny DRN: ~50 s eagerly here)."""
-    return jax.jit(functools.partial(model.init, **kwargs))(key, *args)
+    hundreds of ops on its own (the tiny DRN: ~50 s eagerly here).
+
+    A DRN or RAFT is initialised on one canonical input instead (zeros of batch 1 at 64x64; the
+    DRN with K = 1): their variables depend on neither the input's size nor K
+    (tests/test_drn.py and test_raft.py check), and compiling an init costs ~8 s whatever the
+    input, so one compile per network configuration serves the whole suite through the
+    persistent compilation cache."""
+    from jaxmvd.models import DRN, RAFT, init_variables
+
+    if isinstance(model, (DRN, RAFT)):
+        args = tuple(jnp.zeros((1, 64, 64) + a.shape[3:], a.dtype) for a in args)
+        if isinstance(model, DRN):
+            model = model.clone(iterations=1)
+    return init_variables(model, key, *args, **kwargs)
 
 
 def shared_sequence(name: str) -> Path:

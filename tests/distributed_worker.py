@@ -27,7 +27,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from jaxmvd.models import DRN  # noqa: E402
+from jaxmvd.models import DRN, init_variables  # noqa: E402
 from jaxmvd.train import drn_loss_fn  # noqa: E402
 from jaxmvd.train.data import DRNBatches  # noqa: E402
 from jaxmvd.train.loop import fit  # noqa: E402
@@ -47,8 +47,8 @@ def examples(n=8, size=(64, 64)):
 
 data = examples()
 model = DRN(irm="surrogate", iterations=1, config="tiny")
-variables = jax.jit(model.init)(jax.random.key(0),
-                                *(data[k][:1] for k in ("image", "normals", "tri_depth", "confidence")))
+variables = init_variables(model, jax.random.key(0),
+                           *(data[k][:1] for k in ("image", "normals", "tri_depth", "confidence")))
 batches = DRNBatches(data, 4, seed=0, flip=True, process_index=jax.process_index(),
                      process_count=jax.process_count())
 workdir = Path(out).with_suffix("") / f"process{process_id}"

@@ -200,12 +200,24 @@ def test_grad_inner_gradient_equals_finite_differences():
             np.testing.assert_allclose(np.sum(g * v), fd, rtol=1e-6)
 
 
+@pytest.mark.parametrize("settings", [dict(irm="surrogate", iterations=3),
+                                      dict(irm="grad", iterations=2, depth_scale="median_global",
+                                           global_log_scale=True)])
+def test_variables_depend_on_neither_the_input_size_nor_k(settings):
+    """What conftest.jit_init relies on: its canonical init (batch 1, 64x64, K = 1) gives the
+    variables an init on the real inputs would."""
+    model = DRN(config="tiny", **settings)
+    args = _inputs(2, (96, 128))
+    direct = jax.jit(model.init)(jax.random.key(3), *args)
+    jax.tree.map(np.testing.assert_array_equal, direct, jit_init(model, jax.random.key(3), *args))
+
+
 def test_solver_lowers_the_cost():
     model = DRN(irm="solver", iterations=3, config="tiny")
     args = _inputs(2, (64, 64))
     # JAX's default generator (the suite's is RBG, tests/conftest.py): the 10 % margin below was
     # set on this initialisation; another one lowers C by 9-11 % a step.
-    variables = jax.jit(model.init)(jax.random.key(0, impl="threefry2x32"), *args)
+    variables = jit_init(model, jax.random.key(0, impl="threefry2x32"), *args)
     costs = np.asarray(jax.jit(model.apply)(variables, *args)["irm_cost"])  # [K, B, (before, after)]
     assert np.all(np.isfinite(costs))
     assert np.all(costs[..., 1] < 0.9 * costs[..., 0]), costs
@@ -256,7 +268,7 @@ def test_median_depth_scale_makes_the_network_scale_equivariant(relative):
     image, normals, depth, conf = _inputs(2, (64, 64))
     model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median",
                 relative_log_scale=relative)
-    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf)
+    variables = jit_init(model, jax.random.key(0), image, normals, depth, conf)
     apply = jax.jit(model.apply)
     c = 3.7
     # The residual is in metres, the sqrt Hessian dimensionless.
@@ -301,7 +313,7 @@ def test_median_global_depth_scale_learns_one_scale_per_keyframe():
     gradient. Finite without any triangulated pixel too."""
     image, normals, depth, conf = _inputs(2, (64, 64))
     model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median_global")
-    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf)
+    variables = jit_init(model, jax.random.key(0), image, normals, depth, conf)
     apply = jax.jit(model.apply)
     base = apply(variables, image, normals, depth, conf)
     median = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median")
@@ -343,7 +355,7 @@ def test_global_log_scale_offsets_every_pixel_of_a_keyframe():
     image, normals, depth, conf = _inputs(2, (64, 64))
     model = DRN(irm="surrogate", iterations=1, config="tiny", depth_scale="median_global",
                 global_log_scale=True)
-    variables = jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf)
+    variables = jit_init(model, jax.random.key(0), image, normals, depth, conf)
     apply = jax.jit(model.apply)
     base = apply(variables, image, normals, depth, conf)
     head = variables["params"]["global_scale"]
@@ -460,7 +472,7 @@ def test_keyframe_scale_loss_supervises_the_median_global_correction():
         make_drn_train_step(DRN(irm="surrogate", iterations=1, config="tiny"), drn_optimizer(),
                             scale_weight=1.0)
     optimizer = drn_optimizer(3e-3)
-    state = create_train_state(jax.jit(model.init)(jax.random.key(0), image, normals, depth, conf), optimizer)
+    state = create_train_state(jit_init(model, jax.random.key(0), image, normals, depth, conf), optimizer)
     step = make_drn_train_step(model, optimizer, scale_weight=1.0)
     first = None
     for _ in range(10):

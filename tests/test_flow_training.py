@@ -78,10 +78,9 @@ def test_joint_loss_reaches_raft_through_the_triangulation():
     raft, drn = RAFT("small"), DRN(irm="surrogate", iterations=1, config="tiny")
     im = batch["images"][:, 0]
     h, w = im.shape[1:3]
-    # Jitted: run eagerly, init compiles each of its hundreds of ops on its own.
-    raft_vars = jax.jit(lambda key: raft.init(key, im, im, iters=1))(jax.random.key(0))
-    drn_vars = jax.jit(drn.init)(jax.random.key(1), im / 255.0, jnp.zeros((1, h, w, 3)),
-                                 jnp.ones((1, h, w, 1)), jnp.ones((1, h, w, 2)))
+    raft_vars = jit_init(raft, jax.random.key(0), im, im, iters=1)
+    drn_vars = jit_init(drn, jax.random.key(1), im / 255.0, jnp.zeros((1, h, w, 3)),
+                        jnp.ones((1, h, w, 1)), jnp.ones((1, h, w, 2)))
     v = joint_variables(raft_vars, drn_vars)
     loss_fn = joint_loss_fn(raft, drn, iters=2, flow_weight=0.0)
     grad_fn = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))  # eager, the backward pass takes minutes

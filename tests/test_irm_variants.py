@@ -43,7 +43,7 @@ def test_registry_has_one_step_class_per_variant():
 def test_batch_of_two_equals_two_batches_of_one(irm):
     model = _model(irm)
     args, gt = _inputs(2)
-    variables = jax.jit(model.init)(jax.random.key(0), *(a[:1] for a in args))
+    variables = jit_init(model, jax.random.key(0), *(a[:1] for a in args))
     apply = jax.jit(model.apply)
     both = apply(variables, *args)
     singles = [apply(variables, *(a[i:i + 1] for a in args)) for i in range(2)]

@@ -177,3 +177,11 @@ def test_flip_tta_runs_three_passes():
     tta = jax.jit(functools.partial(raft_lib.flip_tta_flow, model, iters=2))(variables, im1, im2)
     assert tta.shape == plain.shape and bool(jnp.isfinite(tta).all())
     assert not np.allclose(tta, plain)
+
+
+def test_variables_depend_on_neither_the_input_size_nor_iters():
+    """What conftest.jit_init relies on for RAFT (it initialises on batch 1 at 64x64)."""
+    model = RAFT("small")
+    x = jnp.asarray(np.random.default_rng(0).uniform(0, 255, (2, 96, 128, 3)), jnp.float32)
+    direct = jax.jit(lambda key: model.init(key, x, x, iters=2))(jax.random.key(3))
+    jax.tree.map(np.testing.assert_array_equal, direct, jit_init(model, jax.random.key(3), x, x, iters=1))

@@ -16,6 +16,7 @@ from experiments.configs import default
 
 def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
+    c.data.train_crop = ()  # whole keyframes, as its numbers were measured
     c.name = "compare_irm"
     c.data.size = (64, 96)
     c.model.width = "tiny"

@@ -21,6 +21,7 @@ from experiments.configs import default
 
 def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
+    c.data.train_crop = ()  # whole keyframes, as its numbers were measured
     c.name = "raft_cpu"
     c.data.flow = "raft"
     c.flow.enabled = True

@@ -15,6 +15,7 @@ from experiments.configs import default
 
 def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
+    c.data.train_crop = ()  # whole 64x96 keyframes (smaller than the default crop)
     c.name = "smoke"
     c.data.train = "embedded:0:30:3"
     c.data.eval = "embedded:40:50:2"

@@ -26,7 +26,7 @@ from jaxmvd.checkpoint import Checkpointer
 from jaxmvd.evaluation.refined import evaluate_ranges
 from jaxmvd.inference.load import load_trained
 from jaxmvd.metrics import depth_metrics
-from jaxmvd.models import DRN
+from jaxmvd.models import DRN, init_variables
 from jaxmvd.pipeline import make_refiner
 from jaxmvd.train.core import create_train_state, make_train_step
 from jaxmvd.train.data import DRNBatches, training_examples
@@ -270,8 +270,8 @@ def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, re
     kwargs = {"solver_adjoint": m.get("solver_adjoint", "recursive")}
     model = DRN(irm=m["irm"], iterations=max(k, 1), config=width, remat=remat, **kwargs)
     x = {key: jnp.asarray(batch[key]) for key in ("image", "normals", "tri_depth", "confidence", "gt_depth")}
-    variables = jax.jit(model.init)(jax.random.key(0), x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
-                                    x["confidence"][:1])
+    variables = init_variables(model, jax.random.key(0), x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
+                               x["confidence"][:1])
     optimizer = drn_optimizer(1e-4)
     step = make_train_step(drn_loss_fn(model, "laplace", "relative"), optimizer, loss_reduction="sum",
                            donate=False)

@@ -33,6 +33,7 @@ import optax
 from jaxmvd.checkpoint import drn_model, joint_variables, portable_path, split_variables
 from jaxmvd.evaluation.refined import evaluate_ranges, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
+from jaxmvd.models import init_variables
 from jaxmvd.pipeline import choose_baseline, make_refiner
 from jaxmvd.train.data import Batches, DRNBatches, training_examples
 from jaxmvd.train.drn import drn_loss_fn
@@ -128,9 +129,8 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
             "baseline": baseline}
     model = drn_model(meta, evaluation=False)
     x = {k: jnp.asarray(train[k][:1]) for k in ("image", "normals", "tri_depth", "confidence")}
-    # Jitted: run eagerly, init would compile each of its hundreds of ops on its own.
-    variables = jax.jit(model.init)(jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
-                                    x["confidence"])
+    variables = init_variables(model, jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
+                               x["confidence"])
     groups = train["range"] if d.balance == "range" else None
     batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count(),
                          groups, d.train_crop or None)

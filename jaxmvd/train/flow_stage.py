@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 from jaxmvd.data import SyntheticSequence, build_sample
 from jaxmvd.data.catalog import open_named
 from jaxmvd.data.keyframes import FrameRange, select_keyframes
-from jaxmvd.models import RAFT
+from jaxmvd.models import RAFT, init_variables
 from jaxmvd.models.raft import load_orbax_variables
 from jaxmvd.pipeline import RaftFlow, gt_flows
 from jaxmvd.pipeline.keyframe import keyframe_samples
@@ -73,7 +73,7 @@ def train_flow(workdir: Path, f: FlowSettings, train_ranges: tuple[FrameRange, .
         variables = load_orbax_variables(f.init, f.variant)
     else:
         x = jnp.zeros((1, h, w, 3), jnp.float32)
-        variables = jax.jit(lambda key: model.init(key, x, x, iters=1))(jax.random.key(seed))
+        variables = init_variables(model, jax.random.key(seed), x, x, iters=1)
     progress = loop.progress and jax.process_index() == 0
     phases = []
     if f.synthetic_steps:

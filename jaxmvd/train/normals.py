@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 from jaxmvd.data.catalog import open_named
 from jaxmvd.data.sample import prepare_frame
 from jaxmvd.geometry import normals_from_depth
+from jaxmvd.models import init_variables
 from jaxmvd.models.normal_net import NormalNet, angular_error_deg, normal_loss
 from jaxmvd.train.core import check_finite, create_train_state, make_train_step, variables_of
 from jaxmvd.train.data import Batches
@@ -115,8 +116,7 @@ def train_normal_stage(workdir: Path, n: NormalSettings, ranges, size, loop: Loo
         raise ValueError(f"the normal net needs a size divisible by 16, got {h}x{w}")
     examples = normal_examples(ranges, size, progress)
     model = NormalNet()
-    init = jax.jit(lambda key: model.init(key, jnp.zeros((1, h, w, 3), jnp.float32)))
-    variables = init(jax.random.key(seed))
+    variables = init_variables(model, jax.random.key(seed), jnp.zeros((1, h, w, 3), jnp.float32))
     batches = Batches(examples, n.batch_size, seed, True, jax.process_index(), jax.process_count())
     optimizer = optax.adam(optax.cosine_decay_schedule(n.learning_rate, max(n.steps, 1)))
     settings = loop.for_stage(n.steps)

@@ -1,0 +1,17 @@
+"""Initialising a network's variables."""
+
+import functools
+
+import jax
+
+# An init runs once, so XLA's optimisation passes buy nothing there; compiling without them
+# takes about half the time (the small DRN: ~17 s against ~34 s on a 2-core CPU) and gives the
+# same values to float32 round-off.
+_UNOPTIMISED = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def init_variables(model, key: jax.Array, *args, **kwargs) -> dict:
+    """`model.init(key, *args, **kwargs)`, jitted (eagerly, each of its hundreds of ops would
+    compile on its own) and compiled without XLA's optimisation passes."""
+    init = jax.jit(functools.partial(model.init, **kwargs))
+    return init.lower(key, *args).compile(_UNOPTIMISED)(key, *args)
