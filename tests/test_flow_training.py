@@ -64,6 +64,7 @@ def test_train_step_lowers_loss(loss):
     assert int(state.step) == 6
 
 
+@pytest.mark.slow  # RAFT and the DRN compiled together, forward and backward: ~90 s here
 def test_joint_loss_reaches_raft_through_the_triangulation():
     """With l_o off, the DRN loss alone gives RAFT a finite, non-zero gradient (through the
     triangulated depth and its confidences), also when one view has zero parallax."""

@@ -83,6 +83,7 @@ def test_drn_pmap_step_equals_single_device_step():
     assert not np.allclose(jax.tree.leaves(p.batch_stats)[0], first)
 
 
+@pytest.mark.slow  # RAFT's train step compiled twice (one device, pmap): ~80 s here
 def test_raft_pmap_step_equals_single_device_step():
     model = RAFT("small")
     rng = np.random.default_rng(1)
