@@ -37,21 +37,62 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def jit_init(model, key, *args, **kwargs):
-    """`model.init(key, *args, **kwargs)`, jitted: run eagerly, init compiles each of its
-    hundreds of ops on its own (the tiny DRN: ~50 s eagerly here).
+    """`model.init(key, *args, **kwargs)`, jitted (eagerly, init compiles each of its hundreds of
+    ops on its own) and remembered for the rest of the test run.
 
-    A DRN or RAFT is initialised on one canonical input instead (zeros of batch 1 at 64x64; the
-    DRN with K = 1): their variables depend on neither the input's size nor K
-    (tests/test_drn.py and test_raft.py check), and compiling an init costs ~8 s whatever the
-    input, so one compile per network configuration serves the whole suite through the
-    persistent compilation cache."""
+    Compiling an init costs ~8 s whatever the input (its random initialisers, not the network),
+    and many tests initialise the same network: the variables are kept in a folder shared by the
+    xdist workers for this run only (`pytest_configure`), keyed by the module's fields, the
+    inputs' shapes and the key. A DRN or RAFT is initialised on one canonical input (zeros of
+    batch 1 at 64x64; the DRN with K = 1): their variables depend on neither the input's size nor
+    K (tests/test_drn.py and test_raft.py check), so more tests share one init."""
+    import hashlib
+    import pickle
+
+    import numpy as np
+
     from jaxmvd.models import DRN, RAFT, init_variables
 
     if isinstance(model, (DRN, RAFT)):
         args = tuple(jnp.zeros((1, 64, 64) + a.shape[3:], a.dtype) for a in args)
         if isinstance(model, DRN):
             model = model.clone(iterations=1)
-    return init_variables(model, key, *args, **kwargs)
+    key_data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    shapes = [(np.shape(a), str(np.result_type(a))) for a in jax.tree.leaves(args)]
+    spec = repr((repr(model), str(jax.tree.structure(args)), shapes, sorted(kwargs.items()),
+                 str(key.dtype), np.asarray(key_data).tolist()))
+    store = os.environ.get(_INIT_STORE)
+    path = Path(store) / (hashlib.sha256(spec.encode()).hexdigest() + ".pkl") if store else None
+    if path is not None and path.is_file():
+        with open(path, "rb") as f:
+            return jax.tree.map(jnp.asarray, pickle.load(f))
+    variables = init_variables(model, key, *args, **kwargs)
+    if path is not None:
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(jax.tree.map(np.asarray, variables), f)
+        os.replace(tmp, path)  # atomic: a worker reading it never sees half a file
+    return variables
+
+
+_INIT_STORE = "JAXMVD_TEST_INIT_STORE"
+
+
+def pytest_configure(config):
+    """One folder of remembered inits (jit_init) per test run, made by the controlling process
+    before the xdist workers start (they inherit its environment), removed at the end."""
+    if not hasattr(config, "workerinput") and _INIT_STORE not in os.environ:
+        os.environ[_INIT_STORE] = tempfile.mkdtemp(prefix="jaxmvd_test_inits_")
+        config._jaxmvd_init_store = os.environ[_INIT_STORE]
+
+
+def pytest_unconfigure(config):
+    import shutil
+
+    store = getattr(config, "_jaxmvd_init_store", None)
+    if store:
+        shutil.rmtree(store, ignore_errors=True)
+        os.environ.pop(_INIT_STORE, None)
 
 
 def shared_sequence(name: str) -> Path:

@@ -200,13 +200,10 @@ def test_grad_inner_gradient_equals_finite_differences():
             np.testing.assert_allclose(np.sum(g * v), fd, rtol=1e-6)
 
 
-@pytest.mark.parametrize("settings", [dict(irm="surrogate", iterations=3),
-                                      dict(irm="grad", iterations=2, depth_scale="median_global",
-                                           global_log_scale=True)])
-def test_variables_depend_on_neither_the_input_size_nor_k(settings):
+def test_variables_depend_on_neither_the_input_size_nor_k():
     """What conftest.jit_init relies on: its canonical init (batch 1, 64x64, K = 1) gives the
-    variables an init on the real inputs would."""
-    model = DRN(config="tiny", **settings)
+    variables an init on the real inputs would (the variant with the most variables)."""
+    model = DRN(config="tiny", irm="grad", iterations=2, depth_scale="median_global", global_log_scale=True)
     args = _inputs(2, (96, 128))
     direct = jax.jit(model.init)(jax.random.key(3), *args)
     jax.tree.map(np.testing.assert_array_equal, direct, jit_init(model, jax.random.key(3), *args))

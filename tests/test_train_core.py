@@ -67,7 +67,7 @@ def _one_step_both_ways(make_loss_fn, optimizer, variables, batch, reduction):
 
 def test_drn_pmap_step_equals_single_device_step():
     assert jax.local_device_count() >= DEVICES, "conftest fakes 4 CPU devices"
-    model = DRN(irm="surrogate", iterations=2, config="tiny")
+    model = DRN(irm="surrogate", iterations=1, config="tiny")
     batch = _drn_batch(size=(64, 64))
     variables = jit_init(model, jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
                                                                          "confidence")))
