@@ -32,8 +32,8 @@ def get_config() -> config_dict.ConfigDict:
         # keyframe once per offset set; (): `offsets` alone.
         train_offsets=(),
         # DRN training only: random (h, w) crops of the training keyframes; (): whole keyframes.
-        # 128x160 crops of the 240x320 keyframes make a step ~3.7x cheaper, so the run affords
-        # 1,000 steps in less time than 600 whole-keyframe steps took, and refines better.
+        # 128x160 crops of the 240x320 keyframes make a step ~2.5x cheaper, so the run affords
+        # 700 steps in less time than 600 whole-keyframe steps took.
         train_crop=(128, 160),
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
@@ -45,7 +45,7 @@ def get_config() -> config_dict.ConfigDict:
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
                                           depth_scale="none", global_log_scale=False))
-    c.optim = config_dict.ConfigDict(dict(steps=1000, batch_size=4, learning_rate=5e-4, schedule="cosine",
+    c.optim = config_dict.ConfigDict(dict(steps=700, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative", scale_loss_weight=0.0))
     c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0,
