@@ -9,6 +9,8 @@ metric names of `depth_metrics` plus ause, train_step_s, peak_mib, inference_s; 
 seeds, with "spread" = their standard deviation) and the plots compare_irm_*.png. Every run
 lives in WORKDIR/runs/VARIANT_K*_seed*; re-running skips finished runs and resumes a killed one.
 A config without a `compare` section (e.g. smoke) compares every variant at its K with 1 seed.
+The smoke comparison took 13.5 min on this project's 2-core CPU (about 7.5 with --nocosts):
+each of its six variants compiles its own train step, evaluation and cost measurement.
 The comparison itself is `jaxmvd.studies.irm_comparison.run_comparison`.
 """
 

@@ -58,7 +58,8 @@ def jit_init(model, key, *args, **kwargs):
         if isinstance(model, DRN):
             model = model.clone(iterations=1)
     key_data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-    shapes = [(np.shape(a), str(np.result_type(a))) for a in jax.tree.leaves(args)]
+    leaves = jax.tree.leaves(args)
+    shapes = [(np.shape(a), str(getattr(a, "dtype", None) or np.result_type(a))) for a in leaves]
     spec = repr((repr(model), str(jax.tree.structure(args)), shapes, sorted(kwargs.items()),
                  str(key.dtype), np.asarray(key_data).tolist()))
     store = os.environ.get(_INIT_STORE)
