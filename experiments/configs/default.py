@@ -5,11 +5,11 @@
 Trains the `small` DRN (2.55 M parameters, surrogate IRM, K = 3 in training and evaluation) on
 embedded frames 0-139 (keyframes 2-137, 4 views at offsets -2, -1, 1, 2), then evaluates on
 the held-out frames 150-199 (keyframes 152-197, views from the same range: no frame is shared
-with training). Flow: OpenCV DIS (no pretrained RAFT exists here; see the README).
+with training). Flow: OpenCV DIS (no pretrained RAFT exists here; see docs/training.md).
 Normals: of the triangulated depth. Loss: the Laplace NLL on the relative error (see
 `jaxmvd.losses.refinement_loss`; the reference's absolute error is `--config.optim.loss_error=absolute`).
 
-Hardware: this project's 2-core CPU. Time and what it reaches: see the README ("Training").
+Hardware: this project's 2-core CPU. Time and what it reaches: docs/results/default_run.md.
 """
 
 from ml_collections import config_dict
@@ -32,8 +32,8 @@ def get_config() -> config_dict.ConfigDict:
         # keyframe once per offset set; (): `offsets` alone.
         train_offsets=(),
         # DRN training only: random (h, w) crops of the training keyframes; (): whole keyframes.
-        # 128x160 crops of the 240x320 keyframes make a step ~2.5x cheaper, so the run affords
-        # 700 steps in less time than 600 whole-keyframe steps took.
+        # 128x160 crops of the 240x320 keyframes make a step about a third as costly (benchmarks/
+        # drn.py at batch 4: 0.47 s against 1.73 s), so 700 steps fit the main job's 15 minutes.
         train_crop=(128, 160),
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
