@@ -9,8 +9,9 @@ metric names of `depth_metrics` plus ause, train_step_s, peak_mib, inference_s; 
 seeds, with "spread" = their standard deviation) and the plots compare_irm_*.png. Every run
 lives in WORKDIR/runs/VARIANT_K*_seed*; re-running skips finished runs and resumes a killed one.
 A config without a `compare` section (e.g. smoke) compares every variant at its K with 1 seed.
-The smoke comparison took 13.5 min on this project's 2-core CPU (about 7.5 with --nocosts):
-each of its six variants compiles its own train step, evaluation and cost measurement.
+Runs go `compare.jobs` at a time in their own processes (default 2 on a CPU host: most of a
+small run is single-threaded XLA compiling). The smoke comparison skips the costs (--costs adds
+them): each of its six variants compiles its own train step and evaluation.
 The comparison itself is `jaxmvd.studies.irm_comparison.run_comparison`.
 """
 
@@ -46,6 +47,7 @@ if __name__ == "__main__":
     _CONFIG = config_flags.DEFINE_config_file("config", str(CONFIGS / "compare_irm.py"),
                                               "config name or file")
     _WORKDIR = flags.DEFINE_string("workdir", None, "work directory (default runs/NAME_compare_irm)")
-    _COSTS = flags.DEFINE_bool("costs", True, "measure train-step time, memory and inference time")
+    _COSTS = flags.DEFINE_bool("costs", None, "measure train-step time, memory and inference time "
+                               "(default: yes, except for a config without a compare section, e.g. smoke)")
     sys.argv = _resolve_config_argument(sys.argv)
     app.run(main)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -48,31 +49,45 @@ def compare_section(config: dict) -> dict:
     compare = config.pop("compare", None)
     if compare is None:
         k = config["model"]["iterations"]
+        # costs=False: a smoke comparison checks the machinery; measuring step time and memory
+        # compiles every variant's train step once more (about 4 of its minutes on 2 CPU cores).
         compare = dict(variants=VARIANTS, ks=(k,), extra_ks={}, seeds=(config.get("seed", 0),),
-                       timing_ks=(k,), remat=(False,), timing_repeats=1, gradient_batches=2)
+                       timing_ks=(k,), remat=(False,), timing_repeats=1, gradient_batches=2, costs=False)
+    compare.setdefault("costs", True)
+    compare.setdefault("jobs", default_jobs())
     return compare
 
 
-def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool = True) -> Path:
+def default_jobs() -> int:
+    """Runs trained side by side: 2 on a CPU host with 2+ cores (most of a small run is XLA
+    compiling, one core each), 1 on an accelerator (one device, and its memory, per process)."""
+    return 2 if jax.default_backend() == "cpu" and (os.cpu_count() or 1) >= 2 else 1
+
+
+def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool | None = None) -> Path:
     """Train and evaluate every (variant, K, seed) of `compare` on `config`'s data, measure costs
-    and gradients, and write WORKDIR/compare_irm.md, compare_irm.json and the plots. Finished
+    (`with_costs`, default compare["costs"]) and gradients, and write WORKDIR/compare_irm.md,
+    compare_irm.json and the plots. Runs and gradient pairs go `compare["jobs"]` at a time, each
+    in its own process; costs are measured one at a time in this one (they are timings). Finished
     runs, costs and gradients are cached in WORKDIR: a re-run does only what is missing."""
     workdir = Path(workdir)
     t_start = time.perf_counter()
+    with_costs = compare.get("costs", True) if with_costs is None else with_costs
+    jobs = int(compare.get("jobs", 1))
     pairs = runs_of(compare)
-    print(f"{len(pairs)} (variant, K) pairs x {len(compare['seeds'])} seed(s) -> {workdir}", flush=True)
-    runs = []
-    for seed in compare["seeds"]:
-        for variant, k in pairs:
-            runs.append(train_and_evaluate(workdir, config, variant, k, seed,
-                                           checkpoints=compare.get("checkpoint_curve", False)))
-    table = aggregate(runs)
-
-    # Costs and gradients on training batches of the same data.
+    print(f"{len(pairs)} (variant, K) pairs x {len(compare['seeds'])} seed(s) -> {workdir}, "
+          f"{jobs} at a time", flush=True)
+    # The training data first, here: the runs then read the same cache.
     settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
     examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
     batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
     width = config["model"]["width"]
+    checkpoints = compare.get("checkpoint_curve", False)
+    tasks = [(train_and_evaluate, (workdir, config, variant, k, seed), {"checkpoints": checkpoints})
+             for seed in compare["seeds"] for variant, k in pairs]
+    runs = _run_all(tasks, jobs)
+    table = aggregate(runs)
+
     # Costs and gradients are cached in WORKDIR like the runs: a re-run measures only what is missing.
     costs_file, gradients_file = workdir / "costs.json", workdir / "gradients.json"
     cached = json.loads(costs_file.read_text()) if costs_file.is_file() else {}
@@ -86,7 +101,11 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
                 if key in cached:
                     c = {m: cached[key][m] for m in COST_METRICS}
                 else:
-                    c = measure_costs(variant, k, batches(0), width, remat, compare["timing_repeats"])
+                    # The trained run's variables (no init to compile; they do not depend on K).
+                    trained = _trained_run(workdir, compare, variant)
+                    variables = load_trained(trained)[1] if trained is not None else None
+                    c = measure_costs(variant, k, batches(0), width, remat, compare["timing_repeats"],
+                                      variables=variables)
                     print(f"cost {variant} K={k} remat={remat}: {c}", flush=True)
                 costs[key] = {"variant": variant, "K": k, "remat": remat, **c}
                 costs_file.write_text(json.dumps({**cached, **costs}, indent=2) + "\n")
@@ -95,12 +114,12 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
                     entry.update(c)
     gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
     if not gradients:
-        grad_batches = [batches(i) for i in range(compare["gradient_batches"])]
         k0 = compare["ks"][0]
-        for a, b in (("grad", "grad_fo"), ("solver", "solver_implicit")):
-            if a in compare["variants"] and b in compare["variants"]:
-                _, variables, _, _ = load_trained(workdir / "runs" / f"{a}_K{k0}_seed{compare['seeds'][0]}")
-                gradients.append(gradient_agreement(variables, a, b, k0, width, grad_batches))
+        seed, n = compare["seeds"][0], compare["gradient_batches"]
+        tasks = [(_gradient_pair, (workdir, config, a, b, k0, seed, n), {})
+                 for a, b in (("grad", "grad_fo"), ("solver", "solver_implicit"))
+                 if a in compare["variants"] and b in compare["variants"]]
+        gradients = _run_all(tasks, jobs)
         gradients_file.write_text(json.dumps(gradients, indent=2, default=float) + "\n")
     elapsed = time.perf_counter() - t_start
     header = (f"IRM variants: {width} DRN at {config['data']['size'][0]}x{config['data']['size'][1]}, "
@@ -116,6 +135,38 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     print(report)
     print(f"wrote {workdir}/compare_irm.md, compare_irm.json and {len(figures)} plots")
     return workdir / "compare_irm.json"
+
+
+def _run_all(tasks: list, jobs: int) -> list:
+    """[fn(*args, **kwargs) for fn, args, kwargs in tasks], `jobs` at a time in fresh processes
+    (spawned: JAX does not survive a fork), in the order given."""
+    if jobs <= 1 or len(tasks) <= 1:
+        return [fn(*args, **kwargs) for fn, args, kwargs in tasks]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(fn, *args, **kwargs) for fn, args, kwargs in tasks]
+        return [f.result() for f in futures]
+
+
+def _trained_run(workdir: Path, compare: dict, variant: str) -> Path | None:
+    """A finished run of `variant` (any K, the first seed), or None."""
+    for v, k in runs_of(compare):
+        run_dir = Path(workdir) / "runs" / f"{v}_K{k}_seed{compare['seeds'][0]}"
+        if v == variant and (run_dir / "compare.json").is_file():
+            return run_dir
+    return None
+
+
+def _gradient_pair(workdir: Path, config: dict, a: str, b: str, k: int, seed: int, num_batches: int) -> dict:
+    """`gradient_agreement` of variants a and b at a's trained parameters (run a_K{k}_seed{seed})."""
+    settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
+    examples = training_examples(settings.data.train, settings.data, Path(workdir) / "cache", progress=False)
+    batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
+    _, variables, _, _ = load_trained(Path(workdir) / "runs" / f"{a}_K{k}_seed{seed}")
+    return gradient_agreement(variables, a, b, k, config["model"]["width"],
+                              [batches(i) for i in range(num_batches)])
 
 
 def model_settings(variant: str) -> dict:
@@ -263,15 +314,18 @@ def _timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, repeats: int = 3) -> dict:
+def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, repeats: int = 3,
+                  variables: dict | None = None) -> dict:
     """Median train-step time (global batch of `batch`), XLA's peak temporaries of that step
-    (MiB) and the median inference time of one keyframe, for a variant at K."""
+    (MiB) and the median inference time of one keyframe, for a variant at K, with `variables`
+    (default: freshly initialised; the values do not change the costs)."""
     m = model_settings(variant)
     kwargs = {"solver_adjoint": m.get("solver_adjoint", "recursive")}
     model = DRN(irm=m["irm"], iterations=max(k, 1), config=width, remat=remat, **kwargs)
     x = {key: jnp.asarray(batch[key]) for key in ("image", "normals", "tri_depth", "confidence", "gt_depth")}
-    variables = init_variables(model, jax.random.key(0), x["image"][:1], x["normals"][:1], x["tri_depth"][:1],
-                               x["confidence"][:1])
+    if variables is None:
+        variables = init_variables(model, jax.random.key(0), x["image"][:1], x["normals"][:1],
+                                   x["tri_depth"][:1], x["confidence"][:1])
     optimizer = drn_optimizer(1e-4)
     step = make_train_step(drn_loss_fn(model, "laplace", "relative"), optimizer, loss_reduction="sum",
                            donate=False)

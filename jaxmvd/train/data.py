@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -71,7 +72,11 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     arrays = {k: np.stack(v).astype(np.float32) for k, v in out.items()}
     if cache is not None and cached is None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cache, **{k: arrays[k] for k in ("tri_depth", "residual", "sqrt_hessian")})
+        # Written aside and renamed: processes that share a cache (compare_irm's jobs) never read half a file.
+        tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: arrays[k] for k in ("tri_depth", "residual", "sqrt_hessian")})
+        os.replace(tmp, cache)
     arrays["normals"] = np.asarray(_normals(normals, arrays, normal_network))
     arrays["confidence"] = np.stack([arrays.pop("residual"), arrays.pop("sqrt_hessian")], axis=-1)
     arrays["tri_depth"] = arrays["tri_depth"][..., None]
