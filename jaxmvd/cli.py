@@ -1,4 +1,4 @@
-"""The `jaxmvd` command: predict, evaluate, train, convert, check.
+"""The `jaxmvd` command: predict, evaluate, train, convert, check, synth, prepare.
 
     jaxmvd check SEQUENCE                                  # poses, intrinsics, depth scale
     jaxmvd predict SEQUENCE --checkpoint runs/default --out out/   # depth, uncertainty, PLY
@@ -6,6 +6,8 @@
     jaxmvd evaluate --checkpoint runs/default SEQUENCE     # = python experiments/evaluate.py
     jaxmvd train --config smoke --workdir runs/smoke       # = python experiments/train.py
     jaxmvd convert --raft raft-things.pth --out weights/raft      # PyTorch -> orbax
+    jaxmvd synth data/synth --scenes 20 --frames 40 --size 64 96   # a procedural many-scene dataset
+    jaxmvd prepare data/synth --split train --out cache/ --config smoke  # its training cache
 
 SEQUENCE is a folder in any supported layout (ScanNet, 7-Scenes, DeepVideoMVS, TUM RGB-D, COLMAP
 text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs, ...).
@@ -153,6 +155,66 @@ def _forward(module: str, argv: list[str], prog: str) -> int:
     return 0
 
 
+def cmd_synth(args) -> int:
+    from jaxmvd.data.synthetic import write_dataset
+
+    splits = write_dataset(args.dir, args.scenes, args.frames, tuple(args.size), args.seed,
+                           progress=not args.no_progress)
+    print(f"{args.dir}: {args.scenes} scenes of {args.frames} frames at {args.size[0]}x{args.size[1]} "
+          f"({', '.join(f'{k} {len(v)}' for k, v in splits.items())}); train on it with "
+          f"--config.data.train=dataset:{args.dir}:train")
+    return 0
+
+
+def _load_config(name_or_file: str) -> dict:
+    """A training config (experiments/configs NAME, or a file) as a dict."""
+    import importlib
+    import importlib.util
+
+    path = Path(name_or_file)
+    if path.is_file():
+        spec = importlib.util.spec_from_file_location("jaxmvd_config", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    else:
+        module = importlib.import_module(f"experiments.configs.{name_or_file}")
+    return module.get_config().to_dict()
+
+
+def cmd_prepare(args) -> int:
+    import os
+
+    from jaxmvd.train.prepare import prepare
+    from jaxmvd.train.settings import settings_from_dict
+
+    config = _load_config(args.config)
+    config["data"].update(train=f"dataset:{args.dataset}:{args.split or ''}:{args.stride}", eval="")
+    if args.size:
+        config["data"]["size"] = tuple(args.size)
+    if args.flow:
+        config["data"]["flow"] = args.flow
+    d = settings_from_dict(config).data
+    raft = None
+    if d.flow.startswith("raft"):
+        if args.raft_weights is None:
+            raise ValueError(f"--flow {d.flow} needs --raft-weights")
+        from jaxmvd.models import RAFT
+        from jaxmvd.models.raft import load_orbax_variables
+        from jaxmvd.pipeline.flow import RaftFlow
+
+        raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant),
+                        args.raft_iters)
+    env = os.environ
+    index = args.process_index if args.process_index is not None else int(env.get("JAX_PROCESS_ID", 0))
+    count = args.process_count if args.process_count is not None else int(env.get("JAX_NUM_PROCESSES", 1))
+    if not 0 <= index < count:
+        raise ValueError(f"process index {index} is not in [0, {count})")
+    summary = prepare(d.train, d, args.out, raft=raft, strict=args.strict, progress=not args.no_progress,
+                      process_index=index, process_count=count)
+    print(summary)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxmvd", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -207,6 +269,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="normal source recorded for the converted DRN (the reference used a learned net)")
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(func=cmd_convert)
+
+    p = sub.add_parser("synth", help="a procedural dataset of many scenes (ScanNet export layout)",
+                       description="Textured rooms with objects, smooth random trajectories, exact depth "
+                                   "and poses: DIR/sceneNNNN_00/{color,depth,pose,intrinsic} and "
+                                   "DIR/splits/{train,val,test}.txt. Re-running continues an interrupted "
+                                   "call.")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--scenes", type=int, required=True)
+    p.add_argument("--frames", type=int, required=True, help="frames per scene")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), default=(240, 320))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("prepare", help="a dataset's training cache (array_record shards), resumable",
+                       description="Keyframes, views, flow, triangulation and normals of every scene of a "
+                                   "split, written as array_record shards under OUT/KEY (KEY: a hash of "
+                                   "the settings). Data settings come from a training config, so that "
+                                   "the run finds the cache; a killed prepare continues where it stopped.")
+    p.add_argument("dataset", help="dataset root (one folder per scene, optional split lists)")
+    p.add_argument("--split", help="split (splits/SPLIT.txt or scannetv2_SPLIT.txt); default every scene")
+    p.add_argument("--stride", type=int, default=1, help="every STRIDE-th frame of a scene is a keyframe")
+    p.add_argument("--out", type=Path, required=True, help="cache folder")
+    p.add_argument("--config", default="default", help="training config (name or file) for the data settings")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="default: the config's")
+    p.add_argument("--flow", choices=("gt", "dis", "raft", "raft_flip"), help="default: the config's")
+    p.add_argument("--raft-weights", type=Path, help="RAFT weights (orbax) for --flow raft / raft_flip")
+    p.add_argument("--raft-variant", default="large", choices=("large", "small"))
+    p.add_argument("--raft-iters", type=int, default=12)
+    p.add_argument("--process-index", type=int, help="this process's share ($JAX_PROCESS_ID or 0)")
+    p.add_argument("--process-count", type=int, help="processes sharing the scenes ($JAX_NUM_PROCESSES or 1)")
+    p.add_argument("--strict", action="store_true", help="stop at the first scene that fails (default: skip)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_prepare)
 
     for name, module, what in (("train", "experiments.train", "python experiments/train.py"),
                                ("evaluate", "experiments.evaluate", "python experiments/evaluate.py")):

@@ -234,3 +234,28 @@ class SyntheticSequence:
         for name in ("intrinsic_color.txt", "intrinsic_depth.txt"):
             np.savetxt(folder / "intrinsic" / name, K4)
         return folder
+
+
+def write_dataset(root, scenes: int, frames: int, size=(240, 320), seed: int = 0, progress: bool = True,
+                  step: float = 0.04) -> dict[str, list[str]]:
+    """A procedural dataset of `scenes` rooms (`frames` frames each, rendered at `size`) in the
+    ScanNet export layout, ROOT/sceneNNNN_00/{color,depth,pose,intrinsic}, with
+    ROOT/splits/{train,val,test}.txt (80/10/10 %, at least one scene each from 3 scenes on).
+    Scene i is `SyntheticSequence(seed=seed * 100_003 + i)`: the same arguments write the same
+    files. Scenes already written (a `.done` marker) are kept: an interrupted call continues.
+    Returns {split: scene names}."""
+    from tqdm import tqdm
+
+    from jaxmvd.data.dataset import write_split_lists
+
+    if scenes < 1 or frames < 2:
+        raise ValueError(f"need at least 1 scene and 2 frames, got {scenes} and {frames}")
+    root = Path(root)
+    names = [f"scene{i:04d}_00" for i in range(scenes)]
+    for i, name in enumerate(tqdm(names, desc=f"synth {root}", disable=not progress, unit="scene")):
+        folder = root / name
+        if (folder / ".done").is_file():
+            continue
+        SyntheticSequence(frames, size, seed * 100_003 + i, step=step).write_scannet(folder)
+        (folder / ".done").write_text("")
+    return write_split_lists(root, names)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from jaxmvd.data.keyframes import FrameRange, parse_ranges
+from jaxmvd.data.dataset import parse_sources
+from jaxmvd.data.keyframes import FrameRange
 from jaxmvd.models.drn import DEPTH_SCALES
 
 
@@ -172,7 +173,7 @@ def settings_from_dict(c: dict) -> RunSettings:
     if unknown:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
     data = dict(c["data"])
-    data["train"], data["eval"] = parse_ranges(data["train"]), parse_ranges(data["eval"])
+    data["train"], data["eval"] = parse_sources(data["train"]), parse_sources(data["eval"])
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
     for key in ("size", "offsets", "train_crop"):

@@ -1,0 +1,111 @@
+"""Datasets of many scenes, `jaxmvd synth`, and the prepared (array_record) training cache."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from jaxmvd.cli import main as cli
+from jaxmvd.data.dataset import list_scenes, parse_dataset, parse_sources
+from jaxmvd.data.keyframes import FrameRange
+from jaxmvd.train.data import training_examples
+from jaxmvd.train.prepare import EXAMPLE_KEYS, PreparedCache, prepare
+from jaxmvd.train.settings import settings_from_dict
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    args = ["synth", str(root), "--scenes", "5", "--frames", "8", "--size", "32", "48", "--no-progress"]
+    assert cli(args) == 0
+    return root
+
+
+def _data_settings(train: str, **data):
+    from experiments.configs import smoke
+
+    c = smoke.get_config().to_dict()
+    c["data"].update(train=train, eval="", size=(32, 48), **data)
+    return settings_from_dict(c).data
+
+
+def test_synth_writes_scenes_and_split_lists_that_parse(synth):
+    splits = {s: (synth / "splits" / f"{s}.txt").read_text().split() for s in ("train", "val", "test")}
+    assert [len(v) for v in splits.values()] == [3, 1, 1]
+    assert sorted(sum(splits.values(), [])) == [f"scene{i:04d}_00" for i in range(5)]
+    ranges = parse_sources(f"dataset:{synth}:train:2, embedded:0:30:3")
+    assert [r.sequence.split("/")[-1] for r in ranges[:3]] == splits["train"]
+    assert ranges[0] == FrameRange(str(synth / splits["train"][0]), 0, -1, 2)
+    assert ranges[3] == FrameRange("embedded", 0, 30, 3)
+    # The same arguments write the same scene.
+    again = synth.parent / "again"
+    cli(["synth", str(again), "--scenes", "1", "--frames", "8", "--size", "32", "48", "--no-progress"])
+    for sub in ("pose/3.txt", "depth/3.png"):
+        assert (again / "scene0000_00" / sub).read_bytes() == (synth / "scene0000_00" / sub).read_bytes()
+
+
+def test_scannet_tree_and_split_files(tmp_path, synth):
+    for name in ("scene0000_00", "scene0001_00"):
+        shutil.copytree(synth / name, tmp_path / "scans" / name)
+    shutil.copytree(synth / "scene0002_00", tmp_path / "scans_test" / "scene0002_00")
+    (tmp_path / "scannetv2_train.txt").write_text("scene0001_00\nscene0000_00\nscene9999_00\n")
+    with pytest.warns(UserWarning, match="scene9999_00"):
+        scenes = list_scenes(tmp_path, "train")
+    assert [s.name for s in scenes] == ["scene0001_00", "scene0000_00"]
+    with pytest.warns(UserWarning, match="no list for split 'val'"):
+        assert len(list_scenes(tmp_path, "val")) == 3
+    assert parse_dataset(f"dataset:{tmp_path}:val:4").stride == 4
+    assert parse_dataset(f"dataset:{tmp_path}").split is None
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        list_scenes(tmp_path / "nowhere")
+
+
+def test_prepared_cache_holds_the_training_arrays_and_resumes(tmp_path, synth):
+    d = _data_settings(f"dataset:{synth}:train:2")
+    # Two processes split the scenes; the second call completes the first's cache.
+    first = prepare(d.train, d, tmp_path, progress=False, process_index=0, process_count=2)
+    assert first.scenes == 2 and not PreparedCache(first.directory).complete()
+    second = prepare(d.train, d, tmp_path, progress=False, process_index=1, process_count=2)
+    assert second.directory == first.directory and second.scenes == 3 and second.prepared_now == 1
+    again = prepare(d.train, d, tmp_path, progress=False)
+    assert again.prepared_now == 0 and again.keyframes == second.keyframes
+    cache = PreparedCache(again.directory)
+    assert cache.complete()
+    expected = training_examples(d.train, d, None, progress=False)
+    assert len(cache) == len(expected["image"])
+    for i in (0, len(cache) - 1):
+        ex = cache[i]
+        for key in EXAMPLE_KEYS:
+            np.testing.assert_array_equal(ex[key], expected[key][i], err_msg=key)
+    manifest = json.loads((cache.directory / "manifest.json").read_text())
+    assert manifest["flow"] == "dis" and manifest["size"] == [32, 48]
+    # A changed setting writes a new cache beside it, never into it.
+    other = prepare(d.train[:1], _data_settings(f"dataset:{synth}:train:2", num_views=2), tmp_path,
+                    progress=False)
+    assert other.directory != again.directory and len(list(tmp_path.iterdir())) == 2
+
+
+def test_a_scene_that_fails_is_skipped_with_its_reason_or_stops_a_strict_prepare(tmp_path, synth):
+    root = tmp_path / "ds"
+    shutil.copytree(synth / "scene0000_00", root / "good")
+    (root / "broken" / "color").mkdir(parents=True)
+    d = _data_settings(f"dataset:{root}")
+    with pytest.raises(ValueError, match="broken"):
+        prepare(d.train, d, tmp_path / "strict", progress=False, strict=True)
+    with pytest.warns(UserWarning, match="broken skipped"):
+        summary = prepare(d.train, d, tmp_path / "cache", progress=False)
+    assert (summary.scenes, summary.skipped) == (1, 1)
+    skipped = (tmp_path / "cache").glob("*/skipped.0.jsonl")
+    assert "broken" in next(skipped).read_text()
+
+
+def test_prepare_command_writes_the_cache_a_config_would_read(tmp_path, synth, capsys):
+    args = ["prepare", str(synth), "--split", "val", "--out", str(tmp_path), "--config", "smoke",
+            "--size", "32", "48", "--stride", "2", "--no-progress"]
+    assert cli(args) == 0
+    assert "1 scene(s) (1 prepared now, 0 skipped)" in capsys.readouterr().out
+    d = _data_settings(f"dataset:{synth}:val:2")
+    assert prepare(d.train, d, tmp_path, progress=False).prepared_now == 0  # the same cache
+    assert cli(["prepare", str(synth), "--out", str(tmp_path), "--process-index", "2",
+                "--process-count", "2"]) == 2
