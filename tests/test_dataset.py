@@ -109,3 +109,40 @@ def test_prepare_command_writes_the_cache_a_config_would_read(tmp_path, synth, c
     assert prepare(d.train, d, tmp_path, progress=False).prepared_now == 0  # the same cache
     assert cli(["prepare", str(synth), "--out", str(tmp_path), "--process-index", "2",
                 "--process-count", "2"]) == 2
+
+
+def test_grain_batches_equal_the_step_indexed_batches_and_resume_mid_epoch(tmp_path, synth):
+    """The grain loader over the cache gives exactly `DRNBatches`' batches (same examples, flips,
+    crops, balanced epochs), per process share too, and a loader restored from a saved iterator
+    state continues with the batches an uninterrupted one reads."""
+    from jaxmvd.train.data import DRNBatches
+    from jaxmvd.train.input_pipeline import GrainBatches, cache_groups
+
+    d = _data_settings(f"dataset:{synth}:train:2")
+    cache = PreparedCache(prepare(d.train, d, tmp_path, progress=False).directory)
+    examples = training_examples(d.train, d, None, progress=False)
+    groups = cache_groups(cache)
+    np.testing.assert_array_equal(groups, examples["range"])
+    steps = 7  # 12 examples, batch 4: three steps an epoch, so resuming at 4 is mid-epoch
+    loader = GrainBatches(cache, 4, steps, 3, True, (16, 32), groups, process_index=0, process_count=1)
+    reference = DRNBatches(examples, 4, 3, True, groups=groups, crop=(16, 32))
+    states = {}
+    for step in range(steps):
+        batch = loader(step)
+        states[step + 1] = loader.get_state()
+        expected = reference(step)
+        assert set(batch) == set(expected)
+        for key in expected:
+            np.testing.assert_array_equal(batch[key], expected[key], err_msg=f"step {step} {key}")
+    resumed = GrainBatches(cache, 4, steps, 3, True, (16, 32), groups, process_index=0, process_count=1)
+    resumed.set_state(states[4], 4)
+    for step in range(4, steps):
+        np.testing.assert_array_equal(resumed(step)["image"], reference(step)["image"])
+    with pytest.raises(ValueError, match="in order"):
+        resumed(2)
+    # Two processes: each its contiguous half of every global batch.
+    for p in (0, 1):
+        share = GrainBatches(cache, 4, steps, 3, True, None, None, process_index=p, process_count=2)
+        half = DRNBatches(examples, 4, 3, True, p, 2)
+        for step in range(3):
+            np.testing.assert_array_equal(share(step)["gt_depth"], half(step)["gt_depth"])

@@ -20,7 +20,8 @@ def get_config() -> config_dict.ConfigDict:
     c.name = "default"
     c.seed = 0
     c.data = config_dict.ConfigDict(dict(
-        # Frame ranges "SEQ:START:STOP[:STRIDE]" (comma-separated; SEQ a catalogue name or a folder).
+        # Frame ranges "SEQ:START:STOP[:STRIDE]" (SEQ a catalogue name or a folder) and datasets
+        # "dataset:ROOT[:SPLIT[:STRIDE]]" (every scene of a split), comma-separated, mixed.
         train="embedded:0:140",
         eval="embedded:150:200",
         size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
@@ -35,6 +36,9 @@ def get_config() -> config_dict.ConfigDict:
         # 128x160 crops of the 240x320 keyframes make a step about a third as costly (benchmarks/
         # drn.py at batch 4: 0.47 s against 1.73 s), so 700 steps fit the main job's 15 minutes.
         train_crop=(128, 160),
+        # Training reads a prepared cache of array_record shards through grain (jaxmvd prepare);
+        # "": WORKDIR/cache/prepared, prepared by the run itself. Loader worker processes: 0 = none.
+        prepared="", loader_workers=0,
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).

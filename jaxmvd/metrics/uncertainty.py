@@ -12,13 +12,15 @@ _ERRORS = {
 
 
 def _curve(order, e2, ae, rel, fractions, metric):
-    """Error of the pixels that remain after removing the first `fraction` of `order`."""
+    """Error of the pixels that remain after removing the first `fraction` of `order`: means of
+    suffixes of the sorted errors, from one reversed cumulative sum (millions of pooled pixels)."""
     n = len(order)
-    values = []
-    for fraction in fractions:
-        keep = order[int(round(fraction * n)):]
-        values.append(_ERRORS[metric](e2[keep], ae[keep], rel[keep]))
-    return np.asarray(values)
+    x = {"rmse": e2, "mad": ae, "abs_rel": rel}[metric][order]
+    suffix = np.append(np.cumsum(x[::-1])[::-1], 0.0)  # suffix[k] = sum of x[k:]
+    starts = np.round(np.asarray(fractions) * n).astype(np.int64)  # as int(round()): half to even
+    with np.errstate(invalid="ignore", divide="ignore"):  # nothing left (fraction 1): NaN, as np.mean
+        means = suffix[starts] / (n - starts)
+    return np.sqrt(means) if metric == "rmse" else means
 
 
 def sparsification(pred, gt, sigma, mask=None, fractions=None, metric: str = "rmse") -> dict:

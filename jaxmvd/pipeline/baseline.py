@@ -32,29 +32,33 @@ def confidence_weights(tri_depth, residual, sqrt_hessian, weighting: str) -> np.
     return np.where(valid, w, 0.0).astype(np.float32)
 
 
+def _windows(x: np.ndarray, window: int) -> np.ndarray:
+    """[H * W, window**2]: every pixel's window x window neighbourhood (zero-padded), row-major,
+    one pixel's values contiguous (sorting along the last axis is several times faster than
+    along a leading one)."""
+    r = window // 2
+    height, width = x.shape
+    views = np.lib.stride_tricks.sliding_window_view(np.pad(x, r), (window, window))
+    return views.reshape(height * width, window * window)
+
+
 def _sorted_windows(depth: np.ndarray, window: int):
-    """(values sorted along axis 0, their order) of every pixel's window x window neighbourhood."""
+    """(values sorted along the last axis, their order) of every pixel's neighbourhood."""
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window must be odd and positive, got {window}")
-    r = window // 2
-    height, width = depth.shape
-    d = np.pad(depth, r)
-    values = np.stack([d[dy:dy + height, dx:dx + width] for dy in range(window) for dx in range(window)])
-    order = np.argsort(values, axis=0, kind="stable")
-    return np.take_along_axis(values, order, axis=0), order
+    values = _windows(depth, window)
+    order = np.argsort(values, axis=-1, kind="stable")
+    return np.take_along_axis(values, order, axis=-1), order
 
 
 def _weighted_median(sorted_values, order, weight: np.ndarray, window: int) -> np.ndarray:
-    r = window // 2
-    height, width = weight.shape
-    w = np.pad(weight, r)
-    weights = np.stack([w[dy:dy + height, dx:dx + width] for dy in range(window) for dx in range(window)])
-    cum = np.cumsum(np.take_along_axis(weights, order, axis=0), axis=0)
-    total = cum[-1]
+    weights = np.take_along_axis(_windows(weight, window), order, axis=-1)
+    cum = np.cumsum(weights, axis=-1)
+    total = cum[:, -1]
     # The first sorted value whose cumulative weight reaches half the total.
-    first = np.argmax(cum >= 0.5 * total[None], axis=0)
-    out = np.take_along_axis(sorted_values, first[None], axis=0)[0]
-    return np.where(total > 0, out, 0.0).astype(np.float32)
+    first = np.argmax(cum >= 0.5 * total[:, None], axis=-1)
+    out = sorted_values[np.arange(len(first)), first]
+    return np.where(total > 0, out, 0.0).astype(np.float32).reshape(weight.shape)
 
 
 def weighted_median_filter(depth: np.ndarray, weight: np.ndarray, window: int) -> np.ndarray:

@@ -35,13 +35,15 @@ from jaxmvd.evaluation.refined import evaluate_ranges, format_tables, json_summa
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.models import init_variables
 from jaxmvd.pipeline import choose_baseline, make_refiner
-from jaxmvd.train.data import Batches, DRNBatches, training_examples
+from jaxmvd.train.data import Batches
 from jaxmvd.train.drn import drn_loss_fn
 from jaxmvd.train.flow_stage import flow_checkpoint, posed_keyframes, train_flow
+from jaxmvd.train.input_pipeline import GrainBatches, cache_groups
 from jaxmvd.train.joint import joint_loss_fn, joint_optimizer
 from jaxmvd.train.loop import fit
 from jaxmvd.train.normals import STAGE as NORMAL_STAGE
 from jaxmvd.train.normals import train_normal_stage
+from jaxmvd.train.prepare import prepared_cache
 from jaxmvd.train.settings import DataSettings, OptimSettings, RunSettings
 
 
@@ -109,18 +111,21 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
         timings["normals_s"] = time.perf_counter() - t0
         normal_meta = {"weights": portable_path(workdir / f"checkpoints_{NORMAL_STAGE}", workdir)}
     t0 = time.perf_counter()
-    train = training_examples(d.train, d, cache_dir, progress, raft, normal_network)
+    prepared_root = Path(d.prepared) if d.prepared else (cache_dir or workdir / "cache") / "prepared"
+    train = prepared_cache(d.train, d, prepared_root, raft=raft, normal_network=normal_network,
+                           progress=progress)
     timings["data_s"] = time.perf_counter() - t0
     if lead:
         sets = f", {len(d.train_offsets)} view offset sets" if d.train_offsets else ""
         crops = f" (random {d.train_crop[0]}x{d.train_crop[1]} crops)" if d.train_crop else ""
-        print(f"training examples: {len(train['image'])} keyframes at {d.size[0]}x{d.size[1]}{crops}{sets}, "
-              f"flow {d.flow}, normals {d.normals}")
+        print(f"training examples: {len(train)} keyframes of {len(train.entries)} range(s) at "
+              f"{d.size[0]}x{d.size[1]}{crops}{sets}, flow {d.flow}, normals {d.normals} ({train.directory})")
 
     # The classical baseline's window and weights, chosen on (up to 10) training keyframes.
-    pick = np.linspace(0, len(train["image"]) - 1, min(10, len(train["image"]))).astype(int)
-    choice = choose_baseline(train["tri_depth"][pick, ..., 0], train["confidence"][pick, ..., 0],
-                             train["confidence"][pick, ..., 1], train["gt_depth"][pick], s.baseline_windows)
+    pick = [train[int(i)] for i in np.linspace(0, len(train) - 1, min(10, len(train))).astype(int)]
+    picked = {k: np.stack([p[k] for p in pick]) for k in ("tri_depth", "confidence", "gt_depth")}
+    choice = choose_baseline(picked["tri_depth"][..., 0], picked["confidence"][..., 0],
+                             picked["confidence"][..., 1], picked["gt_depth"], s.baseline_windows)
     baseline = {"window": choice["window"], "weighting": choice["weighting"]}
 
     meta = {"model": _to_json(s.model), "optim": _to_json(s.optim),
@@ -128,12 +133,13 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
                      "normal_net": normal_meta},
             "baseline": baseline}
     model = drn_model(meta, evaluation=False)
-    x = {k: jnp.asarray(train[k][:1]) for k in ("image", "normals", "tri_depth", "confidence")}
+    first = train[0]
+    x = {k: jnp.asarray(first[k][None]) for k in ("image", "normals", "tri_depth", "confidence")}
     variables = init_variables(model, jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
                                x["confidence"])
-    groups = train["range"] if d.balance == "range" else None
-    batches = DRNBatches(train, s.optim.batch_size, s.seed, d.flip, jax.process_index(), jax.process_count(),
-                         groups, d.train_crop or None)
+    groups = cache_groups(train) if d.balance == "range" else None
+    batches = GrainBatches(train, s.optim.batch_size, s.loop.steps, s.seed, d.flip, d.train_crop or None,
+                           groups, workers=d.loader_workers)
 
     def loss_fn_for(axis_name):
         return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error,

@@ -96,6 +96,10 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
         if saved_meta.get("data_position") != start:
             raise RuntimeError(f"{ckpt.directory}: checkpoint {start} has data position "
                                f"{saved_meta.get('data_position')}")
+        if hasattr(batches, "set_state"):  # an input pipeline with iterator state (GrainBatches)
+            if "data_state" not in saved_meta:
+                raise RuntimeError(f"{ckpt.directory}: checkpoint {start} holds no input-pipeline state")
+            batches.set_state(saved_meta["data_state"], start)
         if lead:
             print(f"[{name}] resumed from step {start} ({ckpt.directory})")
     metrics_path = workdir / "metrics.jsonl"
@@ -104,7 +108,10 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
     meta = dict(meta or {})
 
     def save(step: int, state):
-        ckpt.save(step, unreplicate(state) if parallel else state, {**meta, "data_position": step})
+        # The input pipeline's iterator state goes with the train state: a resumed run reads on
+        # from exactly there.
+        data = {"data_state": batches.get_state()} if hasattr(batches, "get_state") else {}
+        ckpt.save(step, unreplicate(state) if parallel else state, {**meta, "data_position": step, **data})
 
     state = replicate(jax.device_get(state), devices) if parallel else jax.device_put(state, devices[0])
     bar = tqdm(range(start, settings.steps), initial=start, total=settings.steps, desc=name,

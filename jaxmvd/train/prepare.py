@@ -229,3 +229,26 @@ class PreparedCache:
 
 def summary_dict(summary: PrepareSummary) -> dict:
     return asdict(summary)
+
+
+def prepared_cache(ranges, d, root, *, raft=None, normal_network=None, progress: bool = True,
+                   strict: bool = False) -> PreparedCache:
+    """The complete prepared cache of `ranges` under ROOT, preparing what is missing first. In a
+    multi-process run each process prepares its share of the scenes and all meet; on hosts that
+    share no filesystem each then prepares the rest itself."""
+    import jax
+
+    index, count = jax.process_index(), jax.process_count()
+    summary = prepare(ranges, d, root, raft=raft, normal_network=normal_network, strict=strict,
+                      progress=progress and index == 0, process_index=index, process_count=count)
+    if count > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("jaxmvd_prepare")
+    cache = PreparedCache(summary.directory)
+    if not cache.complete():
+        prepare(ranges, d, root, raft=raft, normal_network=normal_network, strict=strict, progress=False)
+        cache = PreparedCache(summary.directory)
+    if index == 0 and summary.prepared_now:
+        print(summary)
+    return cache

@@ -85,6 +85,10 @@ class DataSettings:
     # DRN training only: random (h, w) crops of the training keyframes at `size` (same pixel
     # scale, fewer pixels per step); (): whole keyframes. Evaluation always sees whole keyframes.
     train_crop: tuple[int, ...] = ()
+    # The prepared training cache's folder (`jaxmvd prepare --out`); "": WORKDIR/cache/prepared.
+    # Prepared there first when missing or incomplete.
+    prepared: str = ""
+    loader_workers: int = 0  # grain worker processes reading the cache (0: in the training process)
 
     def __post_init__(self):
         if self.train_crop:
