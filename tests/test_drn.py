@@ -424,20 +424,28 @@ def test_refinement_loss_hand_computed():
     np.testing.assert_allclose(total_l1, 1 / 16 / 1.2 + 1 / 16, rtol=1e-6)
 
 
-def test_train_step_lowers_the_loss():
+def test_train_step_lowers_the_loss_without_a_host_transfer():
+    """The training step (the one `fit` runs) lowers the loss, and runs with every transfer
+    between host and device disallowed once its inputs are placed: no host round trip inside
+    it, so it runs unchanged on any backend."""
     from jaxmvd.train import create_train_state, drn_optimizer, make_drn_train_step
 
     model = DRN(irm="surrogate", iterations=2, config="tiny")
     image, normals, depth, conf = _inputs(2, (32, 32))
     gt = jnp.where(depth[..., 0] > 0, depth[..., 0] * 1.1, 1.5)
-    batch = {"image": image, "normals": normals, "tri_depth": depth, "confidence": conf, "gt_depth": gt}
+    device = jax.devices()[0]
+    batch = jax.device_put({"image": image, "normals": normals, "tri_depth": depth, "confidence": conf,
+                            "gt_depth": gt}, device)
     optimizer = drn_optimizer(1e-3)
     state = create_train_state(jit_init(model, jax.random.key(0), image, normals, depth, conf), optimizer)
+    state = jax.device_put(state, device)
     step = make_drn_train_step(model, optimizer)
-    losses = []
-    for _ in range(8):
-        state, metrics = step(state, batch)
-        losses.append(float(metrics["loss"]))
+    history = []
+    with jax.transfer_guard("disallow"):
+        for _ in range(8):
+            state, metrics = step(state, batch)
+            history.append(metrics["loss"])
+    losses = [float(x) for x in history]
     assert metrics["loss_per_iteration"].shape == (3,)
     assert int(state.step) == 8 and np.all(np.isfinite(losses))
     assert losses[-1] < 0.8 * losses[0], losses

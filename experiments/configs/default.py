@@ -34,7 +34,7 @@ def get_config() -> config_dict.ConfigDict:
         train_offsets=(),
         # DRN training only: random (h, w) crops of the training keyframes; (): whole keyframes.
         # 128x160 crops of the 240x320 keyframes make a step about a third as costly (benchmarks/
-        # drn.py at batch 4: 0.47 s against 1.73 s), so 700 steps fit the main job's 15 minutes.
+        # drn.py at batch 4: 0.47 s against 1.73 s), so 800 steps fit the main job's 15 minutes.
         train_crop=(128, 160),
         # Training reads a prepared cache of array_record shards through grain (jaxmvd prepare);
         # "": WORKDIR/cache/prepared, prepared by the run itself. Loader worker processes: 0 = none.
@@ -49,7 +49,7 @@ def get_config() -> config_dict.ConfigDict:
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
                                           depth_scale="none", global_log_scale=False))
-    c.optim = config_dict.ConfigDict(dict(steps=700, batch_size=4, learning_rate=5e-4, schedule="cosine",
+    c.optim = config_dict.ConfigDict(dict(steps=800, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative", scale_loss_weight=0.0))
     c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0,
