@@ -4,6 +4,7 @@
     python experiments/evaluate.py ../shared/data/7scenes_redkitchen --flow gt --offsets -10 -5 5 10
     python experiments/evaluate.py --checkpoint runs/default SEQ --json eval.json --out figures/
     python experiments/evaluate.py --checkpoint runs/seed0 --checkpoint runs/seed1 SEQ  # an ensemble
+    python experiments/evaluate.py --checkpoint runs/default /data/scannet --split test  # every scene
 
 SEQUENCE is a folder in any supported layout (ScanNet, 7-Scenes, DeepVideoMVS, TUM RGB-D,
 COLMAP text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs,
@@ -58,12 +59,15 @@ def main() -> None:
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
     parser.add_argument("--strict", action="store_true",
                         help="frames that lack a file or a finite pose are an error (default: left out)")
+    parser.add_argument("--split", help="the arguments are dataset roots: score every scene of this split "
+                        "(splits/SPLIT.txt or scannetv2_SPLIT.txt; '' = every scene), one entry per scene "
+                        "plus 'pooled' (every keyframe of every scene)")
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
 
     from jaxmvd.data.catalog import open_named
-    from jaxmvd.evaluation.refined import format_tables, json_summary, run_keyframes, summarize
+    from jaxmvd.evaluation.refined import format_tables, json_summary, pool_results, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
     from jaxmvd.inference.load import EnsembleMismatch, load_members
     from jaxmvd.models import RAFT
@@ -96,9 +100,22 @@ def main() -> None:
 
     calibration = {"intrinsics": _intrinsics(args.intrinsics),
                    "depth_intrinsics": _intrinsics(args.depth_intrinsics), "strict": args.strict}
-    summaries, results = {}, []
-    for name in args.sequences:
-        seq, default_offsets = open_named(name, args.format, **calibration)
+    names = list(args.sequences)
+    if args.split is not None:  # the arguments are dataset roots: every scene of the split
+        from jaxmvd.data.dataset import list_scenes
+
+        names = [str(scene) for root in args.sequences for scene in list_scenes(root, args.split or None)]
+        print(f"{len(names)} scene(s) of split {args.split!r}")
+    summaries, results, failed = {}, [], []
+    for name in names:
+        try:
+            seq, default_offsets = open_named(name, args.format, **calibration)
+        except (OSError, ValueError) as err:
+            if args.split is None or args.strict:
+                raise
+            failed.append(f"{name}: {err}")  # a dataset scene that does not open: reported, skipped
+            print(f"skipped {name}: {err}")
+            continue
         offsets = tuple(args.offsets) if args.offsets else default_offsets
         margin = max(abs(o) for o in offsets) if args.policy == "fixed" else 0
         try:
@@ -111,6 +128,12 @@ def main() -> None:
                             calibration=calibration, opened=(seq, default_offsets))
         summaries[res.name] = summarize(res)
         results.append(res)
+    if not results:
+        parser.error("no sequence could be evaluated")
+    if args.split is not None and len(results) > 1:
+        summaries["pooled"] = summarize(pool_results(results))  # every keyframe of every scene
+    if failed:
+        print(f"{len(failed)} scene(s) skipped: " + "; ".join(failed))
     views = (f"{args.views} views" if args.policy == "adaptive"
              else f"offsets {args.offsets or 'per sequence'}")
     print(f"flow {flow}, policy {args.policy}, {views}")

@@ -146,3 +146,44 @@ def test_grain_batches_equal_the_step_indexed_batches_and_resume_mid_epoch(tmp_p
         half = DRNBatches(examples, 4, 3, True, p, 2)
         for step in range(3):
             np.testing.assert_array_equal(share(step)["gt_depth"], half(step)["gt_depth"])
+
+
+def test_evaluate_scores_every_scene_of_a_split_and_pools_them(tmp_path, synth):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "eval.json"
+    cmd = [sys.executable, str(root / "experiments" / "evaluate.py"), str(synth), "--split", "train",
+           "--size", "32", "48", "--keyframes", "2", "--offsets", "-1", "1", "--flow", "gt",
+           "--json", str(out)]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads(out.read_text())
+    scenes = (synth / "splits" / "train.txt").read_text().split()
+    assert len(summary) == len(scenes) + 1 and "pooled" in summary
+    assert all(any(scene in key for key in summary) for scene in scenes)
+    per_scene = [v for k, v in summary.items() if k != "pooled"]
+    assert len(summary["pooled"]["keyframes"]) == sum(len(v["keyframes"]) for v in per_scene)
+    # Per-image metrics averaged over all keyframes: the keyframe-weighted mean of the scenes'.
+    weights = [len(v["keyframes"]) for v in per_scene]
+    np.testing.assert_allclose(summary["pooled"]["triangulated"]["abs_rel"],
+                               np.average([v["triangulated"]["abs_rel"] for v in per_scene], weights=weights),
+                               rtol=1e-5)
+
+
+def test_every_config_makes_settings(synth):
+    import importlib
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+    names = sorted(p.stem for p in folder.glob("*.py") if p.stem != "__init__")
+    assert "scannet" in names
+    for name in names:
+        c = importlib.import_module(f"experiments.configs.{name}").get_config().to_dict()
+        c.pop("compare", None)
+        if c["data"]["train"].startswith("dataset:"):  # a root that is not here: the synthetic one
+            c["data"]["train"] = f"dataset:{synth}:train:10"
+        s = settings_from_dict(c)
+        assert s.data.train, name

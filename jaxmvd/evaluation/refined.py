@@ -124,6 +124,20 @@ def evaluate_ranges(refiner, ranges, *, size, policy: str, offsets, num_views: i
     return summaries, results
 
 
+def pool_results(results: list[KeyframeResults], name: str = "pooled") -> KeyframeResults:
+    """Several sequences' keyframes as one: their summary averages metrics over every keyframe of
+    every sequence (the paper's Table I over a dataset's scenes) and pools uncertainty pixels."""
+    def cat(attr):
+        parts = [getattr(r, attr) for r in results]
+        return None if any(x is None for x in parts) else np.concatenate(parts)
+
+    keyframes = [k for r in results for k in r.keyframes]
+    views = [v for r in results for v in r.views]
+    return KeyframeResults(name, keyframes, views,
+                           *(cat(a) for a in ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian",
+                                              "baseline", "normals", "depth", "sigma")))
+
+
 def summarize(res: KeyframeResults) -> dict:
     """The JSON summary of one sequence (schema of `evaluate.py --json`)."""
     gt_valid = res.gt_depth > 0
