@@ -39,6 +39,8 @@ def get_config() -> config_dict.ConfigDict:
         # Training reads a prepared cache of array_record shards through grain (jaxmvd prepare);
         # "": WORKDIR/cache/prepared, prepared by the run itself. Loader worker processes: 0 = none.
         prepared="", loader_workers=0,
+        # A training scene that fails to open: reported and skipped (False) or the run stops (True).
+        strict=False,
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).

@@ -113,7 +113,7 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     t0 = time.perf_counter()
     prepared_root = Path(d.prepared) if d.prepared else (cache_dir or workdir / "cache") / "prepared"
     train = prepared_cache(d.train, d, prepared_root, raft=raft, normal_network=normal_network,
-                           progress=progress)
+                           progress=progress, strict=d.strict)
     timings["data_s"] = time.perf_counter() - t0
     if lead:
         sets = f", {len(d.train_offsets)} view offset sets" if d.train_offsets else ""

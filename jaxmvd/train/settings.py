@@ -89,6 +89,7 @@ class DataSettings:
     # Prepared there first when missing or incomplete.
     prepared: str = ""
     loader_workers: int = 0  # grain worker processes reading the cache (0: in the training process)
+    strict: bool = False  # a training scene that fails to open stops the run (default: reported, skipped)
 
     def __post_init__(self):
         if self.train_crop:
