@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -187,3 +188,30 @@ def test_every_config_makes_settings(synth):
             c["data"]["train"] = f"dataset:{synth}:train:10"
         s = settings_from_dict(c)
         assert s.data.train, name
+
+
+def test_a_killed_prepare_continues_to_the_cache_an_uninterrupted_one_writes(tmp_path, synth):
+    import subprocess
+    import sys
+
+    code = ("import sys; from tests.test_dataset import _data_settings; "
+            "from jaxmvd.train.prepare import prepare; "
+            f"d = _data_settings('dataset:{synth}::2'); "
+            "prepare(d.train, d, sys.argv[1], progress=False, kill_after=int(sys.argv[2]))")
+    root = Path(__file__).resolve().parents[1]
+    killed = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a"), "2"], cwd=root,
+                            capture_output=True, text=True)
+    assert killed.returncode == 3, killed.stderr[-2000:]
+    (directory,) = (tmp_path / "a").iterdir()
+    assert len(PreparedCache(directory).entries) == 2
+    d = _data_settings(f"dataset:{synth}::2")
+    resumed = prepare(d.train, d, tmp_path / "a", progress=False)
+    assert resumed.prepared_now == 3
+    whole = prepare(d.train, d, tmp_path / "b", progress=False)
+    assert Path(whole.directory).name == directory.name
+    shards = sorted(p.name for p in (directory / "shards").iterdir())
+    assert shards == sorted(p.name for p in (Path(whole.directory) / "shards").iterdir())
+    assert len(shards) == 5
+    for name in shards:
+        other = Path(whole.directory) / "shards" / name
+        assert (directory / "shards" / name).read_bytes() == other.read_bytes()

@@ -236,3 +236,36 @@ def test_config_rejects_a_scale_loss_without_a_per_keyframe_scale():
         settings_from_dict(c)
     c["model"]["depth_scale"] = "median_global"
     assert settings_from_dict(c).optim.scale_loss_weight == 1.0
+
+
+@pytest.mark.slow
+def test_a_synthetic_dataset_prepares_trains_and_evaluates_per_scene(tmp_path):
+    """A dataset of 6 scenes with split lists: `jaxmvd synth`, `jaxmvd prepare` of the train
+    split, 4 training steps that read that cache (nothing prepared again), then evaluate.py on
+    the test split: one row per scene."""
+    from jaxmvd.cli import main as cli
+
+    root = tmp_path / "synth"
+    assert cli(["synth", str(root), "--scenes", "6", "--frames", "10", "--size", "64", "96",
+                "--no-progress"]) == 0
+    assert cli(["prepare", str(root), "--split", "train", "--out", str(tmp_path / "cache"),
+                "--config", "smoke", "--no-progress"]) == 0
+    workdir = tmp_path / "w"
+    train = subprocess.run([sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke",
+                            "--workdir", str(workdir), f"--config.data.train=dataset:{root}:train",
+                            "--config.data.eval=", "--config.optim.steps=4", "--config.loop.num_devices=1",
+                            "--config.loop.progress=False", f"--config.data.prepared={tmp_path / 'cache'}"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert train.returncode == 0, train.stderr[-3000:]
+    assert "of 4 range(s)" in train.stdout and "prepared now" not in train.stdout  # the CLI's cache
+    assert len(read_metrics(workdir / "metrics.jsonl")) == 4
+    out = tmp_path / "test.json"
+    evaluate = subprocess.run([sys.executable, str(ROOT / "experiments" / "evaluate.py"), "--checkpoint",
+                               str(workdir), str(root), "--split", "test", "--keyframes", "3",
+                               "--json", str(out), "--out", str(tmp_path / "figures")],
+                              capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert evaluate.returncode == 0, evaluate.stderr[-3000:]
+    summary = json.loads(out.read_text())
+    (test_scene,) = (root / "splits" / "test.txt").read_text().split()
+    (key,) = summary
+    assert test_scene in key and np.isfinite(summary[key]["refined"]["rmse"])

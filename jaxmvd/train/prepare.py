@@ -137,10 +137,10 @@ def _scene_examples(index: int, frames: FrameRange, d, raft, normal_network) -> 
 
 
 def prepare(ranges, d, out, *, raft=None, normal_network=None, strict: bool = False, progress: bool = True,
-            process_index: int = 0, process_count: int = 1) -> PrepareSummary:
+            process_index: int = 0, process_count: int = 1, kill_after: int = -1) -> PrepareSummary:
     """Write (or complete) the prepared cache of `ranges` under OUT/KEY (see the module); returns
     its summary. Scenes that fail to open or triangulate are reported and skipped (`strict`:
-    the first one raises)."""
+    the first one raises). `kill_after` (tests): exit abruptly after that many scenes, as if killed."""
     from array_record.python.array_record_module import ArrayRecordWriter
     from tqdm import tqdm
 
@@ -158,7 +158,7 @@ def prepare(ranges, d, out, *, raft=None, normal_network=None, strict: bool = Fa
     done = {e["range"] for e in _read_jsonl(directory.glob("index.*.jsonl"))}
     done |= {e["range"] for e in _read_jsonl(directory.glob("skipped.*.jsonl"))}
     mine = [i for i in range(len(ranges)) if i % process_count == process_index and i not in done]
-    t0, keyframes_now = time.perf_counter(), 0
+    t0, keyframes_now, scenes_now = time.perf_counter(), 0, 0
     bar = tqdm(mine, desc=f"prepare {directory.name}", disable=not progress, unit="scene")
     for i in bar:
         frames = ranges[i]
@@ -178,8 +178,10 @@ def prepare(ranges, d, out, *, raft=None, normal_network=None, strict: bool = Fa
         writer.close()
         os.replace(tmp, shard)  # the shard is complete before the index names it
         _append_line(index_file, {**entry, "shard": shard.name, "examples": len(examples)})
-        keyframes_now += len(examples)
+        keyframes_now, scenes_now = keyframes_now + len(examples), scenes_now + 1
         bar.set_postfix(keyframes=keyframes_now)
+        if scenes_now == kill_after:
+            os._exit(3)  # as if killed: no cleanup
     cache = PreparedCache(directory)
     skipped = _read_jsonl(directory.glob("skipped.*.jsonl"))
     if skipped:
@@ -241,10 +243,11 @@ def prepared_cache(ranges, d, root, *, raft=None, normal_network=None, progress:
     index, count = jax.process_index(), jax.process_count()
     summary = prepare(ranges, d, root, raft=raft, normal_network=normal_network, strict=strict,
                       progress=progress and index == 0, process_index=index, process_count=count)
-    if count > 1:
-        from jax.experimental import multihost_utils
+    if count > 1:  # every share written before anyone reads (a coordination-service barrier)
+        from orbax.checkpoint import multihost
 
-        multihost_utils.sync_global_devices("jaxmvd_prepare")
+        multihost.get_barrier_sync_fn()(key=f"jaxmvd_prepare_{Path(summary.directory).name}",
+                                        timeout_ms=6 * 3600 * 1000)
     cache = PreparedCache(summary.directory)
     if not cache.complete():
         prepare(ranges, d, root, raft=raft, normal_network=normal_network, strict=strict, progress=False)
