@@ -60,6 +60,12 @@ def test_scannet_tree_and_split_files(tmp_path, synth):
     assert parse_dataset(f"dataset:{tmp_path}").split is None
     with pytest.raises(FileNotFoundError, match="does not exist"):
         list_scenes(tmp_path / "nowhere")
+    # A cache prepared inside the root (`jaxmvd prepare ROOT --out ROOT/cache`) is no scene.
+    flat = tmp_path / "flat"
+    shutil.copytree(synth / "scene0000_00", flat / "scene0000_00")
+    (flat / "cache" / "0123456789abcdef").mkdir(parents=True)
+    (flat / "cache" / "0123456789abcdef" / "manifest.json").write_text("{}")
+    assert [s.name for s in list_scenes(flat)] == ["scene0000_00"]
 
 
 def test_prepared_cache_holds_the_training_arrays_and_resumes(tmp_path, synth):

@@ -53,13 +53,18 @@ def split_list(root: Path, split: str) -> Path | None:
     return None
 
 
+def _holds_caches(folder: Path) -> bool:
+    """A folder of prepared caches (`jaxmvd prepare ROOT --out ROOT/cache`) is not a scene."""
+    return any((child / "manifest.json").is_file() for child in folder.iterdir() if child.is_dir())
+
+
 def _scene_folders(root: Path) -> dict[str, Path]:
     """{scene name: folder}: ROOT/scans and ROOT/scans_test (ScanNet's tree), else ROOT's folders."""
     tops = [root / d for d in ("scans", "scans_test") if (root / d).is_dir()] or [root]
     out = {}
     for top in tops:
         for folder in sorted(p for p in top.iterdir() if p.is_dir()):
-            if folder.name not in ("splits",) and not folder.name.startswith("."):
+            if folder.name not in ("splits",) and not folder.name.startswith(".") and not _holds_caches(folder):
                 out.setdefault(folder.name, folder)
     return out
 
