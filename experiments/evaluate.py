@@ -62,6 +62,8 @@ def main() -> None:
     parser.add_argument("--split", help="the arguments are dataset roots: score every scene of this split "
                         "(splits/SPLIT.txt or scannetv2_SPLIT.txt; '' = every scene), one entry per scene "
                         "plus 'pooled' (every keyframe of every scene)")
+    parser.add_argument("--no-calibration", action="store_true",
+                        help="the raw sigma, without the checkpoint's post-hoc scale")
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
@@ -74,14 +76,15 @@ def main() -> None:
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow, make_ensemble_refiner
 
-    refiner, relative, raft = None, False, None
+    refiner, relative, raft, sigma_scale = None, False, None, 1.0
     baseline = {"window": 7, "weighting": "inverse_residual"}
     if args.raft_weights is not None:  # replaces the checkpoints' own RAFT (which is then not loaded)
         raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant))
     flow = args.flow or "dis"
     if args.checkpoint:
         try:
-            members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=tuple(args.size))
+            members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=tuple(args.size),
+                                   calibrated=not args.no_calibration)
         except EnsembleMismatch as err:
             parser.error(str(err))
         if len(members) > 1 and raft is None and any(m.raft is not None for m in members[1:]):
@@ -90,8 +93,13 @@ def main() -> None:
         first = members[0]
         baseline, raft, flow = first.meta["baseline"], raft or first.raft, args.flow or first.flow
         if len(members) == 1:
-            refiner, relative = first.refiner(), first.sigma_relative
-        else:  # the ensemble's log-scale is metric
+            # The scale applied to sigma here, so that the summary also reports the raw sigma.
+            refiner, relative = first.refiner(calibrated=False), first.sigma_relative
+            sigma_scale = first.sigma_scale
+            print(f"sigma scale {sigma_scale:.3f}" + (" (--no-calibration)" if args.no_calibration else
+                                                       "" if "sigma_calibration" in first.meta
+                                                       else " (the checkpoint has no calibration)"))
+        else:  # the ensemble's log-scale is metric; each member's sigma is scaled before mixing
             refiner = make_ensemble_refiner([(m.refiner(), m.sigma_relative) for m in members])
             print(f"deep ensemble of {len(members)} checkpoints; baseline and flow of {args.checkpoint[0]}")
     if flow.startswith("raft") and raft is None:
@@ -125,7 +133,7 @@ def main() -> None:
         res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
                             num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
                             sigma_relative=relative, keyframes=keyframes, format=args.format,
-                            calibration=calibration, opened=(seq, default_offsets))
+                            calibration=calibration, opened=(seq, default_offsets), sigma_scale=sigma_scale)
         summaries[res.name] = summarize(res)
         results.append(res)
     if not results:

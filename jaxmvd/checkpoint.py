@@ -9,10 +9,16 @@ Saving is synchronous: a run killed at any moment leaves only finished checkpoin
 Weight folders a DRN checkpoint's meta names (its RAFT, its normal net) are stored relative to
 the WORKDIR when they lie inside it (`portable_path`), so that a moved or copied WORKDIR loads;
 `resolve_path` reads both those and absolute paths (older checkpoints, weights elsewhere).
+
+The post-hoc sigma scale fitted after training (`jaxmvd.evaluation.refined.fit_calibration`)
+lives beside the steps, in CHECKPOINT_DIR/sigma_calibration.json, with the step it was fitted
+for: a checkpoint trained further has no calibration until it is fitted again.
 """
 
 from __future__ import annotations
 
+import json
+import warnings
 from pathlib import Path
 
 import jax
@@ -71,6 +77,32 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+CALIBRATION_FILE = "sigma_calibration.json"
+
+
+def write_calibration(directory: Path, step: int, calibration: dict) -> Path:
+    """Store a checkpoint folder's sigma calibration for `step` (atomically)."""
+    path = Path(directory) / CALIBRATION_FILE
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"step": int(step), **calibration}, indent=2) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def read_calibration(directory: Path, step: int) -> dict | None:
+    """The sigma calibration of checkpoint `step` in `directory`, or None (with a warning when
+    the one there was fitted for another step)."""
+    path = Path(directory) / CALIBRATION_FILE
+    if not path.is_file():
+        return None
+    calibration = json.loads(path.read_text())
+    if calibration.get("step") != step:
+        warnings.warn(f"{path} was fitted for step {calibration.get('step')}, not the loaded step {step}: "
+                      "sigma is left raw", stacklevel=2)
+        return None
+    return calibration
 
 
 def portable_path(path: Path, workdir: Path) -> str:

@@ -99,7 +99,8 @@ def cmd_predict(args) -> int:
         raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant),
                         args.raft_iters)
     try:
-        members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=args.size)
+        members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=args.size,
+                               calibrated=not args.no_calibration)
     except EnsembleMismatch as err:
         raise SystemExit(f"error: {err}") from None
     flow = args.flow or members[0].flow
@@ -110,9 +111,10 @@ def cmd_predict(args) -> int:
         print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}, size {size[0]}x{size[1]})")
     settings = PredictSettings(
         keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
-        flow=flow, max_sigma=args.max_sigma, panels=not args.no_panels,
+        flow=flow, max_sigma=args.max_sigma, calibrated=not args.no_calibration, panels=not args.no_panels,
         extra={"checkpoint": str(args.checkpoint[0]) if len(args.checkpoint) == 1
-               else [str(c) for c in args.checkpoint], "pose_convention": args.pose_convention})
+               else [str(c) for c in args.checkpoint], "pose_convention": args.pose_convention,
+               "sigma_scale": [m.sigma_scale for m in members]})
     summary = predict_sequence(seq, args.out, predictor, settings,
                                progress=not args.no_progress)
     t = summary["timings"]
@@ -250,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raft-iters", type=int, default=12)
     p.add_argument("--max-sigma", type=float,
                    help="drop points with predicted sigma above this (metres) from the PLY")
+    p.add_argument("--no-calibration", action="store_true",
+                   help="the raw predicted sigma, without the checkpoint's post-hoc scale (fitted on "
+                        "held-out training frames after training)")
     p.add_argument("--strict", action="store_true",
                    help="stop when the checks find a problem; frames that lack a file or a finite pose "
                         "are an error (default: left out, warned)")

@@ -68,6 +68,25 @@ def test_predict_ensemble_of_a_checkpoint_with_itself_writes_its_depth_and_sigma
     assert json.loads((out / "settings.json").read_text())["extra"]["checkpoint"] == [str(workdir)] * 2
 
 
+def test_predict_applies_the_checkpoint_sigma_calibration_unless_told_not_to(predicted, tmp_path):
+    """The smoke run fitted a sigma scale on held-out frames and stored it beside its checkpoint;
+    predict's sigma is the raw one times that scale, and --no-calibration gives the raw one."""
+    workdir, out_all, _, _ = predicted
+    calibration = json.loads((workdir / "checkpoints" / "sigma_calibration.json").read_text())
+    scale = calibration["sigma_scale"]
+    assert scale > 0 and calibration["pixels"] > 0 and calibration["nll"] <= calibration["nll_raw"]
+    raw = tmp_path / "raw"
+    keyframe = KEYFRAMES.split(",")[0]
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(raw), "--keyframes",
+                 keyframe, "--no-progress", "--no-check", "--no-panels", "--no-calibration"]) == 0
+    name = open_sequence(EMBEDDED_SAMPLE).names[int(keyframe)]
+    np.testing.assert_allclose(np.load(out_all / "uncertainty" / f"{name}.npy"),
+                               scale * np.load(raw / "uncertainty" / f"{name}.npy"), rtol=1e-5)
+    np.testing.assert_array_equal(np.load(out_all / "depth" / f"{name}.npy"),
+                                  np.load(raw / "depth" / f"{name}.npy"))
+    assert json.loads((out_all / "settings.json").read_text())["extra"]["sigma_scale"] == [scale]
+
+
 def test_predict_writes_every_file_in_agreeing_units(predicted):
     _, out, _, _ = predicted
     summary = json.loads((out / "summary.json").read_text())

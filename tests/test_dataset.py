@@ -189,9 +189,10 @@ def test_every_config_makes_settings(synth):
     assert "scannet" in names
     for name in names:
         c = importlib.import_module(f"experiments.configs.{name}").get_config().to_dict()
-        c.pop("compare", None)
-        if c["data"]["train"].startswith("dataset:"):  # a root that is not here: the synthetic one
-            c["data"]["train"] = f"dataset:{synth}:train:10"
+        c.pop("compare", None), c.pop("transfer", None)  # the studies' own sections
+        for key, split in (("train", "train"), ("calibrate", "val")):
+            if c["data"].get(key, "").startswith("dataset:"):  # a root that is not here: the synthetic one
+                c["data"][key] = f"dataset:{synth}:{split}:10"
         s = settings_from_dict(c)
         assert s.data.train, name
 

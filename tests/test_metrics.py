@@ -125,3 +125,72 @@ def test_uncertainty_head_refit_moves_only_the_head_and_lowers_its_loss(depth_sc
     new_out = apply(refitted, x["image"], x["normals"], x["tri_depth"], x["confidence"])
     np.testing.assert_array_equal(new_out["depth"], out["depth"])
     assert not np.allclose(new_out["log_scale"], out["log_scale"])
+
+
+# --- calibration of sigma ----------------------------------------------------------------------
+
+def test_laplace_coverage_nll_and_the_fitted_scale():
+    from jaxmvd.metrics import fit_sigma_scale, laplace_coverage, laplace_nll, reliability
+
+    rng = np.random.default_rng(0)
+    sigma = rng.uniform(0.05, 0.5, 200_000)
+    err = rng.laplace(0.0, sigma)  # errors that really are Laplace(0, sigma)
+    cover = laplace_coverage(err, sigma)
+    assert cover.keys() == {"50", "80", "90"}
+    for p, c in cover.items():
+        assert abs(c - float(p)) < 0.5
+    r = reliability(err, sigma)
+    assert len(r["expected"]) == 19 and np.allclose(r["observed"], r["expected"], atol=0.6)
+    # sigma reported 3x too small: the fitted factor restores it, and its NLL is the least.
+    s = fit_sigma_scale(err, sigma / 3)
+    assert s == pytest.approx(3.0, rel=0.01)
+    nll = laplace_nll(err, s * sigma / 3)
+    assert nll < laplace_nll(err, 0.9 * s * sigma / 3) and nll < laplace_nll(err, 1.1 * s * sigma / 3)
+    assert laplace_coverage(err, sigma / 3)["90"] < 60
+    # Guard: a zero sigma (underflowed e^u) gives a finite NLL.
+    assert np.isfinite(laplace_nll([0.1, 0.0], [0.0, 0.0]))
+    with pytest.raises(ValueError, match="equal, non-empty"):
+        laplace_coverage([], [])
+
+
+def _results(scale=1.0, seed=0):
+    from jaxmvd.evaluation.refined import KeyframeResults
+
+    rng = np.random.default_rng(seed)
+    shape = (3, 16, 16)
+    gt = rng.uniform(1, 4, shape)
+    tri = np.where(rng.uniform(size=shape) < 0.2, 0.0, gt + rng.normal(0, 0.2, shape))
+    sigma = rng.uniform(0.05, 0.4, shape)
+    refined = gt + rng.laplace(0, 2 * sigma)  # sigma half the true scale
+    return KeyframeResults("seq", [0, 1, 2], [[1]] * 3, np.zeros(shape + (3,)), gt, tri, np.abs(tri - gt),
+                           np.ones(shape), tri, depth=refined[:, None], sigma=scale * sigma,
+                           sigma_scale=scale)
+
+
+def test_the_sigma_scale_changes_what_sigma_means_not_its_ranking():
+    from jaxmvd.evaluation.refined import fit_calibration, format_tables, json_summary, summarize
+
+    fit = fit_calibration([_results()])
+    assert fit["sigma_scale"] == pytest.approx(2.0, rel=0.1) and fit["nll"] < fit["nll_raw"]
+    assert fit["pixels"] == int(((_results().gt_depth > 0) & (_results().tri_depth > 0)).sum())
+    raw, scaled = summarize(_results()), summarize(_results(fit["sigma_scale"]))
+    for key in ("ause", "rmse_kept"):
+        assert scaled["uncertainty"][key] == raw["uncertainty"][key]
+    c, r = scaled["uncertainty"]["calibration"], raw["uncertainty"]["calibration"]
+    assert c["raw"]["coverage"] == pytest.approx(r["coverage"]) and c["sigma_scale"] == fit["sigma_scale"]
+    assert abs(c["coverage"]["90"] - 90) < abs(r["coverage"]["90"] - 90)
+    schema = json_summary({"seq": scaled})["seq"]["uncertainty"]["calibration"]
+    assert schema["coverage"].keys() == {"50", "80", "90"} and {"nll", "sigma_scale"} <= schema.keys()
+    assert "Calibration" in format_tables({"seq": scaled}, (16, 16), {"window": 3, "weighting": "none"})
+    with pytest.raises(ValueError, match="unscaled"):
+        fit_calibration([_results(2.0)])
+
+
+def test_a_calibration_is_read_only_for_the_step_it_was_fitted_for(tmp_path):
+    from jaxmvd.checkpoint import read_calibration, write_calibration
+
+    assert read_calibration(tmp_path, 8) is None
+    write_calibration(tmp_path, 8, {"sigma_scale": 1.7})
+    assert read_calibration(tmp_path, 8)["sigma_scale"] == 1.7
+    with pytest.warns(UserWarning, match="fitted for step 8, not the loaded step 10"):
+        assert read_calibration(tmp_path, 10) is None

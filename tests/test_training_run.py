@@ -67,6 +67,12 @@ def test_smoke_run_writes_its_outputs(one_device_run):
         assert all(np.isfinite(v) for v in entry[row].values())
     assert set(entry["uncertainty"]["rmse_kept"]) == {"100", "95", "90", "80", "70"}
     assert np.isfinite(entry["uncertainty"]["ause"])
+    # sigma's post-hoc scale, fitted on the calibration frames, applied to the evaluation's sigma
+    calibration = json.loads((workdir / "checkpoints" / "sigma_calibration.json").read_text())
+    assert calibration["step"] == steps and calibration["fitted_on"] == ["embedded[30:40]"]
+    cal = entry["uncertainty"]["calibration"]
+    assert cal["sigma_scale"] == calibration["sigma_scale"] and set(cal["coverage"]) == {"50", "80", "90"}
+    assert all(np.isfinite(v) for v in [cal["nll"], cal["raw"]["nll"], *cal["coverage"].values()])
 
 
 @pytest.mark.slow
@@ -128,6 +134,8 @@ def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     u = entry["uncertainty"]
     assert all(np.isfinite(v) for v in [*u["rmse_kept"].values(), *u["oracle_kept"].values(), u["ause"]])
     assert (tmp_path / "figures" / "panel_embedded.png").is_file()
+    scale = json.loads((workdir / "checkpoints" / "sigma_calibration.json").read_text())["sigma_scale"]
+    assert u["calibration"]["sigma_scale"] == scale and f"sigma scale {scale:.3f}" in run.stdout
 
 
 @pytest.mark.slow

@@ -24,6 +24,9 @@ def get_config() -> config_dict.ConfigDict:
         # "dataset:ROOT[:SPLIT[:STRIDE]]" (every scene of a split), comma-separated, mixed.
         train="embedded:0:140",
         eval="embedded:150:200",
+        # Held-out frames of the training sources on which sigma's post-hoc scale is fitted after
+        # training (stored beside the checkpoint; evaluate and predict apply it); "": none.
+        calibrate="embedded:140:150",
         size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
         flip=True, cache=True,
         # none: each keyframe equally often; range: each training range equally often (epochs

@@ -7,7 +7,7 @@
     # training: one host
     python experiments/train.py --config scannet --workdir runs/scannet \\
         --config.data.train=dataset:/data/scannet:train:10 --config.data.prepared=/data/cache \\
-        --config.flow.init=weights/raft_things
+        --config.data.calibrate=dataset:/data/scannet:val:20 --config.flow.init=weights/raft_things
     # N hosts: the same command on every host, with JAX_COORDINATOR_ADDRESS=host0:1234,
     # JAX_NUM_PROCESSES=N and JAX_PROCESS_ID=0..N-1 (docs/training.md); the global batch of 16
     # is split over all devices of all hosts, each process reading its own share of the cache.
@@ -43,6 +43,7 @@ def get_config() -> config_dict.ConfigDict:
     c.name = "scannet"
     c.data.train = "dataset:/data/scannet:train:10"
     c.data.eval = ""  # evaluate.py DATASET --split test scores the test scenes
+    c.data.calibrate = "dataset:/data/scannet:val:20"  # sigma's post-hoc scale: the val scenes
     c.data.offsets = (-10, -5, 5, 10)  # 30 Hz frames: views 1/6 and 1/3 s from the keyframe
     c.data.loader_workers = 4
     c.optim.steps = 200_000

@@ -34,6 +34,7 @@ def get_config() -> config_dict.ConfigDict:
     c.name = "shared"
     c.data.train = "hololens_dvmvs:0:150,7scenes_redkitchen:0:400"
     c.data.eval = "hololens_dvmvs:150:200,7scenes_redkitchen:400:500"
+    c.data.calibrate = ""  # no held-out frames of these sources outside eval: sigma stays raw
     c.optim.steps = 2500
     c.optim.warmup_steps = 100
     c.loop.checkpoint_every = 250

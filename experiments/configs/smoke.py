@@ -19,6 +19,7 @@ def get_config() -> config_dict.ConfigDict:
     c.name = "smoke"
     c.data.train = "embedded:0:30:3"
     c.data.eval = "embedded:40:50:2"
+    c.data.calibrate = "embedded:30:40:2"
     c.data.size = (64, 96)
     c.model.width = "tiny"
     c.model.iterations = 1

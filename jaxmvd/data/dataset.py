@@ -64,8 +64,9 @@ def _scene_folders(root: Path) -> dict[str, Path]:
     out = {}
     for top in tops:
         for folder in sorted(p for p in top.iterdir() if p.is_dir()):
-            if folder.name not in ("splits",) and not folder.name.startswith(".") and not _holds_caches(folder):
-                out.setdefault(folder.name, folder)
+            if folder.name == "splits" or folder.name.startswith(".") or _holds_caches(folder):
+                continue
+            out.setdefault(folder.name, folder)
     return out
 
 

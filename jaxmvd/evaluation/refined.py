@@ -8,6 +8,10 @@ pixel). Uncertainty: pixels pooled over keyframes, ranked by the predicted Lapla
 (metres); `rmse_kept[p]` is the RMSE of the p % least uncertain, `oracle_kept[p]` that of the p %
 smallest true errors (the best any ranking can do), AUSE the area between their sparsification
 curves; `ause_residual` ranks the refined errors by the triangulation residual instead.
+Calibration: the share of pixels inside the central 50/80/90 % intervals of Laplace(0, sigma),
+the NLL, and the reliability curve, of sigma after the checkpoint's post-hoc scale (`sigma_scale`,
+fitted on held-out frames of the training sources by `fit_calibration`; 1 = raw); "raw" holds
+the same of the unscaled sigma. The scale never changes a ranking (AUSE, kept RMSE).
 """
 
 from __future__ import annotations
@@ -19,7 +23,16 @@ import numpy as np
 from jaxmvd.data.catalog import open_named
 from jaxmvd.data.keyframes import FrameRange, select_keyframes
 from jaxmvd.geometry import select_frames
-from jaxmvd.metrics import depth_metrics, kept_rmse, sparsification
+from jaxmvd.metrics import (
+    COVERAGE_LEVELS,
+    depth_metrics,
+    fit_sigma_scale,
+    kept_rmse,
+    laplace_coverage,
+    laplace_nll,
+    reliability,
+    sparsification,
+)
 from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, triangulate_sample
 from jaxmvd.pipeline.keyframe import keyframe_samples, sigma_metres
 
@@ -49,19 +62,22 @@ class KeyframeResults:
     baseline: np.ndarray
     normals: np.ndarray | None = None
     depth: np.ndarray | None = None  # refined, every IRM step
-    sigma: np.ndarray | None = None  # predicted Laplace scale of the last step, metres
+    sigma: np.ndarray | None = None  # predicted Laplace scale of the last step, metres (scaled)
     extra: dict = field(default_factory=dict)
+    sigma_scale: float = 1.0  # the post-hoc factor already applied to sigma
 
 
 def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str, offsets, num_views: int,
                   flow: str, baseline: dict, refiner=None, raft=None, sigma_relative: bool = False,
                   keyframes=None, format: str = "auto", calibration: dict | None = None,  # noqa: A002
-                  progress: bool = True, opened: tuple | None = None) -> KeyframeResults:
+                  progress: bool = True, opened: tuple | None = None,
+                  sigma_scale: float = 1.0) -> KeyframeResults:
     """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
     keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
     listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"};
     `calibration`: open_sequence overrides (intrinsics, depth_intrinsics, ...); `opened`: the
-    (Sequence, default offsets) that `open_named` already returned for them, not opened again."""
+    (Sequence, default offsets) that `open_named` already returned for them, not opened again;
+    `sigma_scale`: the checkpoint's post-hoc factor for sigma (`fit_calibration`)."""
     seq, default_offsets = opened or open_named(sequence, format, **(calibration or {}))
     path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
@@ -98,25 +114,26 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
         # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so
         # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
         out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
-        out["sigma"].append(sigma_metres(r["log_scale"][-1, 0], out["depth"][-1][-1], sigma_relative))
+        out["sigma"].append(sigma_scale * sigma_metres(r["log_scale"][-1, 0], out["depth"][-1][-1],
+                                                       sigma_relative))
     arrays = {k: np.stack(v) if v else None for k, v in out.items()}
     extra = {k: arrays.pop(k) for k in ("irm_cost", "irm_converged")}
     arrays["baseline"] = classical_baseline(arrays["tri_depth"], arrays["residual"], arrays["sqrt_hessian"],
                                             baseline["window"], baseline["weighting"])
     name = sequence if not str(sequence).startswith(("/", ".")) else path.name
     return KeyframeResults(name, [p[0] for p in pairs], [p[1] for p in pairs], **arrays,
-                           extra={k: v for k, v in extra.items() if v is not None})
+                           extra={k: v for k, v in extra.items() if v is not None}, sigma_scale=sigma_scale)
 
 
 def evaluate_ranges(refiner, ranges, *, size, policy: str, offsets, num_views: int, flow: str, baseline: dict,
-                    raft=None, sigma_relative: bool = False, progress: bool = True):
+                    raft=None, sigma_relative: bool = False, progress: bool = True, sigma_scale: float = 1.0):
     """(summaries {name: summary}, results) of a refiner (`jaxmvd.pipeline.make_refiner`) on frame
     ranges of sequences; a range that is not the whole sequence is named NAME[START:STOP]."""
     summaries, results = {}, []
     for r in ranges:
         res = run_keyframes(r.sequence, r, size=size, policy=policy, offsets=offsets, num_views=num_views,
                             flow=flow, baseline=baseline, refiner=refiner, raft=raft,
-                            sigma_relative=sigma_relative, progress=progress)
+                            sigma_relative=sigma_relative, progress=progress, sigma_scale=sigma_scale)
         if r.start > 0 or r.stop >= 0:
             res.name = f"{res.name}[{r.start}:{r.stop}]"
         summaries[res.name] = summarize(res)
@@ -133,9 +150,45 @@ def pool_results(results: list[KeyframeResults], name: str = "pooled") -> Keyfra
 
     keyframes = [k for r in results for k in r.keyframes]
     views = [v for r in results for v in r.views]
+    scales = {r.sigma_scale for r in results}
+    if len(scales) > 1:
+        raise ValueError(f"results to pool carry different sigma scales {sorted(scales)}")
     return KeyframeResults(name, keyframes, views,
                            *(cat(a) for a in ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian",
-                                              "baseline", "normals", "depth", "sigma")))
+                                              "baseline", "normals", "depth", "sigma")),
+                           sigma_scale=scales.pop())
+
+
+def _scored_errors(res: KeyframeResults) -> tuple[np.ndarray, np.ndarray]:
+    """(|refined - GT|, sigma) on the scored pixels (GT and a triangulated depth)."""
+    scored = (res.gt_depth > 0) & (res.tri_depth > 0)
+    return np.abs(res.depth[:, -1] - res.gt_depth)[scored], res.sigma[scored]
+
+
+def calibration(err: np.ndarray, sigma: np.ndarray, sigma_scale: float) -> dict:
+    """The calibration block of a summary: of sigma as given (already scaled by sigma_scale),
+    and of the raw sigma (divided back)."""
+    raw = sigma / sigma_scale
+    return {"coverage": laplace_coverage(err, sigma), "nll": laplace_nll(err, sigma),
+            "sigma_scale": float(sigma_scale), "reliability": reliability(err, sigma),
+            "raw": {"coverage": laplace_coverage(err, raw), "nll": laplace_nll(err, raw)}}
+
+
+def fit_calibration(results: list[KeyframeResults]) -> dict:
+    """The post-hoc sigma scale (NLL-optimal, closed form) on the scored pixels of refined
+    `results` (evaluated unscaled), with what it was fitted on and the NLL before and after."""
+    if not results or any(r.sigma is None for r in results):
+        raise ValueError("calibration needs refined results with a sigma")
+    if any(r.sigma_scale != 1.0 for r in results):
+        raise ValueError("fit the sigma scale on unscaled results (sigma_scale 1)")
+    err, sigma = (np.concatenate(x) for x in zip(*(_scored_errors(r) for r in results)))
+    if not err.size:
+        raise ValueError("no calibration pixel has both GT and a triangulated depth")
+    scale = fit_sigma_scale(err, sigma)
+    return {"sigma_scale": scale, "fitted_on": [r.name for r in results],
+            "keyframes": sum(len(r.keyframes) for r in results), "pixels": int(err.size),
+            "nll_raw": laplace_nll(err, sigma), "nll": laplace_nll(err, scale * sigma),
+            "coverage_raw": laplace_coverage(err, sigma), "coverage": laplace_coverage(err, scale * sigma)}
 
 
 def summarize(res: KeyframeResults) -> dict:
@@ -158,7 +211,7 @@ def summarize(res: KeyframeResults) -> dict:
     out["refined_dense"] = row(refined, gt_valid, 100.0)
     out["rmse_per_iteration"] = [depth_metrics(res.depth[:, k], res.gt_depth, scored)["rmse"]
                                  for k in range(res.depth.shape[1])]
-    err = np.abs(refined - res.gt_depth)[scored]
+    err, sigma = _scored_errors(res)
     sp = sparsification(refined, res.gt_depth, res.sigma, scored)
     sp_res = sparsification(refined, res.gt_depth, res.residual, scored)
     out["uncertainty"] = {
@@ -167,6 +220,7 @@ def summarize(res: KeyframeResults) -> dict:
         "residual_kept": kept_rmse(err, res.residual[scored], KEPT),
         "ause": sp["ause"],
         "ause_residual": sp_res["ause"],
+        "calibration": calibration(err, sigma, res.sigma_scale),
         "curve": {"fractions": sp["fractions"].tolist(), "sigma": sp["curve"].tolist(),
                   "oracle": sp["oracle"].tolist(), "residual": sp_res["curve"].tolist()},
     }
@@ -203,6 +257,19 @@ def format_tables(summaries: dict, size, baseline: dict) -> str:
                                      ("oracle (true error)", "oracle_kept", 0.0)):
                 lines.append(f"| {name} | {label} | " + " | ".join(f"{u[key][str(p)]:.3f}" for p in KEPT)
                              + f" | {ause:.3f} |")
+        lines += ["", "Calibration: % of pixels inside the central 50 / 80 / 90 % Laplace intervals of sigma "
+                  "(calibrated: those numbers), NLL (nats per pixel); raw = before the post-hoc scale:", "",
+                  "| sequence | sigma scale | " + " | ".join(f"{p} %" for p in COVERAGE_LEVELS)
+                  + " | NLL | raw " + " | raw ".join(f"{p} %" for p in COVERAGE_LEVELS) + " | raw NLL |",
+                  "|---" * (2 * len(COVERAGE_LEVELS) + 4) + "|"]
+        for name, s in summaries.items():
+            c = s.get("uncertainty", {}).get("calibration")
+            if c is not None:
+                lines.append(f"| {name} | {c['sigma_scale']:.3f} | "
+                             + " | ".join(f"{c['coverage'][str(p)]:.1f}" for p in COVERAGE_LEVELS)
+                             + f" | {c['nll']:.3f} | "
+                             + " | ".join(f"{c['raw']['coverage'][str(p)]:.1f}" for p in COVERAGE_LEVELS)
+                             + f" | {c['raw']['nll']:.3f} |")
         lines += ["", "RMSE (m) at every IRM step k = 0..K (same pixels):", ""]
         for name, s in summaries.items():
             if "rmse_per_iteration" in s:

@@ -69,24 +69,38 @@ def refinement_panel(res, path: Path, rows: int = 3) -> Path:
 
 
 def sparsification_plot(summaries: dict, path: Path) -> Path:
-    """Sparsification curves (normalised RMSE vs fraction removed): predicted sigma, the
-    triangulation residual, and the oracle, one panel per sequence."""
+    """One column per sequence: its sparsification curves (normalised RMSE vs fraction removed:
+    predicted sigma, the triangulation residual, the oracle) above its reliability diagram
+    (observed vs expected coverage of the Laplace intervals, calibrated and raw sigma)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names = [n for n, s in summaries.items() if "uncertainty" in s]
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.6), squeeze=False)
-    for ax, name in zip(axes[0], names):
+    fig, axes = plt.subplots(2, len(names), figsize=(5 * len(names), 7.2), squeeze=False)
+    for col, name in enumerate(names):
         u = summaries[name]["uncertainty"]
-        c = u["curve"]
+        c, ax = u["curve"], axes[0, col]
         ax.plot(c["fractions"], c["sigma"], label=f"predicted sigma (AUSE {u['ause']:.3f})")
         ax.plot(c["fractions"], c["residual"], label=f"tri. residual (AUSE {u['ause_residual']:.3f})")
         ax.plot(c["fractions"], c["oracle"], "k--", label="oracle")
         ax.set_xlabel("fraction of pixels removed")
         ax.set_ylabel("RMSE / RMSE at 0")
         ax.set_title(name)
+        ax.legend(fontsize=8)
+        cal, ax = u["calibration"], axes[1, col]
+        r = cal["reliability"]
+        ax.plot([0, 100], [0, 100], "k--", lw=1, label="calibrated")
+        ax.plot(r["expected"], r["observed"], "o-", ms=3,
+                label=f"sigma x {cal['sigma_scale']:.2f} (NLL {cal['nll']:.2f})")
+        if cal["sigma_scale"] != 1.0:  # the raw sigma at the reported levels
+            ax.plot([float(k) for k in cal["raw"]["coverage"]], list(cal["raw"]["coverage"].values()), "s",
+                    label=f"raw sigma (NLL {cal['raw']['nll']:.2f})")
+        ax.set_xlabel("expected coverage of the Laplace interval (%)")
+        ax.set_ylabel("observed coverage (%)")
+        ax.set_xlim(0, 100)
+        ax.set_ylim(0, 100)
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

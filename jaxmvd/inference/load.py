@@ -12,7 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from jaxmvd.checkpoint import Checkpointer, drn_model, resolve_path, split_variables
+import numpy as np
+
+from jaxmvd.checkpoint import Checkpointer, drn_model, read_calibration, resolve_path, split_variables
 from jaxmvd.models import DRN, RAFT
 from jaxmvd.models.normal_net import NormalNet
 from jaxmvd.models.raft import load_orbax_variables
@@ -55,11 +57,16 @@ def _drn_checkpoint(workdir: Path) -> tuple[Checkpointer, bool]:
 def load_trained(workdir: Path, step: int | None = None, raft: bool = True):
     """(DRN for evaluation, variables, meta, RaftFlow or None) of the checkpoint `step` (default:
     the latest). The RAFT is the one the DRN was trained with, if its flow was RAFT's (the joint
-    checkpoint holds both); `raft=False` skips loading it (another RAFT will replace it)."""
+    checkpoint holds both); `raft=False` skips loading it (another RAFT will replace it). The
+    checkpoint's sigma calibration, if it has one for this step, is meta["sigma_calibration"]."""
     workdir = Path(workdir)
     ckpt, joint = _drn_checkpoint(workdir)
+    step = ckpt.latest_step() if step is None else step
     variables, meta = ckpt.restore_variables(step)
     ckpt.close()
+    calibration = read_calibration(ckpt.directory, step)
+    if calibration is not None:
+        meta["sigma_calibration"] = calibration
     if joint:
         raft_variables, variables = split_variables(variables)
     r = meta["data"].get("raft")
@@ -87,6 +94,7 @@ class Member:
     meta: dict
     raft: RaftFlow | None
     normal_network: tuple | None
+    calibrated: bool = True  # apply the checkpoint's post-hoc sigma scale (False: raw sigma)
 
     @property
     def flow(self) -> str:
@@ -105,29 +113,53 @@ class Member:
         """True where the log-scale is that of the relative error (sigma / depth)."""
         return self.meta["optim"].get("loss_error") == "relative"
 
-    def refiner(self):
-        """`jaxmvd.pipeline.make_refiner` of this member."""
-        return make_refiner(self.model, self.variables, normal_source=self.normal_source,
-                            normal_network=self.normal_network)
+    @property
+    def sigma_scale(self) -> float:
+        """The factor for this member's sigma: its checkpoint's calibration (1 when it has none,
+        or with calibrated=False)."""
+        c = self.meta.get("sigma_calibration")
+        return float(c["sigma_scale"]) if (c and self.calibrated) else 1.0
+
+    def refiner(self, calibrated: bool = True):
+        """`jaxmvd.pipeline.make_refiner` of this member; with `calibrated`, its log-scale output
+        carries the member's sigma scale (a scalar factor: no ranking changes)."""
+        refine = make_refiner(self.model, self.variables, normal_source=self.normal_source,
+                              normal_network=self.normal_network)
+        return with_sigma_scale(refine, self.sigma_scale) if calibrated else refine
 
 
 class EnsembleMismatch(ValueError):
     """Ensemble members trained on other flows or sizes than the first, with no option choosing."""
 
 
+def with_sigma_scale(refine, scale: float):
+    """`refine` with log(scale) added to its log-scale output (sigma -> scale * sigma)."""
+    if scale == 1.0:
+        return refine
+
+    def run(*args, **kwargs):
+        out = dict(refine(*args, **kwargs))
+        out["log_scale"] = out["log_scale"] + np.float32(np.log(scale))
+        return out
+
+    run.jitted = refine.jitted
+    return run
+
+
 def load_members(workdirs, *, raft: RaftFlow | None = None, flow: str | None = None,
-                 size=None) -> list[Member]:
+                 size=None, calibrated: bool = True) -> list[Member]:
     """The checkpoints of `workdirs`, one `Member` each (a deep ensemble when there are several).
 
     `raft` replaces the checkpoints' own RAFT, which is then not loaded. An ensemble runs every
     member on one flow at one size, and each member's DRN learnt its own flow's triangulations at
     its own size, so a member trained on another flow (size) than the first is refused unless
-    `flow` (`size`) chooses: `EnsembleMismatch` names the WORKDIR and the option."""
+    `flow` (`size`) chooses: `EnsembleMismatch` names the WORKDIR and the option.
+    `calibrated=False`: every member's sigma raw (`--no-calibration`)."""
     members = []
     for workdir in workdirs:
         model, variables, meta, own_raft = load_trained(workdir, raft=raft is None)
         member = Member(Path(workdir), model, variables, meta, raft or own_raft,
-                        load_normal_network(meta, workdir))
+                        load_normal_network(meta, workdir), calibrated)
         if members:
             first = members[0]
             for key, mine, theirs, given, option in (("flow", member.flow, first.flow, flow, "--flow"),

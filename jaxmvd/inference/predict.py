@@ -47,6 +47,7 @@ class PredictSettings:
     size: tuple[int, int] = (240, 320)
     flow: str = "dis"
     max_sigma: float | None = None
+    calibrated: bool = True  # sigma with the checkpoints' post-hoc scale (False: --no-calibration)
     panels: bool = True
     extra: dict = field(default_factory=dict)  # recorded only (checkpoint, pose convention, ...)
 
@@ -76,6 +77,7 @@ class Predictor:
     def __init__(self, member: Member, flow: str):
         self.meta, self.flow, self.raft = member.meta, flow, member.raft
         self.relative = member.sigma_relative
+        self.sigma_scale = member.sigma_scale  # the checkpoint's calibration (1: raw)
         variables, raft = member.variables, member.raft
         if flow.startswith("raft"):
             if raft is None:
@@ -123,6 +125,8 @@ class Predictor:
         timings["network"] = time.perf_counter() - t
         if self._args is None:  # drop the batch axis (it follows the IRM-step axis where there is one)
             out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
+        if self.sigma_scale != 1.0:  # sigma -> scale * sigma, before any ensemble mixes members
+            out["log_scale"] = out["log_scale"] + np.float32(np.log(self.sigma_scale))
         return out, timings
 
 

@@ -71,3 +71,43 @@ def kept_rmse(err: np.ndarray, rank: np.ndarray, kept=(100, 95, 90, 80, 70)) -> 
         keep = order[: max(int(round(p / 100 * len(order))), 1)]
         out[str(p)] = float(np.sqrt(np.mean(np.square(err[keep]))))
     return out
+
+
+# --- calibration: does sigma mean what a Laplace scale means? ------------------------------------
+
+COVERAGE_LEVELS = (50, 80, 90)  # % of a Laplace distribution's mass inside its interval
+
+
+def _errors_and_scales(err, sigma) -> tuple[np.ndarray, np.ndarray]:
+    err, sigma = np.abs(np.asarray(err, np.float64)).ravel(), np.asarray(sigma, np.float64).ravel()
+    if err.shape != sigma.shape or not err.size:
+        raise ValueError(f"errors {err.shape} and sigmas {sigma.shape} must be equal, non-empty")
+    # Guard: exp of a float32 log-scale can underflow to 0; a zero scale would give inf NLL.
+    return err, np.maximum(sigma, np.finfo(np.float32).tiny)
+
+
+def laplace_coverage(err, sigma, levels=COVERAGE_LEVELS) -> dict[str, float]:
+    """{str(p): % of pixels whose |error| lies inside the central p % interval of Laplace(0, sigma)},
+    i.e. |e| <= sigma ln(1 / (1 - p)); a calibrated sigma gives p."""
+    err, sigma = _errors_and_scales(err, sigma)
+    return {str(p): float(100.0 * np.mean(err <= sigma * np.log(1.0 / (1.0 - p / 100.0)))) for p in levels}
+
+
+def laplace_nll(err, sigma) -> float:
+    """Mean negative log-likelihood (nats per pixel) of the errors under Laplace(0, sigma)."""
+    err, sigma = _errors_and_scales(err, sigma)
+    return float(np.mean(np.log(2.0 * sigma) + err / sigma))
+
+
+def fit_sigma_scale(err, sigma) -> float:
+    """The factor s minimising the Laplace NLL of the errors under s * sigma: closed form,
+    d/ds mean(log 2 s sigma + |e| / (s sigma)) = 0  =>  s = mean(|e| / sigma)."""
+    err, sigma = _errors_and_scales(err, sigma)
+    return float(np.mean(err / sigma))
+
+
+def reliability(err, sigma, expected=None) -> dict[str, list[float]]:
+    """Expected vs observed coverage (%) of the Laplace intervals, for a reliability diagram."""
+    expected = np.linspace(5.0, 95.0, 19) if expected is None else np.asarray(expected, np.float64)
+    observed = laplace_coverage(err, sigma, tuple(expected))
+    return {"expected": [float(p) for p in expected], "observed": list(observed.values())}

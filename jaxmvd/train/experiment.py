@@ -30,8 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxmvd.checkpoint import drn_model, joint_variables, portable_path, split_variables
-from jaxmvd.evaluation.refined import evaluate_ranges, format_tables, json_summary
+from jaxmvd.checkpoint import (
+    Checkpointer,
+    drn_model,
+    joint_variables,
+    portable_path,
+    split_variables,
+    write_calibration,
+)
+from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.models import init_variables
 from jaxmvd.pipeline import choose_baseline, make_refiner
@@ -160,11 +167,17 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
         t0 = time.perf_counter()
         variables, raft = _train_joint(workdir, s, meta, variables, raft, normal_network, progress)
         timings["joint_s"] = time.perf_counter() - t0
+    sigma_scale = 1.0
+    if lead and d.calibrate:
+        t0 = time.perf_counter()
+        sigma_scale = _calibrate(workdir / ("checkpoints_joint" if joint else "checkpoints"), meta, variables,
+                                 d, raft, normal_network, baseline, progress)
+        timings["calibrate_s"] = time.perf_counter() - t0
     if not lead or not d.eval:
         return {}
     t0 = time.perf_counter()
     out, summaries, results = _evaluate_and_write(workdir, "eval", meta, variables, d, raft, normal_network,
-                                                  baseline, progress)
+                                                  baseline, progress, sigma_scale)
     timings["eval_s"] = time.perf_counter() - t0
     (workdir / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
     if s.figures:
@@ -174,15 +187,37 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     return out
 
 
+def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,
+               progress: bool) -> float:
+    """Fit the post-hoc sigma scale on d.calibrate (held-out frames of the training sources),
+    store it beside the final checkpoint, and return it."""
+    model = drn_model(meta, evaluation=True)
+    refiner = make_refiner(model, variables, normal_source=d.normals, normal_network=normal_network)
+    _, results = evaluate_ranges(refiner, d.calibrate, size=d.size, policy=d.policy, offsets=d.offsets,
+                                 num_views=d.num_views, flow=d.flow, baseline=baseline, raft=raft,
+                                 sigma_relative=meta["optim"]["loss_error"] == "relative", progress=progress)
+    calibration = fit_calibration(results)
+    ckpt = Checkpointer(checkpoint_dir)
+    step = ckpt.latest_step()
+    ckpt.close()
+    path = write_calibration(checkpoint_dir, step, calibration)
+    c = calibration
+    print(f"sigma calibration on {c['keyframes']} keyframes of {', '.join(c['fitted_on'])}: scale "
+          f"{c['sigma_scale']:.3f} (NLL {c['nll_raw']:.3f} -> {c['nll']:.3f}; 90 % interval covers "
+          f"{c['coverage_raw']['90']:.1f} -> {c['coverage']['90']:.1f} %) -> {path}")
+    return c["sigma_scale"]
+
+
 def _evaluate_and_write(workdir: Path, name: str, meta: dict, variables, d: DataSettings, raft,
-                        normal_network, baseline, progress: bool):
-    """Evaluate on d.eval, print the tables and write WORKDIR/NAME.json and NAME.md."""
+                        normal_network, baseline, progress: bool, sigma_scale: float = 1.0):
+    """Evaluate on d.eval (sigma times `sigma_scale`), print the tables and write WORKDIR/NAME.json
+    and NAME.md."""
     model = drn_model(meta, evaluation=True)
     refiner = make_refiner(model, variables, normal_source=d.normals, normal_network=normal_network)
     summaries, results = evaluate_ranges(refiner, d.eval, size=d.size, policy=d.policy, offsets=d.offsets,
                                          num_views=d.num_views, flow=d.flow, baseline=baseline, raft=raft,
                                          sigma_relative=meta["optim"]["loss_error"] == "relative",
-                                         progress=progress)
+                                         progress=progress, sigma_scale=sigma_scale)
     report = format_tables(summaries, d.size, baseline)
     print(report)
     out = json_summary(summaries)

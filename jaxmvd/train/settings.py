@@ -90,6 +90,9 @@ class DataSettings:
     prepared: str = ""
     loader_workers: int = 0  # grain worker processes reading the cache (0: in the training process)
     strict: bool = False  # a training scene that fails to open stops the run (default: reported, skipped)
+    # Held-out frames of the training sources on which the post-hoc sigma scale is fitted after
+    # training (`jaxmvd.evaluation.refined.fit_calibration`); (): none, sigma stays raw.
+    calibrate: tuple[FrameRange, ...] = ()
 
     def __post_init__(self):
         if self.train_crop:
@@ -179,6 +182,7 @@ def settings_from_dict(c: dict) -> RunSettings:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
     data = dict(c["data"])
     data["train"], data["eval"] = parse_sources(data["train"]), parse_sources(data["eval"])
+    data["calibrate"] = parse_sources(data.get("calibrate", ""))
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
     for key in ("size", "offsets", "train_crop"):

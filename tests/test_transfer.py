@@ -1,0 +1,58 @@
+"""The leave-one-source-out study's bookkeeping (experiments/transfer.py): config sections,
+overrides, means and spreads over seeds, the table."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments.transfer import SOURCES, _override  # noqa: E402
+from jaxmvd.evaluation.refined import KeyframeResults, json_summary, summarize  # noqa: E402
+from jaxmvd.studies.transfer import aggregate, format_table, transfer_section  # noqa: E402
+
+
+def _summary(seed, noise):
+    rng = np.random.default_rng(seed)
+    shape = (2, 16, 16)
+    gt = rng.uniform(1, 4, shape)
+    tri = gt + rng.normal(0, 0.3, shape)
+    sigma = rng.uniform(0.05, 0.4, shape)
+    res = KeyframeResults("target", [0, 1], [[1]] * 2, np.zeros(shape + (3,)), gt, tri, np.abs(tri - gt),
+                          np.ones(shape), tri, depth=(gt + rng.laplace(0, noise * sigma))[:, None],
+                          sigma=sigma)
+    return json_summary({"target": summarize(res)})
+
+
+def test_every_source_config_names_its_targets_and_overrides_apply():
+    import importlib
+
+    for name in SOURCES:
+        config = importlib.import_module(f"experiments.configs.{name}").get_config().to_dict()
+        targets = transfer_section(config)["targets"]
+        assert "transfer" not in config and targets
+        trained = {r.split(":")[0] for r in config["data"]["train"].split(",")}
+        assert not trained & {t.split(":")[0] for t in targets.split(",")}, name  # never a trained source
+        assert config["data"]["calibrate"] and config["data"]["calibrate"] != config["data"]["eval"]
+    with pytest.raises(ValueError, match="no transfer.targets"):
+        transfer_section({"name": "default"})
+    config = {"model": {"depth_scale": "none"}}
+    _override(config, "model.depth_scale=median")
+    _override(config, "optim.steps=20")
+    assert config == {"model": {"depth_scale": "median"}, "optim": {"steps": 20}}
+
+
+def test_aggregate_means_and_spreads_over_seeds_and_the_table_shows_them():
+    per_seed = {s: {"same_source": {"own[150:200]": _summary(s, 1.0)["target"]},
+                    "targets": _summary(10 + s, 3.0)} for s in (0, 1)}
+    out = aggregate(per_seed)
+    assert set(out) == {"own[150:200] (same source)", "target"}
+    rmse = [per_seed[s]["targets"]["target"]["refined"]["rmse"] for s in (0, 1)]
+    assert out["target"]["mean"]["refined.rmse"] == pytest.approx(np.mean(rmse))
+    assert out["target"]["spread"]["refined.rmse"] == pytest.approx(np.std(rmse))
+    assert out["target"]["seeds"] == [0, 1] and "sigma.coverage_90" in out["target"]["mean"]
+    table = format_table({"transfer_x": out})
+    assert table.count("| transfer_x | target |") == 4  # three depth rows and the sigma row
+    assert " ± " in table
