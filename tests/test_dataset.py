@@ -147,6 +147,21 @@ def test_grain_batches_equal_the_step_indexed_batches_and_resume_mid_epoch(tmp_p
         np.testing.assert_array_equal(resumed(step)["image"], reference(step)["image"])
     with pytest.raises(ValueError, match="in order"):
         resumed(2)
+    # Scale augmentation: the same examples, each in a world scaled by its own s in (0.5, 2).
+    scaled = GrainBatches(cache, 4, steps, 3, True, (16, 32), groups, process_index=0, process_count=1,
+                          scale=(0.5, 2.0))
+    assert "scale=(0.5, 2.0)" in repr(scaled.source)
+    for step in range(2):
+        x, y = scaled(step), reference(step)
+        np.testing.assert_array_equal(x["image"], y["image"])
+        s = x["gt_depth"].reshape(4, -1).max(1) / y["gt_depth"].reshape(4, -1).max(1)
+        assert np.all((s > 0.5) & (s < 2.0)) and np.ptp(s) > 0
+        np.testing.assert_allclose(x["gt_depth"], y["gt_depth"] * s[:, None, None], rtol=1e-6)
+        kept = x["tri_depth"] > 0
+        np.testing.assert_allclose(x["tri_depth"][kept], (y["tri_depth"] * s[:, None, None, None])[kept],
+                                   rtol=1e-6)
+        sqrt_h = [b["confidence"][..., 1][kept[..., 0]] for b in (x, y)]
+        np.testing.assert_array_equal(*sqrt_h)
     # Two processes: each its contiguous half of every global batch.
     for p in (0, 1):
         share = GrainBatches(cache, 4, steps, 3, True, None, None, process_index=p, process_count=2)

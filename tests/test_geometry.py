@@ -242,3 +242,33 @@ def test_normals_wider_stencil_and_holes():
     np.testing.assert_allclose(normals[ok], np.broadcast_to(n, (ok.sum(), 3)), atol=1e-3)
     with pytest.raises(ValueError, match="step"):
         G.normals_from_depth(jnp.asarray(depth), jnp.asarray(K, jnp.float32), step=0)
+
+
+def test_a_scaled_world_triangulates_to_the_scaled_example():
+    """Scale augmentation is exact: triangulating the same flows with translations times s gives
+    scale_example's depth, residual and sqrt Hessian (in float64, where no round-off hides it;
+    no view crossing the depth gate at this noise)."""
+    from jaxmvd.train.data import scale_example
+
+    depth, k, rel = random_scene(5)
+    rng = np.random.default_rng(5)
+    # 0.05 px of noise: every view's depth stays near the truth (0.8-6 m), inside the gate at 1.25x
+    flows = induced_flows(depth, k, rel) + 0.05 * rng.normal(size=(4, H, W, 2)).astype(np.float32)
+    z, res, sqrt_h = reference_triangulate_f64(flows, k, rel)
+    example = {"tri_depth": z[..., None], "confidence": np.stack([res, sqrt_h], -1),
+               "gt_depth": np.asarray(depth, np.float64), "image": np.zeros((H, W, 3), np.float32)}
+    s = 1.25
+    scaled_rel = np.array(rel, np.float64)
+    scaled_rel[..., :3, 3] *= s
+    again = reference_triangulate_f64(flows, k, scaled_rel)
+    ours = scale_example(example, s)
+    assert (z > 0).all() and res.max() > 1e-3
+    mine = (ours["tri_depth"][..., 0], ours["confidence"][..., 0], ours["confidence"][..., 1])
+    for x, y in zip(mine, again):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)  # (scale_example returns float32)
+    np.testing.assert_allclose(ours["gt_depth"], s * np.asarray(depth), rtol=1e-6)
+    assert ours["image"] is example["image"]
+    # Depths the gate would drop leave the example as pixels without triangulation.
+    far = scale_example(example, 3.0)
+    out = z * 3.0 >= 10
+    assert out.any() and np.all(far["tri_depth"][..., 0][out] == 0) and np.all(far["confidence"][out] == 0)

@@ -39,6 +39,9 @@ def get_config() -> config_dict.ConfigDict:
         # 128x160 crops of the 240x320 keyframes make a step about a third as costly (benchmarks/
         # drn.py at batch 4: 0.47 s against 1.73 s), so 800 steps fit the main job's 15 minutes.
         train_crop=(128, 160),
+        # DRN training only: each example's world scaled by s ~ logU(lo, hi), e.g. (0.5, 2.0)
+        # (exact: multi-view geometry is scale-covariant); (): off.
+        scale_augment=(),
         # Training reads a prepared cache of array_record shards through grain (jaxmvd prepare);
         # "": WORKDIR/cache/prepared, prepared by the run itself. Loader worker processes: 0 = none.
         prepared="", loader_workers=0,

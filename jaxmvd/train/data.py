@@ -157,6 +157,27 @@ def crop_windows(step: int, global_batch: int, size, crop, seed: int) -> np.ndar
     return np.stack([rng.integers(0, size[i] - crop[i] + 1, global_batch) for i in (0, 1)], axis=-1)
 
 
+def scale_factors(step: int, global_batch: int, bounds, seed: int) -> np.ndarray:
+    """Each example's world scale s [B] of step `step`, log-uniform in `bounds` (lo, hi): a pure
+    function of (seed, step)."""
+    rng = np.random.default_rng([seed, 3 << 30, step])
+    return np.exp(rng.uniform(np.log(bounds[0]), np.log(bounds[1]), global_batch))
+
+
+def scale_example(example: dict, s: float, depth_range=(0.1, 10.0)) -> dict:
+    """The same keyframe in a world scaled by s (translations and depths times s): an exactly
+    valid example, since multi-view geometry is scale-covariant. Flow, bearings and so the
+    Hessian's square root are unchanged; the triangulated and GT depths and the residual
+    (metres) scale by s. A triangulated depth that leaves `depth_range` (the triangulation's
+    gate) becomes a pixel without triangulation, as the triangulation would have made it."""
+    tri = example["tri_depth"] * np.float32(s)
+    keep = (tri > depth_range[0]) & (tri < depth_range[1])
+    confidence = example["confidence"] * np.asarray([s, 1.0], np.float32)
+    return {**example, "tri_depth": np.where(keep, tri, 0.0).astype(np.float32),
+            "confidence": np.where(keep, confidence, 0.0).astype(np.float32),
+            "gt_depth": (example["gt_depth"] * np.float32(s)).astype(np.float32)}
+
+
 def crop_examples(batch: dict, corners: np.ndarray, crop) -> dict:
     """Each example's `crop` (h, w) window at its corner; every key is [B, H, W, ...]. A crop
     keeps the pixels' scale and their calibration (the DRN sees no K), unlike a resize."""

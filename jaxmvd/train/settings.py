@@ -93,6 +93,10 @@ class DataSettings:
     # Held-out frames of the training sources on which the post-hoc sigma scale is fitted after
     # training (`jaxmvd.evaluation.refined.fit_calibration`); (): none, sigma stays raw.
     calibrate: tuple[FrameRange, ...] = ()
+    # DRN training only: each example's world scaled by s ~ logU(lo, hi) (translations and
+    # depths times s, `jaxmvd.train.data.scale_example`); (): off. The room's depth can then no
+    # longer be learnt as such.
+    scale_augment: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.train_crop:
@@ -101,6 +105,10 @@ class DataSettings:
                 raise ValueError(f"config.data.train_crop={tuple(self.train_crop)} must fit inside "
                                  f"config.data.size={tuple(self.size)}, each side divisible by 16 (the DRN's "
                                  f"stride)")
+        if self.scale_augment and not (len(self.scale_augment) == 2
+                                       and 0 < self.scale_augment[0] < self.scale_augment[1]):
+            raise ValueError(f"config.data.scale_augment={tuple(self.scale_augment)}: give (lo, hi) with "
+                             "0 < lo < hi, or () for none")
         if self.balance not in ("none", "range"):
             raise ValueError(f"config.data.balance={self.balance!r}; use 'none' or 'range'")
         for o in self.train_offsets:
@@ -185,7 +193,7 @@ def settings_from_dict(c: dict) -> RunSettings:
     data["calibrate"] = parse_sources(data.get("calibrate", ""))
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
-    for key in ("size", "offsets", "train_crop"):
+    for key in ("size", "offsets", "train_crop", "scale_augment"):
         if key in data:
             data[key] = tuple(data[key])
     if "train_offsets" in data:
