@@ -91,14 +91,16 @@ def write_calibration(directory: Path, step: int, calibration: dict) -> Path:
     return path
 
 
-def read_calibration(directory: Path, step: int) -> dict | None:
-    """The sigma calibration of checkpoint `step` in `directory`, or None (with a warning when
-    the one there was fitted for another step)."""
+def read_calibration(directory: Path, step: int, warn: bool = True) -> dict | None:
+    """The sigma calibration of checkpoint `step` in `directory`, or None (with a warning, if
+    `warn`, when the one there was fitted for another step)."""
     path = Path(directory) / CALIBRATION_FILE
     if not path.is_file():
         return None
     calibration = json.loads(path.read_text())
     if calibration.get("step") != step:
+        if not warn:
+            return None
         warnings.warn(f"{path} was fitted for step {calibration.get('step')}, not the loaded step {step}: "
                       "sigma is left raw", stacklevel=2)
         return None

@@ -61,10 +61,12 @@ def load_trained(workdir: Path, step: int | None = None, raft: bool = True):
     checkpoint's sigma calibration, if it has one for this step, is meta["sigma_calibration"]."""
     workdir = Path(workdir)
     ckpt, joint = _drn_checkpoint(workdir)
-    step = ckpt.latest_step() if step is None else step
+    latest = step is None
+    step = ckpt.latest_step() if latest else step
     variables, meta = ckpt.restore_variables(step)
     ckpt.close()
-    calibration = read_calibration(ckpt.directory, step)
+    # (an earlier step than the calibrated one, asked for by number, is silently raw)
+    calibration = read_calibration(ckpt.directory, step, warn=latest)
     if calibration is not None:
         meta["sigma_calibration"] = calibration
     if joint:
