@@ -56,3 +56,17 @@ def test_aggregate_means_and_spreads_over_seeds_and_the_table_shows_them():
     table = format_table({"transfer_x": out})
     assert table.count("| transfer_x | target |") == 4  # three depth rows and the sigma row
     assert " ± " in table
+
+
+def test_scale_augment_bounds_are_checked():
+    from experiments.configs import default
+    from jaxmvd.train.settings import settings_from_dict
+
+    c = default.get_config().to_dict()
+    assert settings_from_dict(c).data.scale_augment == ()
+    c["data"]["scale_augment"] = (0.5, 2.0)
+    assert settings_from_dict(c).data.scale_augment == (0.5, 2.0)
+    for bad in ((2.0, 0.5), (0.0, 1.0), (1.0,)):
+        c["data"]["scale_augment"] = bad
+        with pytest.raises(ValueError, match="scale_augment"):
+            settings_from_dict(c)
