@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxmvd.data.dataset import parse_sources
-from jaxmvd.evaluation.refined import evaluate_ranges, gains, json_summary
+from jaxmvd.evaluation.refined import evaluate_ranges, json_summary
 from jaxmvd.inference.load import load_members
 from jaxmvd.train.experiment import run_experiment
 from jaxmvd.train.settings import settings_from_dict
@@ -71,7 +71,7 @@ def _flat(summary: dict) -> dict[str, float]:
     out.update({"sigma.nll": c["nll"], "sigma.scale": c["sigma_scale"], "sigma.raw_nll": c["raw"]["nll"],
                 **{f"sigma.raw_coverage_{p}": v for p, v in c["raw"]["coverage"].items()},
                 "sigma.ause": u["ause"], "sigma.ause_residual": u["ause_residual"],
-                "sigma.share_of_oracle_gain_90": gains(summary)["share_of_oracle_gain_90"]})
+                "sigma.share_of_oracle_gain_90": summary["gains"]["share_of_oracle_gain_90"]})
     return out
 
 
