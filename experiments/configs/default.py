@@ -76,4 +76,6 @@ def get_config() -> config_dict.ConfigDict:
     c.normal_net = config_dict.ConfigDict(dict(steps=400, batch_size=4, learning_rate=1e-3))
     c.baseline_windows = (3, 5, 7, 11)  # the classical baseline's windows, chosen on training frames
     c.figures = True
+    # True: compile fast rather than run fast (XLA optimisations off, RBG PRNG); for smoke runs.
+    c.fast_compile = False
     return c

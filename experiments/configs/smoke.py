@@ -28,4 +28,5 @@ def get_config() -> config_dict.ConfigDict:
     c.optim.learning_rate = 1e-3
     c.loop.checkpoint_every = 2
     c.baseline_windows = (3, 7)
+    c.fast_compile = True  # XLA's optimisations off, RBG PRNG: most of a smoke run is compiling
     return c

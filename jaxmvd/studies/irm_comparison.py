@@ -34,7 +34,7 @@ from jaxmvd.train.data import DRNBatches, training_examples
 from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
 from jaxmvd.train.experiment import run_experiment
 from jaxmvd.train.logging import read_metrics
-from jaxmvd.train.settings import settings_from_dict
+from jaxmvd.train.settings import apply_compile_settings, settings_from_dict
 
 TABLE_METRICS = ("rmse", "abs_rel", "delta_1.25", "ause")
 COST_METRICS = ("train_step_s", "peak_mib", "inference_s")
@@ -52,7 +52,10 @@ def compare_section(config: dict) -> dict:
         # costs=False: a smoke comparison checks the machinery; measuring step time and memory
         # compiles every variant's train step once more (about 4 of its minutes on 2 CPU cores).
         compare = dict(variants=VARIANTS, ks=(k,), extra_ks={}, seeds=(config.get("seed", 0),),
-                       timing_ks=(k,), remat=(False,), timing_repeats=1, gradient_batches=2, costs=False)
+                       timing_ks=(k,), remat=(False,), timing_repeats=1, gradient_batches=1, costs=False)
+        # One checkpoint per run, at its end: each save costs about a second, and nothing here
+        # reads the intermediate ones.
+        config["loop"] = {**config.get("loop", {}), "checkpoint_every": config["optim"]["steps"]}
     compare.setdefault("costs", True)
     compare.setdefault("jobs", default_jobs())
     return compare
@@ -85,11 +88,23 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     checkpoints = compare.get("checkpoint_curve", False)
     tasks = [(train_and_evaluate, (workdir, config, variant, k, seed), {"checkpoints": checkpoints})
              for seed in compare["seeds"] for variant, k in pairs]
-    runs = _run_all(tasks, jobs)
+    # The outer-loss gradient pairs at the first seed's trained parameters of their first variant:
+    # each starts once that run is done, in the same worker processes as the runs.
+    gradients_file = workdir / "gradients.json"
+    gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
+    k0, seed0 = compare["ks"][0], compare["seeds"][0]
+    dependents = [] if gradients else [
+        (tasks.index(next(t for t in tasks if t[1][2:] == (a, k0, seed0))),
+         (_gradient_pair, (workdir, config, a, b, k0, seed0, compare["gradient_batches"]), {}))
+        for a, b in GRADIENT_PAIRS if a in compare["variants"] and b in compare["variants"]]
+    runs, pair_results = _run_all(tasks, jobs, dependents)
+    if dependents:
+        gradients = pair_results
+        gradients_file.write_text(json.dumps(gradients, indent=2, default=float) + "\n")
     table = aggregate(runs)
 
-    # Costs and gradients are cached in WORKDIR like the runs: a re-run measures only what is missing.
-    costs_file, gradients_file = workdir / "costs.json", workdir / "gradients.json"
+    # Costs are cached in WORKDIR like the runs and gradients: a re-run measures only what is missing.
+    costs_file = workdir / "costs.json"
     cached = json.loads(costs_file.read_text()) if costs_file.is_file() else {}
     costs = {}
     for variant in compare["variants"] if with_costs else ():
@@ -112,15 +127,6 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
                 entry = table.get(variant, {}).get(str(k))
                 if entry is not None and not remat:
                     entry.update(c)
-    gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
-    if not gradients:
-        k0 = compare["ks"][0]
-        seed, n = compare["seeds"][0], compare["gradient_batches"]
-        tasks = [(_gradient_pair, (workdir, config, a, b, k0, seed, n), {})
-                 for a, b in (("grad", "grad_fo"), ("solver", "solver_implicit"))
-                 if a in compare["variants"] and b in compare["variants"]]
-        gradients = _run_all(tasks, jobs)
-        gradients_file.write_text(json.dumps(gradients, indent=2, default=float) + "\n")
     elapsed = time.perf_counter() - t_start
     header = (f"IRM variants: {width} DRN at {config['data']['size'][0]}x{config['data']['size'][1]}, "
               f"{config['optim']['steps']} steps of batch {config['optim']['batch_size']}, "
@@ -137,17 +143,32 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     return workdir / "compare_irm.json"
 
 
-def _run_all(tasks: list, jobs: int) -> list:
-    """[fn(*args, **kwargs) for fn, args, kwargs in tasks], `jobs` at a time in fresh processes
-    (spawned: JAX does not survive a fork), in the order given."""
-    if jobs <= 1 or len(tasks) <= 1:
-        return [fn(*args, **kwargs) for fn, args, kwargs in tasks]
+def _run_all(tasks: list, jobs: int, dependents: list = ()) -> tuple[list, list]:
+    """([fn(*args, **kwargs) for fn, args, kwargs in tasks], the same of `dependents`), `jobs` at a
+    time in fresh processes (spawned: JAX does not survive a fork). A dependent (i, task) starts
+    once tasks[i] has finished. The slowest variants start first, so that the last ones running
+    side by side are short; the results keep the order given."""
+    if jobs <= 1 or len(tasks) + len(dependents) <= 1:
+        return [fn(*a, **kw) for fn, a, kw in tasks], [fn(*a, **kw) for _, (fn, a, kw) in dependents]
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
+    order = sorted(range(len(tasks)), key=lambda i: _START_ORDER.get(tasks[i][1][2], 1))
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(fn, *args, **kwargs) for fn, args, kwargs in tasks]
-        return [f.result() for f in futures]
+        futures = {i: pool.submit(tasks[i][0], *tasks[i][1], **tasks[i][2]) for i in order}
+        later = {}
+        for j in sorted(range(len(dependents)), key=lambda j: order.index(dependents[j][0])):
+            i, (fn, a, kw) = dependents[j]
+            futures[i].result()  # then queued behind the runs not yet started
+            later[j] = pool.submit(fn, *a, **kw)
+        return ([futures[i].result() for i in range(len(tasks))],
+                [later[j].result() for j in range(len(dependents))])
+
+
+# Tasks are (fn, (workdir, config, variant, ...), kwargs); the solver's runs take longest (its
+# optimistix loop compiles slowest), "none" shortest.
+_START_ORDER = {"solver": 0, "solver_implicit": 0, "none": 2}
+GRADIENT_PAIRS = (("grad", "grad_fo"), ("solver", "solver_implicit"))
 
 
 def _trained_run(workdir: Path, compare: dict, variant: str) -> Path | None:
@@ -162,6 +183,7 @@ def _trained_run(workdir: Path, compare: dict, variant: str) -> Path | None:
 def _gradient_pair(workdir: Path, config: dict, a: str, b: str, k: int, seed: int, num_batches: int) -> dict:
     """`gradient_agreement` of variants a and b at a's trained parameters (run a_K{k}_seed{seed})."""
     settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
+    apply_compile_settings(settings)
     examples = training_examples(settings.data.train, settings.data, Path(workdir) / "cache", progress=False)
     batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
     _, variables, _, _ = load_trained(Path(workdir) / "runs" / f"{a}_K{k}_seed{seed}")
@@ -192,6 +214,8 @@ def _run_config(base: dict, variant: str, k: int, seed: int) -> dict:
     c["model"].update(model_settings(variant), iterations=max(k, 1), eval_iterations=0)
     c["seed"] = seed
     c["data"]["eval"] = ""  # evaluated below, with the per-step outputs
+    # No post-hoc sigma scale: the comparison ranks by sigma (AUSE), which a scale leaves alone.
+    c["data"]["calibrate"] = ""
     c["figures"] = False
     return c
 
@@ -501,7 +525,8 @@ def plots(table: dict, costs: dict, gradients: list[dict], out_dir: Path) -> lis
     axes[0].set_title("training loss (50-step moving average, seed mean)")
     axes[1].set_xlabel("step")
     axes[1].set_title("held-out RMSE at the kept checkpoints")
-    axes[1].legend(fontsize=7)
+    if axes[1].lines:  # none without compare.checkpoint_curve
+        axes[1].legend(fontsize=7)
     save(fig, "compare_irm_training.png")
 
     if costs:

@@ -51,7 +51,7 @@ from jaxmvd.train.loop import fit
 from jaxmvd.train.normals import STAGE as NORMAL_STAGE
 from jaxmvd.train.normals import train_normal_stage
 from jaxmvd.train.prepare import prepared_cache
-from jaxmvd.train.settings import DataSettings, OptimSettings, RunSettings
+from jaxmvd.train.settings import DataSettings, OptimSettings, RunSettings, apply_compile_settings
 
 
 def make_optimizer(o: OptimSettings) -> optax.GradientTransformation:
@@ -76,6 +76,7 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     may share it."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    apply_compile_settings(s)
     lead = jax.process_index() == 0
     progress = s.loop.progress and lead
     if lead:

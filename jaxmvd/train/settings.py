@@ -169,6 +169,9 @@ class RunSettings:
     seed: int = 0
     baseline_windows: tuple[int, ...] = (3, 5, 7, 11)
     figures: bool = True
+    # Compile for speed of compiling, not of running (`apply_compile_settings`): for smoke runs,
+    # whose small programs run a few times and whose numbers mean nothing.
+    fast_compile: bool = False
 
     def __post_init__(self):
         if self.optim.scale_loss_weight < 0:
@@ -184,7 +187,7 @@ class RunSettings:
 def settings_from_dict(c: dict) -> RunSettings:
     """RunSettings of a config dict with sections data, model, optim, loop (see experiments/configs)."""
     known = {"name", "seed", "data", "model", "optim", "loop", "flow", "joint", "normal_net",
-             "baseline_windows", "figures"}
+             "baseline_windows", "figures", "fast_compile"}
     unknown = set(c) - known
     if unknown:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
@@ -200,10 +203,23 @@ def settings_from_dict(c: dict) -> RunSettings:
         data["train_offsets"] = tuple(tuple(o) for o in data["train_offsets"])
     optim = OptimSettings(**c.get("optim", {}))
     loop = LoopSettings(steps=optim.steps, **c.get("loop", {}))
-    extra = {k: (tuple(c[k]) if k == "baseline_windows" else c[k]) for k in ("baseline_windows", "figures")
-             if k in c}
+    extra = {k: (tuple(c[k]) if k == "baseline_windows" else c[k])
+             for k in ("baseline_windows", "figures", "fast_compile") if k in c}
     flow = FlowSettings(**c.get("flow", {}))
     joint = JointSettings(**c.get("joint", {}))
     normal_net = NormalSettings(**c.get("normal_net", {}))
     return RunSettings(DataSettings(**data), ModelSettings(**c.get("model", {})), optim, loop, flow, joint,
                        normal_net, c.get("seed", 0), **extra)
+
+
+def apply_compile_settings(s: RunSettings) -> None:
+    """With `s.fast_compile`, XLA's optimisation passes off and JAX's RBG PRNG: a tiny DRN's
+    train step then compiles in ~0.8x the time and its initialisation (hundreds of threefry
+    random-bit kernels) in ~0.3x, while running a little slower; this process's later programs
+    all compile so. Only the initial weights' random bits change. Without it, nothing is touched."""
+    if not s.fast_compile:
+        return
+    import jax
+
+    jax.config.update("jax_disable_most_optimizations", True)
+    jax.config.update("jax_default_prng_impl", "unsafe_rbg")
