@@ -56,7 +56,7 @@ def jit_init(model, key, *args, **kwargs):
     if isinstance(model, (DRN, RAFT)):
         args = tuple(jnp.zeros((1, 64, 64) + a.shape[3:], a.dtype) for a in args)
         if isinstance(model, DRN):
-            model = model.clone(iterations=1)
+            model = model.clone(**CANONICAL_DRN_FIELDS, irm=_CANONICAL_IRM.get(model.irm, model.irm))
     key_data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     leaves = jax.tree.leaves(args)
     shapes = [(np.shape(a), str(getattr(a, "dtype", None) or np.result_type(a))) for a in leaves]
@@ -77,6 +77,11 @@ def jit_init(model, key, *args, **kwargs):
 
 
 _INIT_STORE = "JAXMVD_TEST_INIT_STORE"
+# DRN fields that change no variable (names, shapes or values; tests/test_drn.py checks), set to
+# one value for jit_init's canonical init; and IRM variants with the same variables as another.
+CANONICAL_DRN_FIELDS = dict(iterations=1, remat=False, unroll=None, solver_steps=4, solver_adjoint="recursive",
+                            solver_prox=1.0, solver_rtol=1e-4, solver_atol=1e-6)
+_CANONICAL_IRM = {"grad_fo": "grad"}
 
 
 def pytest_configure(config):
@@ -129,6 +134,21 @@ def smoke_run(tmp_path_factory, worker_id):
             out = run_experiment(workdir, settings_from_dict(c))
             returned.write_text(json.dumps(out))
     return workdir, json.loads(returned.read_text())
+
+
+# The end-to-end tier's longest tests (measured here), started first so that both workers
+# finish at about the same time; the rest follow in collection order.
+SLOW_FIRST = ("test_compare_irm_smoke_writes_one_finite_row_per_variant",
+              "test_flow_and_joint_stages_train_raft_with_the_drn", "test_two_processes_equal_one",
+              "test_four_devices_give_the_one_device_losses",
+              "test_joint_loss_reaches_raft_through_the_triangulation",
+              "test_raft_pmap_step_equals_single_device_step")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("markexpr") == "slow":
+        rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+        items.sort(key=lambda item: rank.get(item.originalname, len(rank)))  # stable: the rest keep their order
 
 
 def pytest_xdist_make_scheduler(config, log):

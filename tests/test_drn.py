@@ -207,6 +207,19 @@ def test_variables_depend_on_neither_the_input_size_nor_k():
     args = _inputs(2, (96, 128))
     direct = jax.jit(model.init)(jax.random.key(3), *args)
     jax.tree.map(np.testing.assert_array_equal, direct, jit_init(model, jax.random.key(3), *args))
+    # The other fields jit_init sets to one value (and grad_fo's own init) change no variable's
+    # name, shape or dtype; Flax draws each variable from the key folded with its path, so
+    # neither do they change a value.
+    from conftest import _CANONICAL_IRM, CANONICAL_DRN_FIELDS
+
+    def tree(m):
+        return jax.tree.map(lambda a: (a.shape, a.dtype), jax.eval_shape(m.init, jax.random.key(3), *args))
+
+    changed = dict(iterations=3, remat=True, unroll=2, solver_steps=9, solver_adjoint="implicit",
+                   solver_prox=0.5, solver_rtol=1e-2, solver_atol=1e-3)
+    for irm in ("solver", *_CANONICAL_IRM):  # the variants those fields (and the mapping) concern
+        base = DRN(config="tiny", irm=_CANONICAL_IRM.get(irm, irm), **CANONICAL_DRN_FIELDS)
+        assert tree(DRN(config="tiny", irm=irm, **changed)) == tree(base), irm
 
 
 def test_solver_lowers_the_cost():
@@ -303,13 +316,17 @@ def test_median_depth_scale_is_finite_without_any_triangulated_pixel():
         jit_init(DRN(config="tiny", depth_scale="mean"), jax.random.key(0), image, normals, depth, conf)
 
 
+_MEDIAN_GLOBAL = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median_global",
+                     global_log_scale=True)
+
+
 def test_median_global_depth_scale_learns_one_scale_per_keyframe():
     """depth_scale="median_global" starts as "median" (zero-initialised correction), then a
     change of its head's last layer rescales each keyframe's depth map as a whole: every IRM
     step, every pixel by the same factor exp(log_correction), bounded, and the head gets a
     gradient. Finite without any triangulated pixel too."""
     image, normals, depth, conf = _inputs(2, (64, 64))
-    model = DRN(irm="surrogate", iterations=2, config="tiny", depth_scale="median_global")
+    model = _MEDIAN_GLOBAL  # with its global log-scale too (zero at init: the same outputs)
     variables = jit_init(model, jax.random.key(0), image, normals, depth, conf)
     apply = jax.jit(model.apply)
     base = apply(variables, image, normals, depth, conf)
@@ -322,7 +339,7 @@ def test_median_global_depth_scale_learns_one_scale_per_keyframe():
 
     head = variables["params"]["global_scale"]
     pushed = jax.tree_util.tree_map(lambda x: x, variables)
-    pushed["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.full((1,), 0.4)}}
+    pushed["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.asarray([0.4, 0.0])}}
     out = apply(pushed, image, normals, depth, conf)
     c = np.exp(np.asarray(out["log_correction"]))
     assert np.all(c > 1.3) and np.all(c < np.exp(drn_lib.MAX_LOG_CORRECTION))
@@ -330,7 +347,7 @@ def test_median_global_depth_scale_learns_one_scale_per_keyframe():
     np.testing.assert_allclose(out["log_scale"], base["log_scale"] + np.log(c).reshape(1, 2, 1, 1, 1),
                                atol=1e-5)
     huge = jax.tree_util.tree_map(lambda x: x, variables)
-    huge["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.full((1,), 1e6)}}
+    huge["params"]["global_scale"] = {**head, "dense2": {**head["dense2"], "bias": jnp.asarray([1e6, 0.0])}}
     np.testing.assert_allclose(apply(huge, image, normals, depth, conf)["log_correction"],
                                drn_lib.MAX_LOG_CORRECTION, rtol=1e-6)
 
@@ -350,8 +367,7 @@ def test_global_log_scale_offsets_every_pixel_of_a_keyframe():
     """global_log_scale: the global head's second output shifts every pixel's log-scale of its
     keyframe, at every IRM step, and leaves the depths alone; it needs median_global."""
     image, normals, depth, conf = _inputs(2, (64, 64))
-    model = DRN(irm="surrogate", iterations=1, config="tiny", depth_scale="median_global",
-                global_log_scale=True)
+    model = _MEDIAN_GLOBAL  # the model of the test above: its init and compiled apply again
     variables = jit_init(model, jax.random.key(0), image, normals, depth, conf)
     apply = jax.jit(model.apply)
     base = apply(variables, image, normals, depth, conf)

@@ -40,21 +40,25 @@ def test_registry_has_one_step_class_per_variant():
 
 
 @pytest.mark.parametrize("irm", [*VARIANTS, "solver_implicit"])
-def test_batch_of_two_equals_two_batches_of_one(irm):
+def test_samples_of_a_batch_do_not_interact(irm):
+    """Each sample of [a, b] comes out as it does beside a copy of itself ([a, a], [b, b]): no
+    sample sees another (per-sample solves, steps and norms), with one compiled program (a
+    batch of 1 would compile a second)."""
     model = _model(irm)
     args, gt = _inputs(2)
     variables = jit_init(model, jax.random.key(0), *(a[:1] for a in args))
     apply = jax.jit(model.apply)
     both = apply(variables, *args)
-    singles = [apply(variables, *(a[i:i + 1] for a in args)) for i in range(2)]
+    alone = [apply(variables, *(jnp.concatenate([a[i:i + 1]] * 2) for a in args)) for i in range(2)]
     for key in ("depth", "log_scale", "irm_cost"):
-        joined = np.concatenate([np.asarray(s[key]) for s in singles], axis=1)
+        joined = np.concatenate([np.asarray(s[key][:, :1]) for s in alone], axis=1)
         np.testing.assert_allclose(both[key], joined, rtol=2e-5, atol=2e-5, err_msg=key)
     np.testing.assert_array_equal(both["irm_converged"],
-                                  np.concatenate([s["irm_converged"] for s in singles], axis=1))
+                                  np.concatenate([s["irm_converged"][:, :1] for s in alone], axis=1))
     loss = lambda out, g: float(refinement_loss(out["depth"], out["log_scale"], g)[0])  # noqa: E731
-    np.testing.assert_allclose(loss(both, gt), loss(singles[0], gt[:1]) + loss(singles[1], gt[1:]),
-                               rtol=1e-5)
+    # The loss sums over samples: [a, b]'s is half of [a, a]'s plus half of [b, b]'s.
+    twice = [loss(alone[i], jnp.concatenate([gt[i:i + 1]] * 2)) for i in range(2)]
+    np.testing.assert_allclose(loss(both, gt), (twice[0] + twice[1]) / 2, rtol=1e-5)
 
 
 def test_grad_outer_loss_gradient_equals_finite_differences_in_float64():
@@ -70,8 +74,14 @@ def test_grad_outer_loss_gradient_equals_finite_differences_in_float64():
 
         params = variables["params"]
         assert jax.tree_util.tree_leaves(params)[0].dtype == jnp.float64
-        grads = jax.jit(jax.grad(loss))(params)
-        loss_jit = jax.jit(loss)
+        # One compiled program for both (the differences only need its value): compiling the
+        # float64 network twice costs more than the gradients it computes on the way.
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        grads = value_and_grad(params)[1]
+
+        def loss_jit(p):
+            return value_and_grad(p)[0]
+
         rng = np.random.default_rng(0)
         eps = 1e-6
         for _ in range(3):

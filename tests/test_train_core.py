@@ -14,7 +14,6 @@ from jaxmvd.train import (
     check_finite,
     create_train_state,
     drn_loss_fn,
-    drn_optimizer,
     make_train_step,
     raft_loss_fn,
     replicate,
@@ -54,8 +53,8 @@ def _assert_trees_close(a, b, start, tol=1e-2):
                                    err_msg=jax.tree_util.keystr(path))
 
 
-def _one_step_both_ways(make_loss_fn, optimizer, variables, batch, reduction):
-    single = make_train_step(make_loss_fn(None), optimizer, loss_reduction=reduction, donate=False)
+def _one_step_both_ways(make_loss_fn, optimizer, variables, batch, reduction, single=None):
+    single = single or make_train_step(make_loss_fn(None), optimizer, loss_reduction=reduction, donate=False)
     s_state, s_metrics = single(create_train_state(variables, optimizer), batch)
     devices = jax.local_devices()[:DEVICES]
     parallel = make_train_step(make_loss_fn("batch"), optimizer, axis_name="batch", loss_reduction=reduction,
@@ -65,14 +64,23 @@ def _one_step_both_ways(make_loss_fn, optimizer, variables, batch, reduction):
     return (s_state, s_metrics), (unreplicate(p_state), unreplicate(p_metrics))
 
 
-def test_drn_pmap_step_equals_single_device_step():
-    assert jax.local_device_count() >= DEVICES, "conftest fakes 4 CPU devices"
+@pytest.fixture(scope="module")
+def drn_step():
+    """(model, variables, batch, single-device train step): the step is compiled once, for the
+    pmap comparison and the non-finite check both."""
     model = DRN(irm="surrogate", iterations=1, config="tiny")
     batch = _drn_batch(size=(64, 64))
     variables = jit_init(model, jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
                                                                          "confidence")))
+    step = make_train_step(drn_loss_fn(model), _SGD, loss_reduction="sum", donate=False)
+    return model, variables, batch, step
+
+
+def test_drn_pmap_step_equals_single_device_step(drn_step):
+    assert jax.local_device_count() >= DEVICES, "conftest fakes 4 CPU devices"
+    model, variables, batch, single = drn_step
     (s, sm), (p, pm) = _one_step_both_ways(
-        lambda axis: drn_loss_fn(model.clone(axis_name=axis)), _SGD, variables, batch, "sum")
+        lambda axis: drn_loss_fn(model.clone(axis_name=axis)), _SGD, variables, batch, "sum", single)
     np.testing.assert_allclose(pm["loss"], sm["loss"], rtol=1e-5)
     assert int(p.step) == int(s.step) == 1
     _assert_trees_close(p.params, s.params, variables["params"])
@@ -100,14 +108,9 @@ def test_raft_pmap_step_equals_single_device_step():
     _assert_trees_close(p.opt_state, s.opt_state, jax.tree.map(np.zeros_like, s.opt_state))
 
 
-def test_nonfinite_step_leaves_the_state_and_raises():
-    model = DRN(irm="none", config="tiny")
-    batch = _drn_batch(2)
-    variables = jit_init(model, jax.random.key(0), *(batch[k][:1] for k in ("image", "normals", "tri_depth",
-                                                                         "confidence")))
-    optimizer = drn_optimizer()
-    step = make_train_step(drn_loss_fn(model), optimizer, loss_reduction="sum", donate=False)
-    state = create_train_state(variables, optimizer)
+def test_nonfinite_step_leaves_the_state_and_raises(drn_step):
+    _, variables, batch, step = drn_step
+    state = create_train_state(variables, _SGD)
     bad = dict(batch, image=batch["image"] * np.float32("nan"))
     new, metrics = step(state, bad)
     assert not bool(metrics["finite"])

@@ -30,8 +30,8 @@ def _settings(**loop):
 
 def _run(workdir, eval_frames=True, **loop):
     c = _settings(**loop)
-    if not eval_frames:
-        c["data"]["eval"] = ""
+    if not eval_frames:  # nor sigma's calibration, which the smoke run's tests check
+        c["data"]["eval"] = c["data"]["calibrate"] = ""
     return run_experiment(workdir, settings_from_dict(c))
 
 
@@ -93,7 +93,7 @@ def test_killed_run_resumes_to_the_same_result(one_device_run, tmp_path):
     workdir = tmp_path / "w"
     cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke",
            "--workdir", str(workdir), "--config.loop.num_devices=1", "--config.loop.progress=False",
-           "--config.figures=False", "--config.data.eval="]
+           "--config.figures=False", "--config.data.eval=", "--config.data.calibrate="]
     env = dict(os.environ)
     killed = subprocess.run(cmd + ["--config.loop.kill_at_step=5"], capture_output=True, text=True, env=env,
                             timeout=600)
@@ -170,7 +170,7 @@ def test_flow_and_joint_stages_train_raft_with_the_drn(tmp_path):
     from jaxmvd.inference.load import load_trained
 
     c = _settings(num_devices=1)
-    c["data"].update(flow="raft", eval="")
+    c["data"].update(flow="raft", eval="", calibrate="")
     c["optim"]["steps"] = 2
     c["flow"] = dict(enabled=True, variant="small", synthetic_steps=1, synthetic_scenes=1, real_steps=1,
                      batch_size=2, iters=2, eval_iters=2)
@@ -261,7 +261,8 @@ def test_a_synthetic_dataset_prepares_trains_and_evaluates_per_scene(tmp_path):
     workdir = tmp_path / "w"
     train = subprocess.run([sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "smoke",
                             "--workdir", str(workdir), f"--config.data.train=dataset:{root}:train",
-                            "--config.data.eval=", "--config.optim.steps=4", "--config.loop.num_devices=1",
+                            "--config.data.eval=", "--config.data.calibrate=", "--config.optim.steps=4",
+                            "--config.loop.num_devices=1",
                             "--config.loop.progress=False", f"--config.data.prepared={tmp_path / 'cache'}"],
                            capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert train.returncode == 0, train.stderr[-3000:]
