@@ -3,7 +3,8 @@
     python benchmarks/input_pipeline.py [--out docs/results/input_pipeline.json]
 
 On procedural datasets (`jaxmvd synth`, 64x96, 12 frames a scene) of 10 and 100 scenes:
-- prepare: seconds and cache bytes per keyframe (DIS and GT flow);
+- prepare: seconds and cache bytes per keyframe (DIS and GT flow; with --raft also RAFT-small,
+  randomly initialised, 12 iterations, on the smallest dataset: a trained RAFT costs the same);
 - loader: examples per second of `GrainBatches` (batch 4) with 0 and 2 worker processes,
   against the DRN's training step on the same batches (tiny width, as in the smoke config);
 - memory: peak RSS of a whole 200-step training run (`train.py --config smoke`) on each dataset,
@@ -33,6 +34,19 @@ def _settings(train: str, flow: str = "dis"):
     return settings_from_dict(c)
 
 
+def _random_raft():
+    """RAFT-small with random weights (none can be downloaded here), as prepare's flow."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmvd.models import RAFT, init_variables
+    from jaxmvd.pipeline import RaftFlow
+
+    model = RAFT("small")
+    z = jnp.zeros((1, 64, 96, 3))
+    return RaftFlow(model, init_variables(model, jax.random.key(0), z, z, iters=1), iters=12)
+
+
 def _peak_rss_mib(cmd: list[str]) -> tuple[float, float]:
     """(peak RSS in MiB, seconds) of a command run in a fresh child of a fresh Python."""
     wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
@@ -51,6 +65,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "input_pipeline.json")
     parser.add_argument("--scenes", type=int, nargs="+", default=[10, 100])
     parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--raft", action="store_true", help="also time prepare with RAFT-small flow")
+    parser.add_argument("--only-prepare", action="store_true", help="skip the loader and memory runs")
     args = parser.parse_args()
 
     from jaxmvd.data.synthetic import write_dataset
@@ -70,6 +86,22 @@ def main() -> None:
                 "s_per_keyframe": summary.seconds / summary.keyframes,
                 "bytes_per_keyframe": summary.bytes / summary.keyframes}
             print(f"prepare {n} scenes, {flow}: {summary}", flush=True)
+    if args.raft:
+        n = min(args.scenes)
+        s = _settings(f"dataset:{work / f'synth{n}'}", "raft")
+        summary = prepare(s.data.train, s.data, work / f"cache{n}_raft", raft=_random_raft(), progress=False)
+        results["prepare"][f"{n}_raft"] = {
+            "scenes": summary.scenes, "keyframes": summary.keyframes,
+            "s_per_keyframe": summary.seconds / summary.keyframes,
+            "bytes_per_keyframe": summary.bytes / summary.keyframes,
+            "raft": "small, random init, 12 iterations (compile included)"}
+        print(f"prepare {n} scenes, raft: {summary}", flush=True)
+    if args.only_prepare:
+        previous = json.loads(args.out.read_text()) if args.out.is_file() else {}
+        args.out.write_text(json.dumps({**previous, "prepare": {**previous.get("prepare", {}),
+                                                                  **results["prepare"]}}, indent=2) + "\n")
+        print(f"wrote {args.out} (prepare entries)")
+        return
 
     largest = max(args.scenes)
     cache = PreparedCache(next((work / f"cache{largest}_dis").iterdir()))

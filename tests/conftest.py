@@ -79,8 +79,8 @@ def jit_init(model, key, *args, **kwargs):
 _INIT_STORE = "JAXMVD_TEST_INIT_STORE"
 # DRN fields that change no variable (names, shapes or values; tests/test_drn.py checks), set to
 # one value for jit_init's canonical init; and IRM variants with the same variables as another.
-CANONICAL_DRN_FIELDS = dict(iterations=1, remat=False, unroll=None, solver_steps=4, solver_adjoint="recursive",
-                            solver_prox=1.0, solver_rtol=1e-4, solver_atol=1e-6)
+CANONICAL_DRN_FIELDS = dict(iterations=1, remat=False, unroll=None, solver_steps=4,
+                            solver_adjoint="recursive", solver_prox=1.0, solver_rtol=1e-4, solver_atol=1e-6)
 _CANONICAL_IRM = {"grad_fo": "grad"}
 
 
@@ -148,7 +148,8 @@ SLOW_FIRST = ("test_compare_irm_smoke_writes_one_finite_row_per_variant",
 def pytest_collection_modifyitems(config, items):
     if config.getoption("markexpr") == "slow":
         rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-        items.sort(key=lambda item: rank.get(item.originalname, len(rank)))  # stable: the rest keep their order
+        # A stable sort: the rest keep their order.
+        items.sort(key=lambda item: rank.get(item.originalname, len(rank)))
 
 
 def pytest_xdist_make_scheduler(config, log):

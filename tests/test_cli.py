@@ -202,10 +202,19 @@ def test_strict_predict_stops_on_inverted_poses(smoke_run, tmp_path):
     assert not (tmp_path / "o" / "depth").exists()
 
 
-def test_console_script_help_on_every_subcommand():
-    for sub in ("predict", "evaluate", "check", "convert"):
+def test_console_script_help_on_every_subcommand(capsys):
+    # The module runs as a script, and forwards evaluate to experiments/evaluate.py (a process
+    # each: every start imports JAX again, ~2.5 s) ...
+    for sub in ("predict", "evaluate"):
         out = subprocess.run([sys.executable, "-m", "jaxmvd.cli", sub, "--help"], capture_output=True,
                              text=True, check=True).stdout
+        assert "usage" in out.lower() and len(out) > 200, sub
+    # ... and every subcommand of its own has its help.
+    for sub in ("predict", "check", "convert", "prepare", "synth"):
+        with pytest.raises(SystemExit) as exit_code:
+            main([sub, "--help"])
+        assert exit_code.value.code == 0
+        out = capsys.readouterr().out
         assert "usage" in out.lower() and len(out) > 200, sub
 
 
