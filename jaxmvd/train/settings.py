@@ -213,10 +213,11 @@ def settings_from_dict(c: dict) -> RunSettings:
 
 
 def apply_compile_settings(s: RunSettings) -> None:
-    """With `s.fast_compile`, XLA's optimisation passes off and JAX's RBG PRNG: a tiny DRN's
-    train step then compiles in ~0.8x the time and its initialisation (hundreds of threefry
-    random-bit kernels) in ~0.3x, while running a little slower; this process's later programs
-    all compile so. Only the initial weights' random bits change. Without it, nothing is touched."""
+    """With `s.fast_compile`, XLA's optimisation passes off and JAX's RBG PRNG (an init's
+    hundreds of threefry random-bit kernels compile slowly): the smoke comparison took 3:34
+    instead of 4:22 with them, its programs running a little slower. This process's later
+    programs all compile so. Only the initial weights' random bits change. Without it, nothing
+    is touched."""
     if not s.fast_compile:
         return
     import jax
