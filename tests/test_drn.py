@@ -210,7 +210,7 @@ def test_variables_depend_on_neither_the_input_size_nor_k():
     # The other fields jit_init sets to one value (and grad_fo's own init) change no variable's
     # name, shape or dtype; Flax draws each variable from the key folded with its path, so
     # neither do they change a value.
-    from conftest import _CANONICAL_IRM, CANONICAL_DRN_FIELDS
+    from conftest import _CANONICAL_IRM, canonical_drn_fields
 
     def tree(m):
         return jax.tree.map(lambda a: (a.shape, a.dtype), jax.eval_shape(m.init, jax.random.key(3), *args))
@@ -218,7 +218,7 @@ def test_variables_depend_on_neither_the_input_size_nor_k():
     changed = dict(iterations=3, remat=True, unroll=2, solver_steps=9, solver_adjoint="implicit",
                    solver_prox=0.5, solver_rtol=1e-2, solver_atol=1e-3)
     for irm in ("solver", *_CANONICAL_IRM):  # the variants those fields (and the mapping) concern
-        base = DRN(config="tiny", irm=_CANONICAL_IRM.get(irm, irm), **CANONICAL_DRN_FIELDS)
+        base = DRN(config="tiny", irm=_CANONICAL_IRM.get(irm, irm), **canonical_drn_fields())
         assert tree(DRN(config="tiny", irm=irm, **changed)) == tree(base), irm
 
 
