@@ -1,6 +1,6 @@
 """The IRM variant comparison behind `python experiments/compare_irm.py`.
 
-Every variant is trained with the same data, steps, seeds and DRN width (`run_experiment` with
+Every variant is trained with the same data, steps, seeds and DRN width (`train_run` with
 only the IRM changed), then evaluated on the same held-out frames. On top of the metric table:
 RMSE at every IRM step, the weighted LS cost C before and after each step, training-step time,
 peak memory and inference time against K (with and without remat), and the outer-loss
@@ -12,6 +12,7 @@ Variants: the `jaxmvd.models.irm` registry names, with the solver split by adjoi
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxmvd.checkpoint import Checkpointer
+from jaxmvd.checkpoint import Checkpointer, drn_model
 from jaxmvd.evaluation.refined import evaluate_ranges
 from jaxmvd.inference.load import load_trained
 from jaxmvd.metrics import depth_metrics
@@ -32,7 +33,7 @@ from jaxmvd.pipeline import make_refiner
 from jaxmvd.train.core import create_train_state, make_train_step
 from jaxmvd.train.data import DRNBatches, training_examples
 from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
-from jaxmvd.train.experiment import run_experiment
+from jaxmvd.train.experiment import TrainedRun, train_run
 from jaxmvd.train.logging import read_metrics
 from jaxmvd.train.settings import apply_compile_settings, settings_from_dict
 
@@ -80,24 +81,25 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     pairs = runs_of(compare)
     print(f"{len(pairs)} (variant, K) pairs x {len(compare['seeds'])} seed(s) -> {workdir}, "
           f"{jobs} at a time", flush=True)
-    # The training data first, here: the runs then read the same cache.
-    settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
-    examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
-    batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
-    width = config["model"]["width"]
-    checkpoints = compare.get("checkpoint_curve", False)
-    tasks = [(train_and_evaluate, (workdir, config, variant, k, seed), {"checkpoints": checkpoints})
-             for seed in compare["seeds"] for variant, k in pairs]
-    # The outer-loss gradient pairs at the first seed's trained parameters of their first variant:
-    # each starts once that run is done, in the same worker processes as the runs.
-    gradients_file = workdir / "gradients.json"
-    gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
-    k0, seed0 = compare["ks"][0], compare["seeds"][0]
-    dependents = [] if gradients else [
-        (tasks.index(next(t for t in tasks if t[1][2:] == (a, k0, seed0))),
-         (_gradient_pair, (workdir, config, a, b, k0, seed0, compare["gradient_batches"]), {}))
-        for a, b in GRADIENT_PAIRS if a in compare["variants"] and b in compare["variants"]]
-    runs, pair_results = _run_all(tasks, jobs, dependents)
+    with _worker_pool(jobs) or contextlib.nullcontext() as pool:
+        # The training data first, here: the runs then read the same cache.
+        settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
+        examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
+        batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
+        width = config["model"]["width"]
+        checkpoints = compare.get("checkpoint_curve", False)
+        tasks = [(train_and_evaluate, (workdir, config, variant, k, seed), {"checkpoints": checkpoints})
+                 for seed in compare["seeds"] for variant, k in pairs]
+        # The outer-loss gradient pairs at the first seed's trained parameters of their first variant:
+        # each starts once that run is done, in the same worker processes as the runs.
+        gradients_file = workdir / "gradients.json"
+        gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
+        k0, seed0 = compare["ks"][0], compare["seeds"][0]
+        dependents = [] if gradients else [
+            (tasks.index(next(t for t in tasks if t[1][2:] == (a, k0, seed0))),
+             (_gradient_pair, (workdir, config, a, b, k0, seed0, compare["gradient_batches"]), {}))
+            for a, b in GRADIENT_PAIRS if a in compare["variants"] and b in compare["variants"]]
+        runs, pair_results = _run_all(tasks, pool, dependents)
     if dependents:
         gradients = pair_results
         gradients_file.write_text(json.dumps(gradients, indent=2, default=float) + "\n")
@@ -143,26 +145,42 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     return workdir / "compare_irm.json"
 
 
-def _run_all(tasks: list, jobs: int, dependents: list = ()) -> tuple[list, list]:
-    """([fn(*args, **kwargs) for fn, args, kwargs in tasks], the same of `dependents`), `jobs` at a
-    time in fresh processes (spawned: JAX does not survive a fork). A dependent (i, task) starts
-    once tasks[i] has finished. The slowest variants start first, so that the last ones running
-    side by side are short; the results keep the order given."""
-    if jobs <= 1 or len(tasks) + len(dependents) <= 1:
-        return [fn(*a, **kw) for fn, a, kw in tasks], [fn(*a, **kw) for _, (fn, a, kw) in dependents]
+def _worker_pool(jobs: int):
+    """`jobs` fresh processes (spawned: JAX does not survive a fork), started now, so that their
+    imports (JAX, Flax, orbax, the TensorBoard writer: seconds each) overlap with this process's
+    data preparation; None for jobs <= 1."""
+    if jobs <= 1:
+        return None
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_import_worker_modules)
+    for _ in range(jobs):  # each submit to a pool with no idle worker spawns one
+        pool.submit(int)
+    return pool
+
+
+def _import_worker_modules():
+    import tensorboardX  # noqa: F401  (imported by the first run's MetricsLog otherwise)
+
+
+def _run_all(tasks: list, pool, dependents: list = ()) -> tuple[list, list]:
+    """([fn(*args, **kwargs) for fn, args, kwargs in tasks], the same of `dependents`), in `pool`'s
+    processes (None: here, one after another). A dependent (i, task) starts once tasks[i] has
+    finished. The slowest variants start first, so that the last ones running side by side are
+    short; the results keep the order given."""
+    if pool is None:
+        return [fn(*a, **kw) for fn, a, kw in tasks], [fn(*a, **kw) for _, (fn, a, kw) in dependents]
     order = sorted(range(len(tasks)), key=lambda i: _START_ORDER.get(tasks[i][1][2], 1))
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {i: pool.submit(tasks[i][0], *tasks[i][1], **tasks[i][2]) for i in order}
-        later = {}
-        for j in sorted(range(len(dependents)), key=lambda j: order.index(dependents[j][0])):
-            i, (fn, a, kw) = dependents[j]
-            futures[i].result()  # then queued behind the runs not yet started
-            later[j] = pool.submit(fn, *a, **kw)
-        return ([futures[i].result() for i in range(len(tasks))],
-                [later[j].result() for j in range(len(dependents))])
+    futures = {i: pool.submit(tasks[i][0], *tasks[i][1], **tasks[i][2]) for i in order}
+    later = {}
+    for j in sorted(range(len(dependents)), key=lambda j: order.index(dependents[j][0])):
+        i, (fn, a, kw) = dependents[j]
+        futures[i].result()  # then queued behind the runs not yet started
+        later[j] = pool.submit(fn, *a, **kw)
+    return ([futures[i].result() for i in range(len(tasks))],
+            [later[j].result() for j in range(len(dependents))])
 
 
 # Tasks are (fn, (workdir, config, variant, ...), kwargs); the solver's runs take longest (its
@@ -220,9 +238,14 @@ def _run_config(base: dict, variant: str, k: int, seed: int) -> dict:
     return c
 
 
-def _held_out(run_dir: Path, c: dict, base: dict, step: int | None = None):
-    """(summaries, results) of the checkpoint `step` (default: the last) on the held-out ranges."""
-    model, variables, meta, raft = load_trained(run_dir, step)
+def _held_out(run_dir: Path, c: dict, base: dict, step: int | None = None, trained: TrainedRun | None = None):
+    """(summaries, results) of the checkpoint `step` (default: the last; or the run just `trained`,
+    without reading it back) on the held-out ranges."""
+    if trained is not None:
+        model, variables, meta, raft = (drn_model(trained.meta, evaluation=True), trained.variables,
+                                        trained.meta, trained.raft)
+    else:
+        model, variables, meta, raft = load_trained(run_dir, step)
     d = settings_from_dict({**c, "data": {**c["data"], "eval": base["data"]["eval"]}}).data
     refiner = make_refiner(model, variables, normal_source=meta["data"]["normals"])
     return evaluate_ranges(refiner, d.eval, size=d.size, policy=d.policy, offsets=d.offsets,
@@ -263,9 +286,9 @@ def train_and_evaluate(workdir: Path, base: dict, variant: str, k: int, seed: in
         return out
     settings = settings_from_dict(c)
     t0 = time.perf_counter()
-    run_experiment(run_dir, settings, cache_dir=Path(workdir) / "cache")
+    trained = train_run(run_dir, settings, cache_dir=Path(workdir) / "cache")
     train_s = time.perf_counter() - t0
-    summaries, results = _held_out(run_dir, c, base)
+    summaries, results = _held_out(run_dir, c, base, trained=trained)
     out = {"variant": variant, "K": k, "seed": seed, "train_wall_s": train_s,
            "final_loss": _final_loss(run_dir), "sequences": {}}
     for res in results:

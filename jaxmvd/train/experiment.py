@@ -70,10 +70,47 @@ def _to_json(x):
     return json.loads(json.dumps(dataclasses.asdict(x), default=str))
 
 
+@dataclasses.dataclass
+class TrainedRun:
+    """What a run's training stages leave for its calibration and evaluation."""
+
+    meta: dict  # the checkpoint meta (model, optim, data, baseline)
+    variables: dict  # the DRN's final variables (the joint stage's, when it ran)
+    raft: object  # the RAFT flow source (FlowNet) or None
+    normal_network: object  # the normal net (a callable) or None
+    checkpoint_dir: Path  # where the final DRN checkpoint lies
+    timings: dict
+
+
 def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> dict:
     """Train the DRN on s.data.train and evaluate it on s.data.eval; returns the eval summary.
     `cache_dir` (default WORKDIR/cache) holds the triangulated keyframes; runs on the same data
     may share it."""
+    workdir = Path(workdir)
+    run = train_run(workdir, s, cache_dir)
+    d, lead, progress = s.data, jax.process_index() == 0, s.loop.progress and jax.process_index() == 0
+    args = (run.meta, run.variables, d, run.raft, run.normal_network, run.meta["baseline"], progress)
+    sigma_scale = 1.0
+    if lead and d.calibrate:
+        t0 = time.perf_counter()
+        sigma_scale = _calibrate(run.checkpoint_dir, *args)
+        run.timings["calibrate_s"] = time.perf_counter() - t0
+    if not lead or not d.eval:
+        return {}
+    t0 = time.perf_counter()
+    out, summaries, results = _evaluate_and_write(workdir, "eval", *args, sigma_scale)
+    run.timings["eval_s"] = time.perf_counter() - t0
+    (workdir / "timings.json").write_text(json.dumps(run.timings, indent=2) + "\n")
+    if s.figures:
+        for res in results:
+            refinement_panel(res, workdir / f"panel_{res.name}.png")
+        sparsification_plot(summaries, workdir / "sparsification.png")
+    return out
+
+
+def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> TrainedRun:
+    """The training stages of `run_experiment` (flow, normals, DRN, joint; each resumable), with
+    the checkpoints and logs they write to WORKDIR."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     apply_compile_settings(s)
@@ -156,7 +193,7 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     t0 = time.perf_counter()
     variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
-                             checkpoint_dir=workdir / "checkpoints")
+                             checkpoint_dir=workdir / "checkpoints", loss_figure=s.figures)
     timings["train_s"] = time.perf_counter() - t0
     if joint:
         # (A resumed run evaluated the separate stages already.)
@@ -168,24 +205,8 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
         t0 = time.perf_counter()
         variables, raft = _train_joint(workdir, s, meta, variables, raft, normal_network, progress)
         timings["joint_s"] = time.perf_counter() - t0
-    sigma_scale = 1.0
-    if lead and d.calibrate:
-        t0 = time.perf_counter()
-        sigma_scale = _calibrate(workdir / ("checkpoints_joint" if joint else "checkpoints"), meta, variables,
-                                 d, raft, normal_network, baseline, progress)
-        timings["calibrate_s"] = time.perf_counter() - t0
-    if not lead or not d.eval:
-        return {}
-    t0 = time.perf_counter()
-    out, summaries, results = _evaluate_and_write(workdir, "eval", meta, variables, d, raft, normal_network,
-                                                  baseline, progress, sigma_scale)
-    timings["eval_s"] = time.perf_counter() - t0
-    (workdir / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
-    if s.figures:
-        for res in results:
-            refinement_panel(res, workdir / f"panel_{res.name}.png")
-        sparsification_plot(summaries, workdir / "sparsification.png")
-    return out
+    return TrainedRun(meta, variables, raft, normal_network,
+                      workdir / ("checkpoints_joint" if joint else "checkpoints"), timings)
 
 
 def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,

@@ -59,7 +59,7 @@ def _compile_then_meet(step_fn, state, batch, devices, name: str):
 def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: optax.GradientTransformation,
         variables: dict, batches: Callable[[int], dict], workdir: Path, settings: LoopSettings, *,
         loss_reduction: str, meta: dict | None = None,
-        checkpoint_dir: Path | None = None) -> tuple[dict, list[dict]]:
+        checkpoint_dir: Path | None = None, loss_figure: bool = True) -> tuple[dict, list[dict]]:
     """Train `variables` for settings.steps steps; returns (final variables, metric records).
 
     loss_fn_for(axis_name) makes the loss function, its networks' BatchNorms synchronised over
@@ -67,7 +67,7 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
 
     Checkpoints go to `checkpoint_dir` (default WORKDIR/checkpoints_NAME), metrics to
     WORKDIR/metrics.jsonl (lines with stage = NAME), TensorBoard events to WORKDIR/tensorboard/NAME
-    and the loss curve to WORKDIR/loss_NAME.png.
+    and the loss curve to WORKDIR/loss_NAME.png (unless not `loss_figure`).
     """
     workdir = Path(workdir)
     lead = jax.process_index() == 0
@@ -147,6 +147,6 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
     ckpt.close()
     final = unreplicate(state) if parallel else state
     records = [r for r in read_metrics(metrics_path) if r.get("stage") == name]
-    if lead and records:
+    if lead and records and loss_figure:
         loss_curve(records, workdir / f"loss_{name}.png", f"{name} training loss")
     return jax.device_get(variables_of(final)), records
