@@ -56,7 +56,7 @@ def jit_init(model, key, *args, **kwargs):
     if isinstance(model, (DRN, RAFT)):
         args = tuple(jnp.zeros((1, 64, 64) + a.shape[3:], a.dtype) for a in args)
         if isinstance(model, DRN):
-            model = model.clone(**canonical_drn_fields(), irm=_CANONICAL_IRM.get(model.irm, model.irm))
+            model = model.for_init()
     key_data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     leaves = jax.tree.leaves(args)
     shapes = [(np.shape(a), str(getattr(a, "dtype", None) or np.result_type(a))) for a in leaves]
@@ -79,21 +79,6 @@ def jit_init(model, key, *args, **kwargs):
 _INIT_STORE = "JAXMVD_TEST_INIT_STORE"
 # DRN fields that change no variable (names, shapes or values; tests/test_drn.py checks), set to
 # one value for jit_init's canonical init; and IRM variants with the same variables as another.
-_NO_VARIABLE_FIELDS = ("remat", "unroll", "solver_steps", "solver_adjoint", "solver_prox", "solver_rtol",
-                       "solver_atol")
-_CANONICAL_IRM = {"grad_fo": "grad"}
-
-
-def canonical_drn_fields() -> dict:
-    """K = 1 and the DRN's own defaults of the fields that change no variable."""
-    import dataclasses
-
-    from jaxmvd.models import DRN
-
-    defaults = {f.name: f.default for f in dataclasses.fields(DRN)}
-    return {"iterations": 1, **{name: defaults[name] for name in _NO_VARIABLE_FIELDS}}
-
-
 def pytest_configure(config):
     """One folder of remembered inits (jit_init) per test run, made by the controlling process
     before the xdist workers start (they inherit its environment), removed at the end."""

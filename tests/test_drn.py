@@ -201,25 +201,25 @@ def test_grad_inner_gradient_equals_finite_differences():
 
 
 def test_variables_depend_on_neither_the_input_size_nor_k():
-    """What conftest.jit_init relies on: its canonical init (batch 1, 64x64, K = 1) gives the
-    variables an init on the real inputs would (the variant with the most variables)."""
+    """What init_variables and conftest.jit_init rely on: the canonical init (DRN.for_init; the
+    tests' on batch 1 at 64x64) gives the variables an init of the model itself on the real
+    inputs would (the variant with the most variables)."""
     model = DRN(config="tiny", irm="grad", iterations=2, depth_scale="median_global", global_log_scale=True)
     args = _inputs(2, (96, 128))
     direct = jax.jit(model.init)(jax.random.key(3), *args)
     jax.tree.map(np.testing.assert_array_equal, direct, jit_init(model, jax.random.key(3), *args))
-    # The other fields jit_init sets to one value (and grad_fo's own init) change no variable's
+    # The fields DRN.for_init sets to one value (and grad_fo's own init) change no variable's
     # name, shape or dtype; Flax draws each variable from the key folded with its path, so
     # neither do they change a value.
-    from conftest import _CANONICAL_IRM, canonical_drn_fields
-
     def tree(m):
         return jax.tree.map(lambda a: (a.shape, a.dtype), jax.eval_shape(m.init, jax.random.key(3), *args))
 
     changed = dict(iterations=3, remat=True, unroll=2, solver_steps=9, solver_adjoint="implicit",
                    solver_prox=0.5, solver_rtol=1e-2, solver_atol=1e-3)
-    for irm in ("solver", *_CANONICAL_IRM):  # the variants those fields (and the mapping) concern
-        base = DRN(config="tiny", irm=_CANONICAL_IRM.get(irm, irm), **canonical_drn_fields())
-        assert tree(DRN(config="tiny", irm=irm, **changed)) == tree(base), irm
+    assert set(changed) == set(DRN.VARIABLE_FREE_FIELDS)  # every one of them changed
+    for irm in ("solver", *DRN.SAME_VARIABLES_AS):  # the variants those fields (and the mapping) concern
+        model = DRN(config="tiny", irm=irm, **changed)
+        assert tree(model) == tree(model.for_init()), irm
 
 
 def test_solver_lowers_the_cost():

@@ -10,6 +10,7 @@ at 240x320 this is the reference network, and its `drn.ckpt` loads with
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 from collections.abc import Callable, Mapping
@@ -165,6 +166,18 @@ class DRN(nn.Module):
     depth_scale: str = "none"  # none (the reference: metric inputs) | median (see above)
     relative_log_scale: bool = False  # log_scale models the relative error (no log s shift)
     global_log_scale: bool = False  # median_global only: also a per-keyframe log-scale offset
+
+    # Fields that change no variable (tests/test_drn.py checks by eval_shape), and IRM variants
+    # with another's variables: an init of the canonical model gives every such DRN the same
+    # variables from the same key, and the same program (one compile, one compile-cache entry).
+    VARIABLE_FREE_FIELDS = ("iterations", "remat", "unroll", "solver_steps", "solver_adjoint", "solver_prox",
+                            "solver_rtol", "solver_atol")
+    SAME_VARIABLES_AS = {"grad_fo": "grad"}
+
+    def for_init(self) -> DRN:
+        """This DRN with K = 1 and the defaults of the fields that change no variable."""
+        defaults = {f.name: f.default for f in dataclasses.fields(DRN) if f.name in self.VARIABLE_FREE_FIELDS}
+        return self.clone(**{**defaults, "iterations": 1}, irm=self.SAME_VARIABLES_AS.get(self.irm, self.irm))
 
     @nn.compact
     def __call__(self, image, normals, depth, confidence, train: bool = False):

@@ -12,6 +12,9 @@ _UNOPTIMISED = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive
 
 def init_variables(model, key: jax.Array, *args, **kwargs) -> dict:
     """`model.init(key, *args, **kwargs)`, jitted (eagerly, each of its hundreds of ops would
-    compile on its own) and compiled without XLA's optimisation passes."""
+    compile on its own) and compiled without XLA's optimisation passes. A model with a
+    `for_init` (the DRN) is initialised as that canonical model: the same variables, and one
+    program for all models that share them."""
+    model = model.for_init() if hasattr(model, "for_init") else model
     init = jax.jit(functools.partial(model.init, **kwargs))
     return init.lower(key, *args).compile(_UNOPTIMISED)(key, *args)

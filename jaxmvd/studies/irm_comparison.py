@@ -57,6 +57,11 @@ def compare_section(config: dict) -> dict:
         # One checkpoint per run, at its end: each save costs about a second, and nothing here
         # reads the intermediate ones.
         config["loop"] = {**config.get("loop", {}), "checkpoint_every": config["optim"]["steps"]}
+        # Such runs are short, mostly compiling (single-threaded) and tracing (Python): one
+        # process more than cores keeps the cores busy (smoke: 185 s against 194 s with 2 on
+        # 2 cores, measured one after the other).
+        if jax.default_backend() == "cpu":
+            compare["jobs"] = (os.cpu_count() or 1) + 1
     compare.setdefault("costs", True)
     compare.setdefault("jobs", default_jobs())
     return compare
@@ -81,7 +86,8 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     pairs = runs_of(compare)
     print(f"{len(pairs)} (variant, K) pairs x {len(compare['seeds'])} seed(s) -> {workdir}, "
           f"{jobs} at a time", flush=True)
-    with _worker_pool(jobs) or contextlib.nullcontext() as pool:
+    compile_cache = _share_compiles(workdir)
+    with _worker_pool(jobs, compile_cache) or contextlib.nullcontext() as pool:
         # The training data first, here: the runs then read the same cache.
         settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
         examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
@@ -145,7 +151,18 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
     return workdir / "compare_irm.json"
 
 
-def _worker_pool(jobs: int):
+def _share_compiles(workdir: Path) -> str:
+    """The persistent compilation cache of this comparison's processes: the one configured
+    (e.g. JAX_COMPILATION_CACHE_DIR), else WORKDIR/xla_cache. Variants with the same variables
+    share their init program (DRN.for_init) and those that differ only in their backward pass
+    (grad and grad_fo, the solver's two adjoints) their evaluation program: one compiles, the
+    other reads it."""
+    cache = jax.config.jax_compilation_cache_dir or str(Path(workdir) / "xla_cache")
+    jax.config.update("jax_compilation_cache_dir", cache)
+    return cache
+
+
+def _worker_pool(jobs: int, compile_cache: str):
     """`jobs` fresh processes (spawned: JAX does not survive a fork), started now, so that their
     imports (JAX, Flax, orbax, the TensorBoard writer: seconds each) overlap with this process's
     data preparation; None for jobs <= 1."""
@@ -155,13 +172,14 @@ def _worker_pool(jobs: int):
     from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_import_worker_modules)
+                               initializer=_start_worker, initargs=(compile_cache,))
     for _ in range(jobs):  # each submit to a pool with no idle worker spawns one
         pool.submit(int)
     return pool
 
 
-def _import_worker_modules():
+def _start_worker(compile_cache: str):
+    jax.config.update("jax_compilation_cache_dir", compile_cache)  # before anything compiles
     import tensorboardX  # noqa: F401  (imported by the first run's MetricsLog otherwise)
 
 
@@ -172,7 +190,7 @@ def _run_all(tasks: list, pool, dependents: list = ()) -> tuple[list, list]:
     short; the results keep the order given."""
     if pool is None:
         return [fn(*a, **kw) for fn, a, kw in tasks], [fn(*a, **kw) for _, (fn, a, kw) in dependents]
-    order = sorted(range(len(tasks)), key=lambda i: _START_ORDER.get(tasks[i][1][2], 1))
+    order = sorted(range(len(tasks)), key=lambda i: _START_ORDER.get(tasks[i][1][2], 2))
     futures = {i: pool.submit(tasks[i][0], *tasks[i][1], **tasks[i][2]) for i in order}
     later = {}
     for j in sorted(range(len(dependents)), key=lambda j: order.index(dependents[j][0])):
@@ -183,9 +201,12 @@ def _run_all(tasks: list, pool, dependents: list = ()) -> tuple[list, list]:
             [later[j].result() for j in range(len(dependents))])
 
 
-# Tasks are (fn, (workdir, config, variant, ...), kwargs); the solver's runs take longest (its
-# optimistix loop compiles slowest), "none" shortest.
-_START_ORDER = {"solver": 0, "solver_implicit": 0, "none": 2}
+# Tasks are (fn, (workdir, config, variant, ...), kwargs). The solver's runs take longest (its
+# optimistix loop compiles slowest), "none" shortest. A variant that shares its programs with
+# another (solver_implicit with solver, grad_fo with grad: the same init, the same forward pass)
+# starts after it, so that it reads them from the compilation cache instead of compiling them
+# at the same time.
+_START_ORDER = {"solver": 0, "surrogate": 0, "solver_implicit": 1, "grad": 1, "grad_fo": 2, "none": 3}
 GRADIENT_PAIRS = (("grad", "grad_fo"), ("solver", "solver_implicit"))
 
 

@@ -38,8 +38,9 @@ class TrainState:
 def create_train_state(variables, optimizer: optax.GradientTransformation) -> TrainState:
     """Step 0 of a network's variables ({"params", optional "batch_stats"})."""
     params = variables["params"]
+    # Jitted: eagerly, each of its per-parameter ops is a program of its own (~1.4 s for the DRN).
     return TrainState(jnp.zeros((), jnp.int32), params, variables.get("batch_stats", {}),
-                      optimizer.init(params))
+                      jax.jit(optimizer.init)(params))
 
 
 def variables_of(state: TrainState) -> dict:
