@@ -1,6 +1,7 @@
 """The prepared cache and its grain input pipeline: prepare cost, loader throughput, memory.
 
     python benchmarks/input_pipeline.py [--out docs/results/input_pipeline.json]
+    python benchmarks/input_pipeline.py --raft --only-prepare --scenes 4 --size 240 320
 
 On procedural datasets (`jaxmvd synth`, 64x96, 12 frames a scene) of 10 and 100 scenes:
 - prepare: seconds and cache bytes per keyframe (DIS and GT flow; with --raft also RAFT-small,
@@ -9,6 +10,7 @@ On procedural datasets (`jaxmvd synth`, 64x96, 12 frames a scene) of 10 and 100 
   against the DRN's training step on the same batches (tiny width, as in the smoke config);
 - memory: peak RSS of a whole 200-step training run (`train.py --config smoke`) on each dataset,
   which must not grow with the number of scenes (the examples are never all in memory).
+`--size H W --only-prepare` times prepare at another size (e.g. the paper's 240x320).
 """
 
 from __future__ import annotations
@@ -25,12 +27,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _settings(train: str, flow: str = "dis"):
+def _settings(train: str, flow: str = "dis", size: tuple[int, int] = (64, 96)):
     from experiments.configs import smoke
     from jaxmvd.train.settings import settings_from_dict
 
     c = smoke.get_config().to_dict()
-    c["data"].update(train=train, eval="", flow=flow)
+    c["data"].update(train=train, eval="", flow=flow, size=tuple(size))
     return settings_from_dict(c)
 
 
@@ -67,6 +69,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--raft", action="store_true", help="also time prepare with RAFT-small flow")
     parser.add_argument("--only-prepare", action="store_true", help="skip the loader and memory runs")
+    parser.add_argument("--size", type=int, nargs=2, default=[64, 96], metavar=("H", "W"),
+                        help="the synthetic scenes' and keyframes' size (the loader and memory runs: 64x96)")
     args = parser.parse_args()
 
     from jaxmvd.data.synthetic import write_dataset
@@ -75,27 +79,30 @@ def main() -> None:
 
     work = Path(tempfile.mkdtemp(prefix="jaxmvd_input_pipeline_"))
     results: dict = {"prepare": {}, "loader": {}, "training_rss": {}}
+    suffix = "" if tuple(args.size) == (64, 96) else f"_{args.size[0]}x{args.size[1]}"
+    if suffix and not args.only_prepare:
+        parser.error("--size other than 64 96 times prepare only: add --only-prepare")
     for n in args.scenes:
         root = work / f"synth{n}"
-        write_dataset(root, n, 12, (64, 96), seed=0, progress=False)
+        write_dataset(root, n, 12, tuple(args.size), seed=0, progress=False)
         for flow in ("dis", "gt"):
-            s = _settings(f"dataset:{root}", flow)
+            s = _settings(f"dataset:{root}", flow, args.size)
             summary = prepare(s.data.train, s.data, work / f"cache{n}_{flow}", progress=False)
-            results["prepare"][f"{n}_{flow}"] = {
+            results["prepare"][f"{n}_{flow}{suffix}"] = {
                 "scenes": summary.scenes, "keyframes": summary.keyframes,
                 "s_per_keyframe": summary.seconds / summary.keyframes,
                 "bytes_per_keyframe": summary.bytes / summary.keyframes}
-            print(f"prepare {n} scenes, {flow}: {summary}", flush=True)
+            print(f"prepare {n} scenes at {args.size[0]}x{args.size[1]}, {flow}: {summary}", flush=True)
     if args.raft:
         n = min(args.scenes)
-        s = _settings(f"dataset:{work / f'synth{n}'}", "raft")
+        s = _settings(f"dataset:{work / f'synth{n}'}", "raft", args.size)
         summary = prepare(s.data.train, s.data, work / f"cache{n}_raft", raft=_random_raft(), progress=False)
-        results["prepare"][f"{n}_raft"] = {
+        results["prepare"][f"{n}_raft{suffix}"] = {
             "scenes": summary.scenes, "keyframes": summary.keyframes,
             "s_per_keyframe": summary.seconds / summary.keyframes,
             "bytes_per_keyframe": summary.bytes / summary.keyframes,
             "raft": "small, random init, 12 iterations (compile included)"}
-        print(f"prepare {n} scenes, raft: {summary}", flush=True)
+        print(f"prepare {n} scenes at {args.size[0]}x{args.size[1]}, raft: {summary}", flush=True)
     if args.only_prepare:
         previous = json.loads(args.out.read_text()) if args.out.is_file() else {}
         args.out.write_text(json.dumps({**previous, "prepare": {**previous.get("prepare", {}),
