@@ -49,6 +49,12 @@ def _random_raft():
     return RaftFlow(model, init_variables(model, jax.random.key(0), z, z, iters=1), iters=12)
 
 
+def _prepare_entry(summary) -> dict:
+    return {"scenes": summary.scenes, "keyframes": summary.keyframes,
+            "s_per_keyframe": summary.seconds / summary.keyframes,
+            "bytes_per_keyframe": summary.bytes / summary.keyframes}
+
+
 def _peak_rss_mib(cmd: list[str]) -> tuple[float, float]:
     """(peak RSS in MiB, seconds) of a command run in a fresh child of a fresh Python."""
     wrapper = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
@@ -88,20 +94,14 @@ def main() -> None:
         for flow in ("dis", "gt"):
             s = _settings(f"dataset:{root}", flow, args.size)
             summary = prepare(s.data.train, s.data, work / f"cache{n}_{flow}", progress=False)
-            results["prepare"][f"{n}_{flow}{suffix}"] = {
-                "scenes": summary.scenes, "keyframes": summary.keyframes,
-                "s_per_keyframe": summary.seconds / summary.keyframes,
-                "bytes_per_keyframe": summary.bytes / summary.keyframes}
+            results["prepare"][f"{n}_{flow}{suffix}"] = _prepare_entry(summary)
             print(f"prepare {n} scenes at {args.size[0]}x{args.size[1]}, {flow}: {summary}", flush=True)
     if args.raft:
         n = min(args.scenes)
         s = _settings(f"dataset:{work / f'synth{n}'}", "raft", args.size)
         summary = prepare(s.data.train, s.data, work / f"cache{n}_raft", raft=_random_raft(), progress=False)
         results["prepare"][f"{n}_raft{suffix}"] = {
-            "scenes": summary.scenes, "keyframes": summary.keyframes,
-            "s_per_keyframe": summary.seconds / summary.keyframes,
-            "bytes_per_keyframe": summary.bytes / summary.keyframes,
-            "raft": "small, random init, 12 iterations (compile included)"}
+            **_prepare_entry(summary), "raft": "small, random init, 12 iterations (compile included)"}
         print(f"prepare {n} scenes at {args.size[0]}x{args.size[1]}, raft: {summary}", flush=True)
     if args.only_prepare:
         previous = json.loads(args.out.read_text()) if args.out.is_file() else {}

@@ -10,8 +10,9 @@ seeds, with "spread" = their standard deviation) and the plots compare_irm_*.png
 lives in WORKDIR/runs/VARIANT_K*_seed*; re-running skips finished runs and resumes a killed one.
 A config without a `compare` section (e.g. smoke) compares every variant at its K with 1 seed.
 Runs go `compare.jobs` at a time in their own processes (default 2 on a CPU host: most of a
-small run is single-threaded XLA compiling). The smoke comparison skips the costs (--costs adds
-them): each of its six variants compiles its own train step and evaluation.
+small run is single-threaded XLA compiling; a config without a compare section, one more than
+cores). The smoke comparison skips the costs (--costs adds them): each of its six variants
+compiles its own train step and evaluation.
 The comparison itself is `jaxmvd.studies.irm_comparison.run_comparison`.
 """
 

@@ -77,8 +77,8 @@ def jit_init(model, key, *args, **kwargs):
 
 
 _INIT_STORE = "JAXMVD_TEST_INIT_STORE"
-# DRN fields that change no variable (names, shapes or values; tests/test_drn.py checks), set to
-# one value for jit_init's canonical init; and IRM variants with the same variables as another.
+
+
 def pytest_configure(config):
     """One folder of remembered inits (jit_init) per test run, made by the controlling process
     before the xdist workers start (they inherit its environment), removed at the end."""
