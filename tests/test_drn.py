@@ -222,6 +222,21 @@ def test_variables_depend_on_neither_the_input_size_nor_k():
         assert tree(model) == tree(model.for_init()), irm
 
 
+def test_init_in_parts_gives_the_one_program_init_bitwise():
+    """init_variables initialises a DRN as its trunk and its update block (DRN.init_parts), each
+    on stand-in inputs: the values of the whole DRN's init in one program on the real inputs
+    (grad is checked above, through jit_init)."""
+    from jaxmvd.models import init_variables
+    from jaxmvd.models.initialize import _UNOPTIMISED
+
+    args = _inputs(2, (64, 96))
+    for model in (DRN(config="tiny", irm="surrogate", iterations=2),
+                  DRN(config="tiny", irm="solver", iterations=3, depth_scale="median")):
+        key = jax.random.key(5)
+        whole = jax.jit(model.for_init().init).lower(key, *args).compile(_UNOPTIMISED)(key, *args)
+        jax.tree.map(np.testing.assert_array_equal, whole, init_variables(model, key, *args))
+
+
 def test_solver_lowers_the_cost():
     model = DRN(irm="solver", iterations=3, config="tiny")
     args = _inputs(2, (64, 64))

@@ -14,6 +14,7 @@ from jaxmvd.train import (
     check_finite,
     create_train_state,
     drn_loss_fn,
+    loss_gradient,
     make_train_step,
     raft_loss_fn,
     replicate,
@@ -120,3 +121,38 @@ def test_nonfinite_step_leaves_the_state_and_raises(drn_step):
     good, metrics = step(state, batch)
     assert bool(metrics["finite"]) and int(good.step) == 1
     assert jnp.isfinite(metrics["loss"])
+
+
+def _toy_loss(params, batch_stats, batch):
+    err = batch["x"] @ params["w"] + params["b"] - batch["y"]
+    loss = jnp.mean(err ** 2)
+    return loss, (batch_stats, {"max_err": jnp.max(jnp.abs(err))})
+
+
+def test_split_step_is_the_fused_step_in_two_programs():
+    rng = np.random.default_rng(0)
+    batches = [{"x": rng.normal(size=(8, 3)).astype(np.float32),
+                "y": rng.normal(size=(8, 1)).astype(np.float32)} for _ in range(3)]
+    variables = {"params": {"w": jnp.ones((3, 1)), "b": jnp.zeros((1, 1))}}
+    opt = optax.adam(1e-2)
+    fused = make_train_step(_toy_loss, opt, donate=False)
+    split = make_train_step(_toy_loss, opt, donate=False, split=True)
+    a = b = create_train_state(variables, opt)
+    for batch in batches:
+        a, ma = fused(a, batch)
+        b, mb = split(b, batch)
+        assert set(ma) == set(mb) == {"max_err", "loss", "grad_norm", "finite"}
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), (a, ma), (b, mb))
+    assert int(b.step) == 3
+    # Its first program is loss_gradient's: the gradient pairs of the IRM comparison rely on it.
+    (loss, _), grads = loss_gradient(_toy_loss)(b.params, b.batch_stats, batches[0])
+    _, metrics = split(b, batches[0])
+    np.testing.assert_allclose(loss, metrics["loss"])
+    np.testing.assert_allclose(optax.tree.norm(grads), metrics["grad_norm"], rtol=1e-6)
+    # The non-finite guard holds in two programs too.
+    bad = dict(batches[0], x=batches[0]["x"] * np.float32("nan"))
+    new, metrics = split(b, bad)
+    assert not bool(metrics["finite"])
+    jax.tree.map(np.testing.assert_array_equal, new, b)
+    with pytest.raises(ValueError, match="one device"):
+        make_train_step(_toy_loss, opt, axis_name="batch", split=True)

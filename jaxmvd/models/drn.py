@@ -179,6 +179,38 @@ class DRN(nn.Module):
         defaults = {f.name: f.default for f in dataclasses.fields(DRN) if f.name in self.VARIABLE_FREE_FIELDS}
         return self.clone(**{**defaults, "iterations": 1}, irm=self.SAME_VARIABLES_AS.get(self.irm, self.irm))
 
+    def init_parts(self, image, normals, depth, confidence) -> list[tuple[nn.Module, tuple]]:
+        """(module, init inputs) pairs whose inits, merged, are this DRN's variables: the trunk
+        (this DRN with irm="none": encoders, fusion and heads) and the IRM's `update_block` alone.
+        Flax draws a module's random numbers from the key and the module's path, so each part
+        gets the values that this DRN's own init gives it (tests/test_drn.py checks it bitwise);
+        the inputs are small stand-ins of the same batch and channels (no variable depends on
+        the image size). So every DRN of one width shares one trunk program, the larger part of
+        an init's compiling, and each IRM variant adds a small one."""
+        b = image.shape[0]
+        size = (32, 32)  # the smallest size the trunk's four halvings and convex upsampling take
+        stand_in = [jnp.zeros((b, *size, x.shape[-1]), x.dtype) for x in (image, normals)]
+        stand_in += [jnp.ones((b, *size, x.shape[-1]), x.dtype) for x in (depth, confidence)]
+        parts = [(self.clone(irm="none", parent=None), tuple(stand_in))]
+        if self.irm != "none":
+            fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(DRN)
+                      if f.init and f.name not in ("parent", "name")}
+            parts.append((_UpdateBlockAlone(**fields, parent=None), tuple(stand_in)))
+        return parts
+
+    def _update_block(self, cfg: DRNConfig) -> nn.Module:
+        """The IRM steps as one `nn.scan`, named `update_block` in the calling module."""
+        step_class = IRM_STEPS[self.irm]
+        fields = dict(hidden=cfg.hidden, head=cfg.head, mask_head=cfg.mask_head)
+        if step_class is SolverStep:
+            fields.update(max_steps=self.solver_steps, adjoint=self.solver_adjoint, prox=self.solver_prox,
+                          rtol=self.solver_rtol, atol=self.solver_atol)
+        step = nn.remat(step_class) if self.remat else step_class
+        scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
+                       in_axes=(0, nn.broadcast), length=self.iterations,
+                       unroll=_scan_unroll(self.unroll, self.remat))
+        return scan(**fields, name="update_block")
+
     @nn.compact
     def __call__(self, image, normals, depth, confidence, train: bool = False):
         cfg = CONFIGS[self.config] if isinstance(self.config, str) else self.config
@@ -217,16 +249,7 @@ class DRN(nn.Module):
         costs = jnp.zeros((0, b, 2), h0.dtype)
         converged = jnp.zeros((0, b), bool)
         if k > 0:
-            step_class = IRM_STEPS[self.irm]
-            fields = dict(hidden=cfg.hidden, head=cfg.head, mask_head=cfg.mask_head)
-            if step_class is SolverStep:
-                fields.update(max_steps=self.solver_steps, adjoint=self.solver_adjoint, prox=self.solver_prox,
-                              rtol=self.solver_rtol, atol=self.solver_atol)
-            step = nn.remat(step_class) if self.remat else step_class
-            scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False},
-                           in_axes=(0, nn.broadcast), length=k,
-                           unroll=_scan_unroll(self.unroll, self.remat))
-            _, (h_k, d_k, m_k, costs, converged) = scan(**fields, name="update_block")(
+            _, (h_k, d_k, m_k, costs, converged) = self._update_block(cfg)(
                 (h0, d0, m0), None, lowres_triangulation(depth, confidence))
             hs = jnp.concatenate([hs, h_k], axis=0)
             ds = jnp.concatenate([ds, d_k], axis=0)
@@ -245,6 +268,20 @@ class DRN(nn.Module):
                 log_scales = log_scales + jnp.log(scale)[None]
         return {"depth": depths, "log_scale": log_scales, "irm_cost": costs,
                 "irm_converged": converged, "log_correction": correction}
+
+
+class _UpdateBlockAlone(DRN):
+    """A DRN's `update_block` (its IRM steps) alone, on stand-in inputs, at the root as in the
+    DRN: its init gives the update block the variables that the DRN's init gives it
+    (`DRN.init_parts`)."""
+
+    @nn.compact
+    def __call__(self, image, normals, depth, confidence):
+        cfg = CONFIGS[self.config] if isinstance(self.config, str) else self.config
+        b, h, w = image.shape[0], image.shape[1] // UPSAMPLE, image.shape[2] // UPSAMPLE
+        state = (jnp.zeros((b, h, w, cfg.hidden), image.dtype), jnp.ones((b, h, w, 1), image.dtype),
+                 jnp.zeros((b, h, w, MASK_CHANNELS), image.dtype))
+        return self._update_block(cfg)(state, None, lowres_triangulation(depth, confidence))
 
 
 def _scan_unroll(unroll: bool | int | None, remat: bool) -> int:

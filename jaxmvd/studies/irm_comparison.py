@@ -12,11 +12,13 @@ Variants: the `jaxmvd.models.irm` registry names, with the solver split by adjoi
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import copy
 import json
 import os
 import statistics
+import threading
 import time
 from pathlib import Path
 
@@ -30,10 +32,10 @@ from jaxmvd.inference.load import load_trained
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.models import DRN, init_variables
 from jaxmvd.pipeline import make_refiner
-from jaxmvd.train.core import create_train_state, make_train_step
+from jaxmvd.train.core import create_train_state, loss_gradient, make_train_step
 from jaxmvd.train.data import DRNBatches, training_examples
 from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
-from jaxmvd.train.experiment import TrainedRun, train_run
+from jaxmvd.train.experiment import TrainedRun, drn_stage, prepared_training, train_run, training_drn
 from jaxmvd.train.logging import read_metrics
 from jaxmvd.train.settings import apply_compile_settings, settings_from_dict
 
@@ -88,21 +90,29 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
           f"{jobs} at a time", flush=True)
     compile_cache = _share_compiles(workdir)
     with _worker_pool(jobs, compile_cache) or contextlib.nullcontext() as pool:
-        # The training data first, here: the runs then read the same cache.
         settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
+        # Every variant's init runs the trunk's program (DRN.init_parts): compiled here, beside
+        # the data preparation and the workers' start, then read from the cache by all of them.
+        apply_compile_settings(settings)  # as the runs compile
+        warm = threading.Thread(target=_compile_trunk_init, args=(settings,))
+        warm.start()
+        # The training data first, here: the runs then read the same cache.
         examples = training_examples(settings.data.train, settings.data, workdir / "cache", progress=False)
         batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
+        warm.join()
         width = config["model"]["width"]
         checkpoints = compare.get("checkpoint_curve", False)
         tasks = [(train_and_evaluate, (workdir, config, variant, k, seed), {"checkpoints": checkpoints})
                  for seed in compare["seeds"] for variant, k in pairs]
         # The outer-loss gradient pairs at the first seed's trained parameters of their first variant:
-        # each starts once that run is done, in the same worker processes as the runs.
+        # each starts once both runs are done (their gradient programs are then in the compilation
+        # cache), in the same worker processes as the runs.
         gradients_file = workdir / "gradients.json"
         gradients = json.loads(gradients_file.read_text()) if gradients_file.is_file() else []
         k0, seed0 = compare["ks"][0], compare["seeds"][0]
+        run_index = {t[1][2:]: i for i, t in enumerate(tasks)}
         dependents = [] if gradients else [
-            (tasks.index(next(t for t in tasks if t[1][2:] == (a, k0, seed0))),
+            ((run_index[a, k0, seed0], run_index[b, k0, seed0]),
              (_gradient_pair, (workdir, config, a, b, k0, seed0, compare["gradient_batches"]), {}))
             for a, b in GRADIENT_PAIRS if a in compare["variants"] and b in compare["variants"]]
         runs, pair_results = _run_all(tasks, pool, dependents)
@@ -162,6 +172,14 @@ def _share_compiles(workdir: Path) -> str:
     return cache
 
 
+def _compile_trunk_init(settings) -> None:
+    """Compile (into the compilation cache) the init program of the trunk that every variant's
+    DRN shares, as the runs will (settings applied): one keyframe's channels."""
+    model = training_drn(settings).clone(irm="none")
+    stand_in = [jnp.zeros((1, 32, 32, c)) for c in (3, 3, 1, 2)]
+    init_variables(model, jax.random.key(settings.seed), *stand_in)
+
+
 def _worker_pool(jobs: int, compile_cache: str):
     """`jobs` fresh processes (spawned: JAX does not survive a fork), started now, so that their
     imports (JAX, Flax, orbax, the TensorBoard writer: seconds each) overlap with this process's
@@ -185,18 +203,24 @@ def _start_worker(compile_cache: str):
 
 def _run_all(tasks: list, pool, dependents: list = ()) -> tuple[list, list]:
     """([fn(*args, **kwargs) for fn, args, kwargs in tasks], the same of `dependents`), in `pool`'s
-    processes (None: here, one after another). A dependent (i, task) starts once tasks[i] has
-    finished. The slowest variants start first, so that the last ones running side by side are
-    short; the results keep the order given."""
+    processes (None: here, one after another). A dependent ((i, ...), task) starts once those
+    tasks have finished. The slowest variants start first, so that the last ones running side by
+    side are short; the results keep the order given."""
     if pool is None:
         return [fn(*a, **kw) for fn, a, kw in tasks], [fn(*a, **kw) for _, (fn, a, kw) in dependents]
     order = sorted(range(len(tasks)), key=lambda i: _START_ORDER.get(tasks[i][1][2], 2))
     futures = {i: pool.submit(tasks[i][0], *tasks[i][1], **tasks[i][2]) for i in order}
-    later = {}
-    for j in sorted(range(len(dependents)), key=lambda j: order.index(dependents[j][0])):
-        i, (fn, a, kw) = dependents[j]
-        futures[i].result()  # then queued behind the runs not yet started
-        later[j] = pool.submit(fn, *a, **kw)
+    later, waiting = {}, dict(enumerate(dependents))
+    while waiting:  # each dependent is queued (behind the runs not yet started) once its runs are done
+        for j, (needs, (fn, a, kw)) in list(waiting.items()):
+            if all(futures[i].done() for i in needs):
+                for i in needs:
+                    futures[i].result()  # a failed run fails here
+                later[j] = pool.submit(fn, *a, **kw)
+                del waiting[j]
+        running = [futures[i] for needs, _ in waiting.values() for i in needs if not futures[i].done()]
+        if running:
+            concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
     return ([futures[i].result() for i in range(len(tasks))],
             [later[j].result() for j in range(len(dependents))])
 
@@ -220,14 +244,23 @@ def _trained_run(workdir: Path, compare: dict, variant: str) -> Path | None:
 
 
 def _gradient_pair(workdir: Path, config: dict, a: str, b: str, k: int, seed: int, num_batches: int) -> dict:
-    """`gradient_agreement` of variants a and b at a's trained parameters (run a_K{k}_seed{seed})."""
-    settings = settings_from_dict({**config, "data": {**config["data"], "eval": ""}})
-    apply_compile_settings(settings)
-    examples = training_examples(settings.data.train, settings.data, Path(workdir) / "cache", progress=False)
-    batches = DRNBatches(examples, settings.optim.batch_size, 0, False)
-    _, variables, _, _ = load_trained(Path(workdir) / "runs" / f"{a}_K{k}_seed{seed}")
-    return gradient_agreement(variables, a, b, k, config["model"]["width"],
-                              [batches(i) for i in range(num_batches)])
+    """`gradient_agreement` of variants a and b at a's trained parameters (run a_K{k}_seed{seed}),
+    on the runs' first `num_batches` training batches. Each gradient is its run's own (the same
+    network, loss and batches: `drn_stage`), whose program that run's split train step compiled:
+    read from the comparison's compilation cache rather than compiled again (at smoke size,
+    about 20 s of compiling per variant)."""
+    workdir = Path(workdir)
+    _, variables, _, _ = load_trained(workdir / "runs" / f"{a}_K{k}_seed{seed}")
+    # On the device, as the training state is (host arrays would make another program).
+    variables = jax.device_put(variables, jax.local_devices()[0])
+    gradients = {}
+    for variant in (a, b):
+        s = settings_from_dict(_run_config(config, variant, k, seed))
+        apply_compile_settings(s)
+        train = prepared_training(s, workdir / "runs" / f"{variant}_K{k}_seed{seed}", workdir / "cache")
+        _, loss_fn_for, batches = drn_stage(s, train)
+        gradients[variant] = loss_gradient(loss_fn_for(None))
+    return gradient_agreement(variables, gradients, [batches(i) for i in range(num_batches)])
 
 
 def model_settings(variant: str) -> dict:
@@ -256,6 +289,8 @@ def _run_config(base: dict, variant: str, k: int, seed: int) -> dict:
     # No post-hoc sigma scale: the comparison ranks by sigma (AUSE), which a scale leaves alone.
     c["data"]["calibrate"] = ""
     c["figures"] = False
+    # Two programs per step: the gradient pairs then read the gradient ones from the compilation cache.
+    c["loop"] = {**c.get("loop", {}), "split_step": True}
     return c
 
 
@@ -412,18 +447,14 @@ def measure_costs(variant: str, k: int, batch: dict, width: str, remat: bool, re
 
 # --- outer-loss gradients of variants that share parameters ------------------------------------------
 
-def gradient_agreement(variables, variant_a: str, variant_b: str, k: int, width: str, batches) -> dict:
+def gradient_agreement(variables, gradients: dict, batches) -> dict:
     """Cosine similarity and norm ratio |g_b| / |g_a| of the outer-loss gradients of two variants
     with the same parameters (grad vs grad_fo; solver vs solver_implicit), per batch, and their
-    medians."""
-    grads = {}
-    for v in (variant_a, variant_b):
-        m = model_settings(v)
-        model = DRN(irm=m["irm"], iterations=k, config=width,
-                    solver_adjoint=m.get("solver_adjoint", "recursive"))
-        loss_fn = drn_loss_fn(model, "laplace", "relative")
-        fn = jax.jit(jax.grad(lambda p, b, bs, loss_fn=loss_fn: loss_fn(p, bs, b)[0]))
-        grads[v] = [fn(variables["params"], b, variables.get("batch_stats", {})) for b in batches]
+    medians. gradients: {variant_a: fn, variant_b: fn}, each `loss_gradient` of its variant's loss,
+    `fn(params, batch_stats, batch) -> ((loss, aux), grads)`."""
+    (variant_a, variant_b), grads = list(gradients), {}
+    for v, fn in gradients.items():
+        grads[v] = [fn(variables["params"], variables.get("batch_stats", {}), b)[1] for b in batches]
     cosines, ratios = [], []
     for ga, gb in zip(grads[variant_a], grads[variant_b]):
         a = np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(ga)])

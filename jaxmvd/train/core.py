@@ -13,6 +13,7 @@ was and reports `finite = False`; the training loop stops on it (`check_finite`)
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -64,9 +65,29 @@ def check_finite(metrics: dict, step: int) -> None:
             "checkpoint is the last good state")
 
 
+def loss_gradient(loss_fn: LossFn):
+    """`jax.jit(jax.value_and_grad(loss_fn, has_aux=True))`: `(params, batch_stats, batch) ->
+    ((loss, (batch_stats, metrics)), grads)`, the first program of a split train step. The same
+    loss function (the same network and settings) traces to the same program, so another process
+    that asks for this gradient reads the compiled step's program from the compilation cache."""
+    return jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+
+
+def _apply_gradient(optimizer: optax.GradientTransformation, state: TrainState, loss, batch_stats, metrics,
+                    grads) -> tuple[TrainState, dict]:
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    new_state = TrainState(state.step + 1, optax.apply_updates(state.params, updates), batch_stats,
+                           opt_state)
+    # Guard: a non-finite step must not reach the parameters; the loop then stops on it.
+    new_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_state, state)
+    return new_state, {**metrics, "loss": loss, "grad_norm": grad_norm, "finite": finite}
+
+
 def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
                     axis_name: str | None = None, loss_reduction: str = "mean", donate: bool = True,
-                    devices=None):
+                    devices=None, split: bool = False):
     """A compiled `(state, batch) -> (state, metrics)` step.
 
     axis_name: None for one device (`jax.jit`); else the step is `jax.pmap`ped over `devices`
@@ -75,9 +96,27 @@ def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
     "mean" (a loss averaged over its batch) or "sum" (a loss summed over its batch, such as the
     reference's DRN loss normalised by H W only); gradients and metrics follow the same rule, so
     a pmapped step equals a single-device step on the global batch.
+
+    split (one device only): two programs, `loss_gradient(loss_fn)` and the optimizer update,
+    instead of one. The same computation, but XLA fuses across the boundary in one program and
+    not in two, so the parameters differ by float32 round-off after a step (1.5e-8 after two
+    steps of the tiny DRN). Its point: the gradient program can be read back by others (the IRM
+    comparison's gradient pairs) instead of compiled again.
     """
     if loss_reduction not in ("mean", "sum"):
         raise ValueError(f"loss_reduction must be 'mean' or 'sum', got {loss_reduction!r}")
+    donate_argnums = (0,) if donate else ()
+    if split:
+        if axis_name is not None:
+            raise ValueError("a split train step runs on one device (axis_name=None)")
+        gradient = loss_gradient(loss_fn)
+        update = jax.jit(functools.partial(_apply_gradient, optimizer), donate_argnums=donate_argnums)
+
+        def split_step(state: TrainState, batch):
+            (loss, (batch_stats, metrics)), grads = gradient(state.params, state.batch_stats, batch)
+            return update(state, loss, batch_stats, metrics, grads)
+
+        return split_step
 
     def step(state: TrainState, batch):
         (loss, (batch_stats, metrics)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
@@ -88,16 +127,8 @@ def make_train_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, *,
             # BatchNorm already normalised with global statistics; the running averages are
             # equal on every device up to round-off, and the mean keeps them bitwise in step.
             batch_stats = jax.lax.pmean(batch_stats, axis_name)
-        grad_norm = optax.tree.norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        new_state = TrainState(state.step + 1, optax.apply_updates(state.params, updates), batch_stats,
-                               opt_state)
-        # Guard: a non-finite step must not reach the parameters; the loop then stops on it.
-        new_state = jax.tree.map(lambda new, old: jnp.where(finite, new, old), new_state, state)
-        return new_state, {**metrics, "loss": loss, "grad_norm": grad_norm, "finite": finite}
+        return _apply_gradient(optimizer, state, loss, batch_stats, metrics, grads)
 
-    donate_argnums = (0,) if donate else ()
     if axis_name is None:
         return jax.jit(step, donate_argnums=donate_argnums)
     return jax.pmap(step, axis_name=axis_name, donate_argnums=donate_argnums, devices=devices)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -40,7 +41,7 @@ from jaxmvd.checkpoint import (
 )
 from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
-from jaxmvd.models import init_variables
+from jaxmvd.models import DRN, init_variables
 from jaxmvd.pipeline import choose_baseline, make_refiner
 from jaxmvd.train.data import Batches
 from jaxmvd.train.drn import drn_loss_fn
@@ -156,9 +157,8 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
         timings["normals_s"] = time.perf_counter() - t0
         normal_meta = {"weights": portable_path(workdir / f"checkpoints_{NORMAL_STAGE}", workdir)}
     t0 = time.perf_counter()
-    prepared_root = Path(d.prepared) if d.prepared else (cache_dir or workdir / "cache") / "prepared"
-    train = prepared_cache(d.train, d, prepared_root, raft=raft, normal_network=normal_network,
-                           progress=progress, strict=d.strict)
+    train = prepared_training(s, workdir, cache_dir, raft=raft, normal_network=normal_network,
+                              progress=progress)
     timings["data_s"] = time.perf_counter() - t0
     if lead:
         sets = f", {len(d.train_offsets)} view offset sets" if d.train_offsets else ""
@@ -177,19 +177,11 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
             "data": {"normals": d.normals, "flow": d.flow, "size": list(d.size), "raft": raft_meta,
                      "normal_net": normal_meta},
             "baseline": baseline}
-    model = drn_model(meta, evaluation=False)
+    model, loss_fn_for, batches = drn_stage(s, train)
     first = train[0]
     x = {k: jnp.asarray(first[k][None]) for k in ("image", "normals", "tri_depth", "confidence")}
     variables = init_variables(model, jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
                                x["confidence"])
-    groups = cache_groups(train) if d.balance == "range" else None
-    batches = GrainBatches(train, s.optim.batch_size, s.loop.steps, s.seed, d.flip, d.train_crop or None,
-                           groups, workers=d.loader_workers, scale=d.scale_augment or None)
-
-    def loss_fn_for(axis_name):
-        return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error,
-                           s.optim.scale_loss_weight)
-
     t0 = time.perf_counter()
     variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
@@ -207,6 +199,39 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
         timings["joint_s"] = time.perf_counter() - t0
     return TrainedRun(meta, variables, raft, normal_network,
                       workdir / ("checkpoints_joint" if joint else "checkpoints"), timings)
+
+
+def prepared_training(s: RunSettings, workdir: Path, cache_dir: Path | None, *, raft=None,
+                      normal_network=None, progress: bool = False):
+    """The prepared cache of s.data.train that `train_run` trains the DRN on (preparing what is
+    missing): s.data.prepared, else CACHE_DIR/prepared (WORKDIR/cache/prepared)."""
+    d = s.data
+    cache_dir = (Path(cache_dir) if cache_dir else Path(workdir) / "cache") if d.cache else None
+    root = Path(d.prepared) if d.prepared else (cache_dir or Path(workdir) / "cache") / "prepared"
+    return prepared_cache(d.train, d, root, raft=raft, normal_network=normal_network, progress=progress,
+                          strict=d.strict)
+
+
+def training_drn(s: RunSettings) -> DRN:
+    """The DRN that `train_run` trains for settings s."""
+    return drn_model({"model": _to_json(s.model), "optim": _to_json(s.optim)}, evaluation=False)
+
+
+def drn_stage(s: RunSettings, train) -> tuple[DRN, Callable, GrainBatches]:
+    """The DRN stage's network, loss function (`loss_fn_for(axis_name)`) and training batches (step
+    -> batch) on the prepared cache `train`: one construction for the training and for whatever must
+    compute its very gradient (the IRM comparison's gradient pairs)."""
+    d = s.data
+    model = training_drn(s)
+    groups = cache_groups(train) if d.balance == "range" else None
+    batches = GrainBatches(train, s.optim.batch_size, s.loop.steps, s.seed, d.flip, d.train_crop or None,
+                           groups, workers=d.loader_workers, scale=d.scale_augment or None)
+
+    def loss_fn_for(axis_name):
+        return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error,
+                           s.optim.scale_loss_weight)
+
+    return model, loss_fn_for, batches
 
 
 def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,

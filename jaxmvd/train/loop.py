@@ -79,7 +79,8 @@ def fit(name: str, loss_fn_for: Callable[[str | None], Callable], optimizer: opt
     axis = AXIS if parallel else None
     # pmap over every device of every process by default (devices=None); a subset only on one host.
     step_fn = make_train_step(loss_fn_for(axis), optimizer, axis_name=axis, loss_reduction=loss_reduction,
-                              devices=devices if parallel and settings.num_devices else None)
+                              devices=devices if parallel and settings.num_devices else None,
+                              split=settings.split_step and not parallel)
 
     state = create_train_state(variables, optimizer)
     if jax.process_count() > 1:

@@ -17,6 +17,10 @@ class LoopSettings:
     keep_checkpoints: int = 3
     num_devices: int = 0  # 0: every local device
     progress: bool = True
+    # The gradient and the optimizer update as two programs (`make_train_step(split=True)`; one
+    # device only, ignored under pmap): the IRM comparison's runs, whose gradient pairs then read
+    # the gradient programs from the compilation cache.
+    split_step: bool = False
     # Fault injection, for tests of resumption and of the non-finite guard (-1: off).
     kill_at_step: int = -1  # the process exits abruptly after this step, as if killed
     nan_at_step: int = -1  # this step's batch is made NaN
