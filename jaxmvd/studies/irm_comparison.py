@@ -260,6 +260,7 @@ def _gradient_pair(workdir: Path, config: dict, a: str, b: str, k: int, seed: in
         train = prepared_training(s, workdir / "runs" / f"{variant}_K{k}_seed{seed}", workdir / "cache")
         _, loss_fn_for, batches = drn_stage(s, train)
         gradients[variant] = loss_gradient(loss_fn_for(None))
+    # Both runs read the same batches (the same data and seed): b's stand for both.
     return gradient_agreement(variables, gradients, [batches(i) for i in range(num_batches)])
 
 
