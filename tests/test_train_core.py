@@ -144,7 +144,7 @@ def test_split_step_is_the_fused_step_in_two_programs():
         assert set(ma) == set(mb) == {"max_err", "loss", "grad_norm", "finite"}
         jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), (a, ma), (b, mb))
     assert int(b.step) == 3
-    # Its first program is loss_gradient's: the gradient pairs of the IRM comparison rely on it.
+    # loss_gradient gives the split step's loss and gradient (the IRM comparison's pairs use it).
     (loss, _), grads = loss_gradient(_toy_loss)(b.params, b.batch_stats, batches[0])
     _, metrics = split(b, batches[0])
     np.testing.assert_allclose(loss, metrics["loss"])

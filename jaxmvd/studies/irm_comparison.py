@@ -253,14 +253,14 @@ def _gradient_pair(workdir: Path, config: dict, a: str, b: str, k: int, seed: in
     _, variables, _, _ = load_trained(workdir / "runs" / f"{a}_K{k}_seed{seed}")
     # On the device, as the training state is (host arrays would make another program).
     variables = jax.device_put(variables, jax.local_devices()[0])
+    settings = {v: settings_from_dict(_run_config(config, v, k, seed)) for v in (a, b)}
+    apply_compile_settings(settings[a])
+    # Both runs read the same prepared data with the same seed, so the same batches.
+    train = prepared_training(settings[a], workdir / "runs" / f"{a}_K{k}_seed{seed}", workdir / "cache")
     gradients = {}
-    for variant in (a, b):
-        s = settings_from_dict(_run_config(config, variant, k, seed))
-        apply_compile_settings(s)
-        train = prepared_training(s, workdir / "runs" / f"{variant}_K{k}_seed{seed}", workdir / "cache")
+    for variant, s in settings.items():
         _, loss_fn_for, batches = drn_stage(s, train)
         gradients[variant] = loss_gradient(loss_fn_for(None))
-    # Both runs read the same batches (the same data and seed): b's stand for both.
     return gradient_agreement(variables, gradients, [batches(i) for i in range(num_batches)])
 
 
