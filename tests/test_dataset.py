@@ -10,7 +10,7 @@ import pytest
 from jaxmvd.cli import main as cli
 from jaxmvd.data.dataset import list_scenes, parse_dataset, parse_sources
 from jaxmvd.data.keyframes import FrameRange
-from jaxmvd.train.data import training_examples
+from jaxmvd.train.data import gaussian_blur, training_examples
 from jaxmvd.train.prepare import EXAMPLE_KEYS, PreparedCache, prepare
 from jaxmvd.train.settings import settings_from_dict
 
@@ -162,6 +162,25 @@ def test_grain_batches_equal_the_step_indexed_batches_and_resume_mid_epoch(tmp_p
                                    rtol=1e-6)
         sqrt_h = [b["confidence"][..., 1][kept[..., 0]] for b in (x, y)]
         np.testing.assert_array_equal(*sqrt_h)
+    # Photometric augmentation: the same examples, only the image changed, the same way again.
+    coloured = [GrainBatches(cache, 4, steps, 3, True, (16, 32), groups, process_index=0, process_count=1,
+                             photometric=True) for _ in range(2)]
+    assert "photometric=True" in repr(coloured[0].source) and "photometric" not in repr(loader.source)
+    for step in range(2):
+        x, again, y = coloured[0](step), coloured[1](step), reference(step)
+        np.testing.assert_array_equal(x["image"], again["image"])
+        for key in set(y) - {"image"}:
+            np.testing.assert_array_equal(x[key], y[key], err_msg=key)
+        assert x["image"].dtype == np.float32 and 0 <= x["image"].min() and x["image"].max() <= 1
+        change = np.abs(x["image"] - y["image"]).reshape(4, -1).mean(1)
+        assert np.all(change > 1e-3), change  # every example's colours moved
+    # The blur keeps a flat image flat and its mean, and smooths an edge.
+    flat = np.full((6, 7, 3), 0.4)
+    np.testing.assert_allclose(gaussian_blur(flat, 0.8), flat, rtol=1e-12)
+    edge = np.zeros((6, 8, 3))
+    edge[:, 4:] = 1.0
+    blurred = gaussian_blur(edge, 0.8)
+    assert 0 < blurred[0, 3, 0] < 0.5 < blurred[0, 4, 0] < 1 and gaussian_blur(edge, 0.0) is edge
     # Two processes: each its contiguous half of every global batch.
     for p in (0, 1):
         share = GrainBatches(cache, 4, steps, 3, True, None, None, process_index=p, process_count=2)

@@ -164,6 +164,53 @@ def scale_factors(step: int, global_batch: int, bounds, seed: int) -> np.ndarray
     return np.exp(rng.uniform(np.log(bounds[0]), np.log(bounds[1]), global_batch))
 
 
+# Ranges of `photometric_params`: gamma (log-uniform), contrast, brightness, per-channel gain,
+# Gaussian blur sigma (pixels), Gaussian noise std (images in [0, 1]); about what separates two
+# RGB-D sensors' colour cameras.
+PHOTOMETRIC = {"gamma": (0.8, 1.25), "contrast": (0.8, 1.2), "brightness": (0.8, 1.2), "gain": (0.9, 1.1),
+               "blur": (0.0, 1.0), "noise": (0.0, 0.02)}
+
+
+def photometric_params(step: int, global_batch: int, seed: int) -> np.ndarray:
+    """Each example's colour change [B, 7] of step `step` (gamma, contrast, red / green / blue
+    gain including the brightness, blur sigma, noise std), drawn from `PHOTOMETRIC`: a pure
+    function of (seed, step)."""
+    rng = np.random.default_rng([seed, 4 << 30, step])
+    r = PHOTOMETRIC
+    gamma = np.exp(rng.uniform(*np.log(r["gamma"]), global_batch))
+    contrast = rng.uniform(*r["contrast"], global_batch)
+    gains = rng.uniform(*r["brightness"], (global_batch, 1)) * rng.uniform(*r["gain"], (global_batch, 3))
+    blur = rng.uniform(*r["blur"], global_batch)
+    noise = rng.uniform(*r["noise"], global_batch)
+    return np.concatenate([gamma[:, None], contrast[:, None], gains, blur[:, None], noise[:, None]], axis=1)
+
+
+def gaussian_blur(image: np.ndarray, sigma: float, radius: int = 2) -> np.ndarray:
+    """[H, W, C] blurred by a separable Gaussian of `sigma` pixels (5 taps, edges replicated)."""
+    if sigma < 1e-3:  # a zero-width kernel would divide by zero
+        return image
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    taps /= taps.sum()
+    h, w = image.shape[:2]
+    padded = np.pad(image, ((radius, radius), (0, 0), (0, 0)), mode="edge")
+    image = sum(t * padded[i:i + h] for i, t in enumerate(taps))
+    padded = np.pad(image, ((0, 0), (radius, radius), (0, 0)), mode="edge")
+    return sum(t * padded[:, i:i + w] for i, t in enumerate(taps))
+
+
+def photometric_example(example: dict, params: np.ndarray, noise_seed) -> dict:
+    """The same keyframe seen by another colour camera: the image's gamma, contrast (about its
+    mean), channel gains, blur and additive noise (`photometric_params`, the noise seeded by
+    `noise_seed`), clipped to [0, 1]. Only the DRN's image input changes: the geometry
+    (triangulation, GT) and the normals, computed from the original image, stay as they are."""
+    gamma, contrast, gains, blur, noise = params[0], params[1], params[2:5], params[5], params[6]
+    image = np.clip(example["image"], 0.0, 1.0) ** gamma
+    image = (image - image.mean()) * contrast + image.mean()
+    image = gaussian_blur(image * gains, float(blur))
+    image = image + noise * np.random.default_rng(noise_seed).standard_normal(image.shape)
+    return {**example, "image": np.clip(image, 0.0, 1.0).astype(np.float32)}
+
+
 def scale_example(example: dict, s: float, depth_range=(0.1, 10.0)) -> dict:
     """The same keyframe in a world scaled by s (translations and depths times s): an exactly
     valid example, since multi-view geometry is scale-covariant. Flow, bearings and so the

@@ -225,7 +225,8 @@ def drn_stage(s: RunSettings, train) -> tuple[DRN, Callable, GrainBatches]:
     model = training_drn(s)
     groups = cache_groups(train) if d.balance == "range" else None
     batches = GrainBatches(train, s.optim.batch_size, s.loop.steps, s.seed, d.flip, d.train_crop or None,
-                           groups, workers=d.loader_workers, scale=d.scale_augment or None)
+                           groups, workers=d.loader_workers, scale=d.scale_augment or None,
+                           photometric=d.photometric_augment)
 
     def loss_fn_for(axis_name):
         return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error,

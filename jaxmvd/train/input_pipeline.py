@@ -19,7 +19,15 @@ import grain.python as grain
 import numpy as np
 
 from jaxmvd.pipeline import DEPTH_RANGE
-from jaxmvd.train.data import DRN_KEYS, batch_indices, crop_windows, scale_example, scale_factors
+from jaxmvd.train.data import (
+    DRN_KEYS,
+    batch_indices,
+    crop_windows,
+    photometric_example,
+    photometric_params,
+    scale_example,
+    scale_factors,
+)
 from jaxmvd.train.prepare import PreparedCache
 
 
@@ -32,7 +40,7 @@ class StepOrderSource(grain.RandomAccessDataSource):
 
     def __init__(self, cache: PreparedCache, global_batch: int, steps: int, seed: int, flip: bool,
                  crop: tuple[int, int] | None, groups: np.ndarray | None, process_count: int,
-                 scale: tuple[float, float] | None = None):
+                 scale: tuple[float, float] | None = None, photometric: bool = False):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} does not split over {process_count} processes")
         self.cache, self.global_batch, self.steps, self.seed = cache, global_batch, steps, seed
@@ -45,6 +53,7 @@ class StepOrderSource(grain.RandomAccessDataSource):
         self.size = size
         self.crop = None if crop is None or tuple(crop) == size else tuple(crop)
         self.scale = None if not scale else (float(scale[0]), float(scale[1]))
+        self.photometric = bool(photometric)
 
     def __len__(self) -> int:
         return self.steps * self.global_batch
@@ -55,7 +64,9 @@ class StepOrderSource(grain.RandomAccessDataSource):
                   else hashlib.sha1(np.asarray(self.groups).tobytes()).hexdigest()[:12])
         return (f"StepOrderSource({self.cache.directory.name}, examples={self.num_examples}, "
                 f"global_batch={self.global_batch}, steps={self.steps}, seed={self.seed}, flip={self.flip}, "
-                f"crop={self.crop}, groups={groups}, processes={self.process_count}, scale={self.scale})")
+                f"crop={self.crop}, groups={groups}, processes={self.process_count}, scale={self.scale}"
+                # Named only when on, so that runs from before it existed resume.
+                + (", photometric=True" if self.photometric else "") + ")")
 
     @functools.lru_cache(maxsize=8)  # noqa: B019 (one source per run; a step's records come together)
     def _step(self, step: int):
@@ -64,24 +75,26 @@ class StepOrderSource(grain.RandomAccessDataSource):
                    if self.crop is not None else None)
         scales = (scale_factors(step, self.global_batch, self.scale, self.seed)
                   if self.scale is not None else None)
-        return indices, flips, corners, scales
+        colours = photometric_params(step, self.global_batch, self.seed) if self.photometric else None
+        return indices, flips, corners, scales, colours
 
     def __getitem__(self, g: int) -> dict:
         k, process = divmod(int(g), self.process_count)
         step, j = divmod(k, self.share)
         slot = process * self.share + j
-        indices, flips, corners, scales = self._step(step)
+        indices, flips, corners, scales, colours = self._step(step)
         example = self.cache[int(indices[slot])]
         return {"example": {key: example[key] for key in DRN_KEYS},
                 "flip": bool(self.flip and flips[slot]),
                 "corner": None if corners is None else tuple(int(c) for c in corners[slot]),
-                "scale": None if scales is None else float(scales[slot])}
+                "scale": None if scales is None else float(scales[slot]),
+                "colour": None if colours is None else (colours[slot], (self.seed, 5 << 30, step, slot))}
 
 
 class Augment(grain.MapTransform):
     """The crop window, then the horizontal flip, that the source chose for this record (as
     `crop_examples` and `flip_horizontally` do to a batch), then its world scale
-    (`scale_example`), if any."""
+    (`scale_example`) and its colour change (`photometric_example`), if any."""
 
     def __init__(self, crop: tuple[int, int] | None):
         self.crop = crop
@@ -97,6 +110,8 @@ class Augment(grain.MapTransform):
             x = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in x.items()}
         if record.get("scale") is not None:
             x = scale_example(x, record["scale"], DEPTH_RANGE)
+        if record.get("colour") is not None:
+            x = photometric_example(x, *record["colour"])
         return x
 
 
@@ -108,12 +123,12 @@ class GrainBatches:
     def __init__(self, cache: PreparedCache, global_batch: int, steps: int, seed: int, flip: bool = True,
                  crop: tuple[int, int] | None = None, groups: np.ndarray | None = None,
                  process_index: int | None = None, process_count: int | None = None, workers: int = 0,
-                 scale: tuple[float, float] | None = None):
+                 scale: tuple[float, float] | None = None, photometric: bool = False):
         # Default: this JAX process's share (grain's ShardByJaxProcess); explicit for tests.
         shard = (grain.ShardByJaxProcess(drop_remainder=True) if process_index is None
                  else grain.ShardOptions(process_index, process_count or 1, drop_remainder=True))
         self.source = StepOrderSource(cache, global_batch, steps, seed, flip, crop, groups, shard.shard_count,
-                                      scale)
+                                      scale, photometric)
         self.loader = grain.DataLoader(
             data_source=self.source,
             sampler=grain.SequentialSampler(len(self.source), grain.NoSharding()),

@@ -101,6 +101,10 @@ class DataSettings:
     # depths times s, `jaxmvd.train.data.scale_example`); (): off. The room's depth can then no
     # longer be learnt as such.
     scale_augment: tuple[float, ...] = ()
+    # DRN training only: each example's image seen through another colour camera (gamma,
+    # contrast, channel gains, noise; `jaxmvd.train.data.photometric_example`); the geometry and
+    # the normals are unchanged.
+    photometric_augment: bool = False
 
     def __post_init__(self):
         if self.train_crop:
