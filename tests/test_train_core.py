@@ -41,17 +41,26 @@ def _drn_batch(b=4, size=(32, 32), seed=0):
             "gt_depth": rng.uniform(0.5, 4.0, (b, h, w)).astype(np.float32)}
 
 
-def _assert_trees_close(a, b, start, tol=1e-2):
-    """The changes a - start and b - start agree leaf by leaf to `tol` of the leaf's largest change.
+def _assert_trees_close(a, b, start, leaf_tol=0.1, tree_tol=0.03):
+    """The changes a - start and b - start agree in norm: leaf by leaf to `leaf_tol` of the
+    leaf's change, and over the whole tree to `tree_tol`.
 
-    Float32 round-off differs between the two (other reduction orders, and BatchNorm's variance
-    E[x^2] - E[x]^2 from cross-device means), and a leaf's change is what the step computed; the
-    1e-6 floor covers the conv biases that a BatchNorm follows (their gradient is 0 up to round-off)."""
+    Float32 round-off differs between the two (other reduction orders, BatchNorm's variance from
+    cross-device means), and the step amplifies it: on an AVX-512 CPU, perturbing the image by
+    1e-6 (relative) moves a BatchNorm leaf of the tiny DRN's single-device step by up to 2.8 %,
+    and the pmap step differs from it by up to 2.9 % per leaf and 0.7 % over the tree; with
+    BatchNorm not synchronised across devices it differs by 1,360 % and 320 %. The 1e-6 floor
+    covers the conv biases that a BatchNorm follows (their gradient is 0 up to round-off)."""
+    total, size = [], []
     leaves = zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), jax.tree.leaves(start))
     for (path, x), y, x0 in leaves:
         dx, dy = (np.asarray(v, np.float64) - np.asarray(x0, np.float64) for v in (x, y))
-        np.testing.assert_allclose(dx, dy, rtol=0, atol=tol * np.abs(dy).max() + 1e-6,
-                                   err_msg=jax.tree_util.keystr(path))
+        diff, norm = np.linalg.norm(dx - dy), np.linalg.norm(dy)
+        assert diff <= leaf_tol * norm + 1e-6 * np.sqrt(dy.size), (jax.tree_util.keystr(path), diff, norm)
+        total.append(diff ** 2)
+        size.append(norm ** 2)
+    diff, norm = np.sqrt(sum(total)), np.sqrt(sum(size))
+    assert diff <= tree_tol * norm + 1e-6, (diff, norm)
 
 
 def _one_step_both_ways(make_loss_fn, optimizer, variables, batch, reduction, single=None):
