@@ -64,6 +64,9 @@ def main() -> None:
                         "plus 'pooled' (every keyframe of every scene)")
     parser.add_argument("--no-calibration", action="store_true",
                         help="the raw sigma, without the checkpoint's post-hoc scale")
+    parser.add_argument("--keep-triangulation", type=float, metavar="TAU",
+                        help="keep the triangulated depth where its own relative error residual / "
+                        "(sqrt_hessian * depth) is at most TAU (default: the checkpoint's; 0: off)")
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
@@ -84,7 +87,8 @@ def main() -> None:
     if args.checkpoint:
         try:
             members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=tuple(args.size),
-                                   calibrated=not args.no_calibration)
+                                   calibrated=not args.no_calibration,
+                                   keep_triangulation=args.keep_triangulation)
         except EnsembleMismatch as err:
             parser.error(str(err))
         if len(members) > 1 and raft is None and any(m.raft is not None for m in members[1:]):

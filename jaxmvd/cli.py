@@ -100,7 +100,8 @@ def cmd_predict(args) -> int:
                         args.raft_iters)
     try:
         members = load_members(args.checkpoint, raft=raft, flow=args.flow, size=args.size,
-                               calibrated=not args.no_calibration)
+                               calibrated=not args.no_calibration,
+                               keep_triangulation=args.keep_triangulation)
     except EnsembleMismatch as err:
         raise SystemExit(f"error: {err}") from None
     flow = args.flow or members[0].flow
@@ -112,6 +113,7 @@ def cmd_predict(args) -> int:
     settings = PredictSettings(
         keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
         flow=flow, max_sigma=args.max_sigma, calibrated=not args.no_calibration, panels=not args.no_panels,
+        keep_triangulation=tuple(m.triangulation_gate for m in members),
         extra={"checkpoint": str(args.checkpoint[0]) if len(args.checkpoint) == 1
                else [str(c) for c in args.checkpoint], "pose_convention": args.pose_convention,
                "sigma_scale": [m.sigma_scale for m in members]})
@@ -255,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-calibration", action="store_true",
                    help="the raw predicted sigma, without the checkpoint's post-hoc scale (fitted on "
                         "held-out training frames after training)")
+    p.add_argument("--keep-triangulation", type=float, metavar="TAU",
+                   help="keep the triangulated depth where its own relative error residual / "
+                        "(sqrt_hessian * depth) is at most TAU (default: the checkpoint's; 0: off)")
     p.add_argument("--strict", action="store_true",
                    help="stop when the checks find a problem; frames that lack a file or a finite pose "
                         "are an error (default: left out, warned)")

@@ -87,6 +87,39 @@ def test_predict_applies_the_checkpoint_sigma_calibration_unless_told_not_to(pre
     assert json.loads((out_all / "settings.json").read_text())["extra"]["sigma_scale"] == [scale]
 
 
+def test_the_triangulation_gate_runs_in_the_refiner_the_predictor_and_predict(predicted, tmp_path):
+    """--keep-triangulation TAU (load_members(keep_triangulation=...)) overrides the checkpoint's
+    gate (0 in the smoke run): the refiner and the predictor then return the triangulated depth
+    at the kept pixels and the plain refined depth elsewhere; predict records the gate."""
+    from jaxmvd.inference.load import load_members
+    from jaxmvd.inference.predict import Predictor
+    from jaxmvd.pipeline import compute_flows
+
+    workdir, out_all, _, _ = predicted
+    (plain,) = load_members([workdir])
+    (gated,) = load_members([workdir], keep_triangulation=0.3)
+    assert plain.triangulation_gate == 0.0 and gated.triangulation_gate == 0.3
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    sample = build_sample(seq, 152, [150, 151, 153, 154], plain.size)
+    flows, valid = compute_flows(sample, "dis")
+    args = (sample["images"][None], flows[None], valid[None], sample["K"][None], sample["rel_poses"][None])
+    raw, out = plain.refiner()(*args), gated.refiner()(*args)
+    kept = out["kept_triangulation"]
+    assert 0 < kept.mean() < 1
+    np.testing.assert_array_equal(out["depth"][-1], np.where(kept, raw["tri_depth"], raw["depth"][-1]))
+    np.testing.assert_array_equal(out["log_scale"], raw["log_scale"])
+    predicted_out, _ = Predictor(gated, "dis")(sample, (flows, valid))
+    np.testing.assert_array_equal(predicted_out["kept_triangulation"], kept[0])
+    np.testing.assert_allclose(predicted_out["depth"][-1], out["depth"][-1, 0], rtol=1e-6)
+    keyframe = KEYFRAMES.split(",")[0]
+    assert main(["predict", "embedded", "--checkpoint", str(workdir), "--out", str(tmp_path), "--keyframes",
+                 keyframe, "--no-progress", "--no-check", "--no-panels", "--keep-triangulation", "0.3"]) == 0
+    assert json.loads((tmp_path / "settings.json").read_text())["keep_triangulation"] == [0.3]
+    name = seq.names[int(keyframe)]
+    depths = [np.load(folder / "depth" / f"{name}.npy") for folder in (tmp_path, out_all)]
+    assert not np.array_equal(*depths)
+
+
 def test_predict_writes_every_file_in_agreeing_units(predicted):
     _, out, _, _ = predicted
     summary = json.loads((out / "summary.json").read_text())

@@ -15,6 +15,7 @@ from jaxmvd.pipeline import (
     classical_baseline,
     compute_flows,
     drn_inputs,
+    keep_triangulation,
     keyframe_normals,
     make_ensemble_refiner,
     make_refiner,
@@ -243,3 +244,33 @@ def test_ensemble_averages_depth_and_adds_the_members_disagreement_to_the_varian
         make_ensemble_refiner([(_fake_member(d1, u1), False), (_fake_member(d1[:2], u1[:2]), False)])(*args)
     with pytest.raises(ValueError, match="at least 2"):
         make_ensemble_refiner([(_fake_member(d1, u1), False)])
+
+
+def test_keep_triangulation_keeps_the_triangulated_depth_where_its_own_error_is_small():
+    """Batched and unbatched outputs: the last IRM step takes the triangulated depth exactly where
+    residual / (sqrt_hessian * depth) <= tau; no depth or no parallax is never kept (and gives
+    no NaN); earlier steps and sigma stay; tau 0 keeps nothing."""
+    rng = np.random.default_rng(0)
+    tri = rng.uniform(0.5, 4.0, (2, 6, 7)).astype(np.float32)
+    tri[0, 0, :3] = 0.0  # no triangulated depth
+    sqrt_h = rng.uniform(0.0, 2.0, tri.shape).astype(np.float32)
+    sqrt_h[1, 2, :] = 0.0  # no parallax
+    residual = rng.uniform(0.0, 0.3, tri.shape).astype(np.float32)
+    residual[1, 2, :] = 0.0  # 0 / 0 where both vanish
+    out = {"tri_depth": tri, "residual": residual, "sqrt_hessian": sqrt_h,
+           "depth": rng.uniform(0.5, 4.0, (4, *tri.shape)).astype(np.float32),
+           "log_scale": rng.normal(size=(4, *tri.shape)).astype(np.float32)}
+    rel = residual / np.maximum(sqrt_h * tri, 1e-30)
+    expected = (tri > 0) & (sqrt_h > 0) & (rel <= 0.1)
+    for batch in (slice(None), 1):  # [B, H, W] and one keyframe's [H, W]
+        part = {k: v[:, batch] if k in ("depth", "log_scale") else v[batch] for k, v in out.items()}
+        gated = keep_triangulation(part, 0.1)
+        kept = gated["kept_triangulation"]
+        np.testing.assert_array_equal(kept, expected[batch])
+        assert 0 < kept.mean() < 1 and np.all(np.isfinite(gated["depth"]))
+        np.testing.assert_array_equal(gated["depth"][-1],
+                                      np.where(kept, part["tri_depth"], part["depth"][-1]))
+        np.testing.assert_array_equal(gated["depth"][:-1], part["depth"][:-1])
+        np.testing.assert_array_equal(gated["log_scale"], part["log_scale"])
+        assert not keep_triangulation(part, 0.0)["kept_triangulation"].any()
+    assert not expected[0, 0, :3].any() and not expected[1, 2].any()

@@ -70,3 +70,17 @@ def test_scale_augment_bounds_are_checked():
         c["data"]["scale_augment"] = bad
         with pytest.raises(ValueError, match="scale_augment"):
             settings_from_dict(c)
+
+
+def test_keep_triangulation_is_a_non_negative_relative_error():
+    from experiments.configs import default
+    from jaxmvd.train.settings import settings_from_dict
+
+    c = default.get_config().to_dict()
+    assert settings_from_dict(c).model.keep_triangulation == 0.0
+    c["model"]["keep_triangulation"] = 0.2
+    assert settings_from_dict(c).model.keep_triangulation == 0.2
+    for bad in (-0.1, float("nan"), float("inf")):
+        c["model"]["keep_triangulation"] = bad
+        with pytest.raises(ValueError, match="keep_triangulation"):
+            settings_from_dict(c)

@@ -57,9 +57,12 @@ def get_config() -> config_dict.ConfigDict:
     # keyframe's median triangulated depth, outputs scaled back) | median_global (median, plus one
     # learned scale correction per keyframe); global_log_scale: with median_global, also one
     # learned log-scale (uncertainty) offset per keyframe. See jaxmvd.models.DRN.
+    # keep_triangulation (inference only): keep the triangulated depth where its own relative error
+    # residual / (sqrt_hessian * depth) is at most this; 0: off (see docs/results/transfer.md).
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
-                                          depth_scale="none", global_log_scale=False))
+                                          depth_scale="none", global_log_scale=False,
+                                          keep_triangulation=0.0))
     c.optim = config_dict.ConfigDict(dict(steps=800, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative", scale_loss_weight=0.0))

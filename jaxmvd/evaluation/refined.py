@@ -94,7 +94,7 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                 raise ValueError(f"{path}: the {policy} policy found no view for keyframe {k}")
             pairs.append((k, views))
     keys = ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian", "normals", "depth", "sigma",
-            "irm_cost", "irm_converged")
+            "irm_cost", "irm_converged", "kept_triangulation")
     out = {k: [] for k in keys}
     samples = keyframe_samples(seq, pairs, size, flow, raft, progress, f"evaluate {path.name}")
     for sample, flows, valid in samples:
@@ -111,13 +111,15 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
             out[k].append(r[k][0])
         out["irm_cost"].append(r["irm_cost"][:, 0])  # [K, (before, after)]
         out["irm_converged"].append(r["irm_converged"][:, 0])
+        if "kept_triangulation" in r:  # the refiner's triangulation gate is on
+            out["kept_triangulation"].append(r["kept_triangulation"][0])
         # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so
         # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
         out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
         out["sigma"].append(sigma_scale * sigma_metres(r["log_scale"][-1, 0], out["depth"][-1][-1],
                                                        sigma_relative))
     arrays = {k: np.stack(v) if v else None for k, v in out.items()}
-    extra = {k: arrays.pop(k) for k in ("irm_cost", "irm_converged")}
+    extra = {k: arrays.pop(k) for k in ("irm_cost", "irm_converged", "kept_triangulation")}
     arrays["baseline"] = classical_baseline(arrays["tri_depth"], arrays["residual"], arrays["sqrt_hessian"],
                                             baseline["window"], baseline["weighting"])
     name = sequence if not str(sequence).startswith(("/", ".")) else path.name
@@ -209,6 +211,8 @@ def summarize(res: KeyframeResults) -> dict:
     refined = res.depth[:, -1]
     out["refined"] = row(refined, scored, coverage)
     out["refined_dense"] = row(refined, gt_valid, 100.0)
+    if "kept_triangulation" in res.extra:  # % of the scored pixels where the gate kept the triangulation
+        out["refined"]["kept_triangulation"] = float(100.0 * res.extra["kept_triangulation"][scored].mean())
     out["rmse_per_iteration"] = [depth_metrics(res.depth[:, k], res.gt_depth, scored)["rmse"]
                                  for k in range(res.depth.shape[1])]
     err, sigma = _scored_errors(res)
@@ -284,7 +288,9 @@ def format_tables(summaries: dict, size, baseline: dict) -> str:
                     f"delta_1.25 {g['delta_1.25_minus_triangulated']:+.1f} points; sigma earns "
                     f"{100 * g['share_of_oracle_gain_90']:.0f} % of the oracle's RMSE gain at 90 % kept "
                     f"({100 * g['uncertainty_gain_90']:.1f} of {100 * g['oracle_gain_90']:.1f} %); AUSE "
-                    f"{s['uncertainty']['ause']:.3f} vs {s['uncertainty']['ause_residual']:.3f} by residual")
+                    f"{s['uncertainty']['ause']:.3f} vs {s['uncertainty']['ause_residual']:.3f} by residual"
+                    + (f"; the triangulation kept at {s['refined']['kept_triangulation']:.0f} % of the pixels"
+                       if "kept_triangulation" in s["refined"] else ""))
     return "\n".join(lines)
 
 

@@ -18,7 +18,7 @@ from jaxmvd.checkpoint import Checkpointer, drn_model, read_calibration, resolve
 from jaxmvd.models import DRN, RAFT
 from jaxmvd.models.normal_net import NormalNet
 from jaxmvd.models.raft import load_orbax_variables
-from jaxmvd.pipeline import RaftFlow, make_refiner
+from jaxmvd.pipeline import RaftFlow, make_refiner, with_kept_triangulation
 
 
 def _weights(stored: str, workdir: Path, what: str) -> Path:
@@ -97,6 +97,7 @@ class Member:
     raft: RaftFlow | None
     normal_network: tuple | None
     calibrated: bool = True  # apply the checkpoint's post-hoc sigma scale (False: raw sigma)
+    keep_triangulation: float | None = None  # the triangulation gate; None: the checkpoint's own
 
     @property
     def flow(self) -> str:
@@ -122,11 +123,21 @@ class Member:
         c = self.meta.get("sigma_calibration")
         return float(c["sigma_scale"]) if (c and self.calibrated) else 1.0
 
+    @property
+    def triangulation_gate(self) -> float:
+        """The relative error below which the triangulated depth is kept
+        (`jaxmvd.pipeline.keep_triangulation`): the override, else the checkpoint's (0: off)."""
+        if self.keep_triangulation is not None:
+            return float(self.keep_triangulation)
+        return float(self.meta["model"].get("keep_triangulation", 0.0))  # older checkpoints: off
+
     def refiner(self, calibrated: bool = True):
-        """`jaxmvd.pipeline.make_refiner` of this member; with `calibrated`, its log-scale output
-        carries the member's sigma scale (a scalar factor: no ranking changes)."""
+        """`jaxmvd.pipeline.make_refiner` of this member, with its triangulation gate; with
+        `calibrated`, its log-scale output carries the member's sigma scale (a scalar factor: no
+        ranking changes)."""
         refine = make_refiner(self.model, self.variables, normal_source=self.normal_source,
                               normal_network=self.normal_network)
+        refine = with_kept_triangulation(refine, self.triangulation_gate)
         return with_sigma_scale(refine, self.sigma_scale) if calibrated else refine
 
 
@@ -149,19 +160,20 @@ def with_sigma_scale(refine, scale: float):
 
 
 def load_members(workdirs, *, raft: RaftFlow | None = None, flow: str | None = None,
-                 size=None, calibrated: bool = True) -> list[Member]:
+                 size=None, calibrated: bool = True, keep_triangulation: float | None = None) -> list[Member]:
     """The checkpoints of `workdirs`, one `Member` each (a deep ensemble when there are several).
 
     `raft` replaces the checkpoints' own RAFT, which is then not loaded. An ensemble runs every
     member on one flow at one size, and each member's DRN learnt its own flow's triangulations at
     its own size, so a member trained on another flow (size) than the first is refused unless
     `flow` (`size`) chooses: `EnsembleMismatch` names the WORKDIR and the option.
-    `calibrated=False`: every member's sigma raw (`--no-calibration`)."""
+    `calibrated=False`: every member's sigma raw (`--no-calibration`). `keep_triangulation`
+    replaces every member's triangulation gate (`--keep-triangulation`; 0: off)."""
     members = []
     for workdir in workdirs:
         model, variables, meta, own_raft = load_trained(workdir, raft=raft is None)
         member = Member(Path(workdir), model, variables, meta, raft or own_raft,
-                        load_normal_network(meta, workdir), calibrated)
+                        load_normal_network(meta, workdir), calibrated, keep_triangulation)
         if members:
             first = members[0]
             for key, mine, theirs, given, option in (("flow", member.flow, first.flow, flow, "--flow"),

@@ -33,7 +33,13 @@ from jaxmvd.inference import outputs
 from jaxmvd.inference.load import Member
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
-from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, sigma_metres
+from jaxmvd.pipeline.keyframe import (
+    STEP_KEYS,
+    ensemble_outputs,
+    keep_triangulation,
+    make_keyframe_predictor,
+    sigma_metres,
+)
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
 
@@ -48,6 +54,7 @@ class PredictSettings:
     flow: str = "dis"
     max_sigma: float | None = None
     calibrated: bool = True  # sigma with the checkpoints' post-hoc scale (False: --no-calibration)
+    keep_triangulation: tuple = ()  # each checkpoint's triangulation gate (0: off)
     panels: bool = True
     extra: dict = field(default_factory=dict)  # recorded only (checkpoint, pose convention, ...)
 
@@ -78,6 +85,7 @@ class Predictor:
         self.meta, self.flow, self.raft = member.meta, flow, member.raft
         self.relative = member.sigma_relative
         self.sigma_scale = member.sigma_scale  # the checkpoint's calibration (1: raw)
+        self.gate = member.triangulation_gate  # keep_triangulation's tau (0: off)
         variables, raft = member.variables, member.raft
         if flow.startswith("raft"):
             if raft is None:
@@ -127,6 +135,8 @@ class Predictor:
             out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
         if self.sigma_scale != 1.0:  # sigma -> scale * sigma, before any ensemble mixes members
             out["log_scale"] = out["log_scale"] + np.float32(np.log(self.sigma_scale))
+        if self.gate:
+            out = keep_triangulation(out, self.gate)
         return out, timings
 
 

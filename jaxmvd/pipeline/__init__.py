@@ -8,9 +8,11 @@ from jaxmvd.pipeline.flow import FLOW_SOURCES, RaftFlow, compute_flows, dis_flow
 from jaxmvd.pipeline.keyframe import (
     DEPTH_RANGE,
     drn_inputs,
+    keep_triangulation,
     make_ensemble_refiner,
     make_refiner,
     triangulate_sample,
+    with_kept_triangulation,
 )
 from jaxmvd.pipeline.normals import NORMAL_SOURCES, keyframe_normals
 
@@ -26,8 +28,10 @@ __all__ = [
     "dis_flow",
     "drn_inputs",
     "gt_flows",
+    "keep_triangulation",
     "keyframe_normals",
     "make_ensemble_refiner",
     "make_refiner",
     "triangulate_sample",
+    "with_kept_triangulation",
 ]

@@ -48,6 +48,35 @@ def sigma_metres(log_scale, depth, relative: bool):
     return scale * depth if relative else scale
 
 
+def keep_triangulation(out: dict, tau: float) -> dict:
+    """A refiner's outputs with the refined depth (the last IRM step) replaced by the
+    triangulated one wherever the triangulation's own first-order relative depth error,
+    residual / (sqrt_hessian * depth), is at most `tau` (0: nothing kept); the pixels kept are
+    `kept_triangulation`. The network's sigma stays: it ranks and is calibrated after the gate.
+
+    Works on batched (`make_refiner`) and unbatched (predictor) outputs alike."""
+    tri, residual, sqrt_h = (np.asarray(out[k]) for k in ("tri_depth", "residual", "sqrt_hessian"))
+    # Guard: no depth (tri 0) or no parallax (sqrt_h 0) gives no error estimate; never kept.
+    estimable = (tri > 0) & (sqrt_h > 0)
+    rel_error = residual / np.where(estimable, sqrt_h * tri, 1.0)
+    kept = estimable & (rel_error <= tau) & (tau > 0)
+    depth = np.array(out["depth"], copy=True)
+    depth[-1] = np.where(kept, tri, depth[-1])
+    return {**out, "depth": depth, "kept_triangulation": kept}
+
+
+def with_kept_triangulation(refine, tau: float):
+    """`refine` (a refiner) followed by `keep_triangulation(., tau)`; `refine` itself at tau 0."""
+    if not tau:
+        return refine
+
+    def run(*args, **kwargs):
+        return keep_triangulation(refine(*args, **kwargs), tau)
+
+    run.jitted = refine.jitted
+    return run
+
+
 def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
     """DRN inputs of (batched) samples: a dict of arrays
 

@@ -42,7 +42,7 @@ from jaxmvd.checkpoint import (
 from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.models import DRN, init_variables
-from jaxmvd.pipeline import choose_baseline, make_refiner
+from jaxmvd.pipeline import choose_baseline, make_refiner, with_kept_triangulation
 from jaxmvd.train.data import Batches
 from jaxmvd.train.drn import drn_loss_fn
 from jaxmvd.train.flow_stage import flow_checkpoint, posed_keyframes, train_flow
@@ -235,12 +235,19 @@ def drn_stage(s: RunSettings, train) -> tuple[DRN, Callable, GrainBatches]:
     return model, loss_fn_for, batches
 
 
+def _gated_refiner(meta: dict, variables, d: DataSettings, normal_network):
+    """The run's refiner with its triangulation gate (config.model.keep_triangulation), as a
+    loaded checkpoint runs it (`jaxmvd.inference.load.Member.refiner`)."""
+    refiner = make_refiner(drn_model(meta, evaluation=True), variables, normal_source=d.normals,
+                           normal_network=normal_network)
+    return with_kept_triangulation(refiner, meta["model"].get("keep_triangulation", 0.0))
+
+
 def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,
                progress: bool) -> float:
     """Fit the post-hoc sigma scale on d.calibrate (held-out frames of the training sources),
     store it beside the final checkpoint, and return it."""
-    model = drn_model(meta, evaluation=True)
-    refiner = make_refiner(model, variables, normal_source=d.normals, normal_network=normal_network)
+    refiner = _gated_refiner(meta, variables, d, normal_network)
     _, results = evaluate_ranges(refiner, d.calibrate, size=d.size, policy=d.policy, offsets=d.offsets,
                                  num_views=d.num_views, flow=d.flow, baseline=baseline, raft=raft,
                                  sigma_relative=meta["optim"]["loss_error"] == "relative", progress=progress)
@@ -260,8 +267,7 @@ def _evaluate_and_write(workdir: Path, name: str, meta: dict, variables, d: Data
                         normal_network, baseline, progress: bool, sigma_scale: float = 1.0):
     """Evaluate on d.eval (sigma times `sigma_scale`), print the tables and write WORKDIR/NAME.json
     and NAME.md."""
-    model = drn_model(meta, evaluation=True)
-    refiner = make_refiner(model, variables, normal_source=d.normals, normal_network=normal_network)
+    refiner = _gated_refiner(meta, variables, d, normal_network)
     summaries, results = evaluate_ranges(refiner, d.eval, size=d.size, policy=d.policy, offsets=d.offsets,
                                          num_views=d.num_views, flow=d.flow, baseline=baseline, raft=raft,
                                          sigma_relative=meta["optim"]["loss_error"] == "relative",

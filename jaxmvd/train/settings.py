@@ -142,10 +142,17 @@ class ModelSettings:
     # correction per keyframe (see jaxmvd.models.DRN)
     depth_scale: str = "none"
     global_log_scale: bool = False  # median_global: also one learned log-scale offset per keyframe
+    # Inference only: keep the triangulated depth where its own first-order relative error
+    # residual / (sqrt_hessian * depth) is at most this (`jaxmvd.pipeline.keep_triangulation`);
+    # 0: the refined depth everywhere (the reference). Stored in the checkpoint's meta.
+    keep_triangulation: float = 0.0
 
     def __post_init__(self):
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
+        if not 0.0 <= self.keep_triangulation < float("inf"):
+            raise ValueError(f"config.model.keep_triangulation={self.keep_triangulation!r}; use a "
+                             "relative error >= 0 (0: off)")
         if self.global_log_scale and self.depth_scale != "median_global":
             raise ValueError("config.model.global_log_scale=True needs "
                              "config.model.depth_scale=median_global")
