@@ -84,3 +84,27 @@ def test_keep_triangulation_is_a_non_negative_relative_error():
         c["model"]["keep_triangulation"] = bad
         with pytest.raises(ValueError, match="keep_triangulation"):
             settings_from_dict(c)
+
+
+def test_the_studied_tri_rel_gate_is_the_pipeline_gate_and_fuse_lies_between():
+    from jaxmvd.pipeline import keep_triangulation
+    from jaxmvd.studies.gates import gate_depth, study
+
+    rng = np.random.default_rng(3)
+    shape = (2, 5, 6)
+    a = {"tri_depth": rng.uniform(0.5, 4, shape), "refined": rng.uniform(0.5, 4, shape),
+         "sigma": rng.uniform(0.05, 0.5, shape), "residual": rng.uniform(0, 0.3, shape),
+         "sqrt_hessian": rng.uniform(0, 2, shape), "gt_depth": rng.uniform(0.5, 4, shape)}
+    a["tri_depth"][0, 0] = 0.0
+    a["sqrt_hessian"][1, 1] = 0.0
+    depth, kept = gate_depth(a, "tri_rel", 0.2)
+    out = keep_triangulation({"tri_depth": a["tri_depth"], "residual": a["residual"],
+                              "sqrt_hessian": a["sqrt_hessian"], "depth": a["refined"][None]}, 0.2)
+    np.testing.assert_allclose(depth, out["depth"][-1], rtol=1e-12)
+    assert 0 < kept < 1
+    fused, weight = gate_depth(a, "fuse", 1.0)
+    lo, hi = np.minimum(a["tri_depth"], a["refined"]), np.maximum(a["tri_depth"], a["refined"])
+    assert np.all(np.isfinite(fused)) and 0 < weight < 1
+    assert np.all((lo - 1e-9 <= fused) & (fused <= hi + 1e-9))
+    report = study({"own": a}, {"tri_rel": (0.2,)})
+    assert set(report["own"]) == {"triangulated", "refined", "tri_rel:0.2"}

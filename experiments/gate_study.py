@@ -1,0 +1,46 @@
+"""Post-hoc gates between the triangulated and the refined depth of a trained transfer run.
+
+    python experiments/gate_study.py runs/transfer/transfer_hololens_seed0 --config transfer_hololens \
+        --out runs/transfer/gates_hololens.json
+
+Scores every gate of `jaxmvd.studies.gates` over its grid on the config's calibration frames, its
+held-out frames and its `transfer.targets`; prints the table and writes it as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("workdir", type=Path, help="a finished run (its checkpoint)")
+    parser.add_argument("--config", required=True, help="the run's config (experiments/configs)")
+    parser.add_argument("--out", type=Path, help="write the report here (JSON)")
+    args = parser.parse_args()
+
+    from jaxmvd.data.dataset import parse_sources
+    from jaxmvd.inference.load import load_members
+    from jaxmvd.studies.gates import collect, format_report, study
+    from jaxmvd.studies.transfer import transfer_section
+    from jaxmvd.train.settings import settings_from_dict
+
+    config = importlib.import_module(f"experiments.configs.{args.config}").get_config().to_dict()
+    targets = parse_sources(transfer_section(config)["targets"])
+    d = settings_from_dict(config).data
+    (member,) = load_members([args.workdir], keep_triangulation=0.0)
+    report = study(collect(member, d, {"calibrate": d.calibrate, "own": d.eval, "target": targets}))
+    print(format_report(report))
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
