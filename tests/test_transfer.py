@@ -86,8 +86,7 @@ def test_keep_triangulation_is_a_non_negative_relative_error():
             settings_from_dict(c)
 
 
-def test_the_studied_tri_rel_gate_is_the_pipeline_gate_and_fuse_lies_between():
-    from jaxmvd.pipeline import keep_triangulation
+def test_the_studied_gates_keep_the_triangulation_where_their_test_passes_and_fuse_lies_between():
     from jaxmvd.studies.gates import gate_depth, study
 
     rng = np.random.default_rng(3)
@@ -98,10 +97,14 @@ def test_the_studied_tri_rel_gate_is_the_pipeline_gate_and_fuse_lies_between():
     a["tri_depth"][0, 0] = 0.0
     a["sqrt_hessian"][1, 1] = 0.0
     depth, kept = gate_depth(a, "tri_rel", 0.2)
-    out = keep_triangulation({"tri_depth": a["tri_depth"], "residual": a["residual"],
-                              "sqrt_hessian": a["sqrt_hessian"], "depth": a["refined"][None]}, 0.2)
-    np.testing.assert_allclose(depth, out["depth"][-1], rtol=1e-12)
-    assert 0 < kept < 1
+    tri, h = a["tri_depth"], a["sqrt_hessian"]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        passes = (tri > 0) & (h > 0) & (a["residual"] / (h * tri) <= 0.2)
+    np.testing.assert_array_equal(depth, np.where(passes, tri, a["refined"]))
+    assert kept == passes[tri > 0].mean() and 0 < kept < 1
+    sigma_gated, _ = gate_depth(a, "sigma", 1.0)
+    near = (tri > 0) & (np.abs(a["refined"] - tri) <= a["sigma"])
+    np.testing.assert_array_equal(sigma_gated, np.where(near, tri, a["refined"]))
     fused, weight = gate_depth(a, "fuse", 1.0)
     lo, hi = np.minimum(a["tri_depth"], a["refined"]), np.maximum(a["tri_depth"], a["refined"])
     assert np.all(np.isfinite(fused)) and 0 < weight < 1

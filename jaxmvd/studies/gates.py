@@ -20,6 +20,7 @@ import numpy as np
 
 from jaxmvd.evaluation.refined import evaluate_ranges
 from jaxmvd.metrics import depth_metrics
+from jaxmvd.pipeline import keep_triangulation
 
 GRIDS = {"sigma": (0.5, 1.0, 1.5, 2.0, 3.0), "residual": (0.005, 0.01, 0.02, 0.05),
          "tri_rel": (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0), "tri_vs_sigma": (0.1, 0.25, 0.5, 1.0, 2.0),
@@ -41,8 +42,12 @@ def gate_depth(a: dict, kind: str, k: float) -> tuple[np.ndarray, float]:
         w_ref = 1.0 / np.maximum(sigma, 1e-6) ** 2
         w = np.where(has, w_tri / (w_tri + w_ref), 0.0)
         return w * tri + (1 - w) * ref, float(w[has].mean())
+    if kind == "tri_rel":  # the pipeline's own gate
+        gated = {"tri_depth": tri, "residual": res, "sqrt_hessian": sqrt_h, "depth": ref[None]}
+        out = keep_triangulation(gated, k)
+        return out["depth"][-1], float(out["kept_triangulation"][has].mean())
     keep = {"sigma": lambda: np.abs(ref - tri) <= k * sigma, "residual": lambda: res <= k * tri,
-            "tri_rel": lambda: tri_sigma <= k * tri, "tri_vs_sigma": lambda: tri_sigma <= k * sigma}[kind]()
+            "tri_vs_sigma": lambda: tri_sigma <= k * sigma}[kind]()
     keep &= has
     return np.where(keep, tri, ref), float(keep[has].mean())
 
