@@ -111,3 +111,11 @@ def test_the_studied_gates_keep_the_triangulation_where_their_test_passes_and_fu
     assert np.all((lo - 1e-9 <= fused) & (fused <= hi + 1e-9))
     report = study({"own": a}, {"tri_rel": (0.2,)})
     assert set(report["own"]) == {"triangulated", "refined", "tri_rel:0.2"}
+
+
+def test_a_negative_or_nan_gate_is_refused_before_any_checkpoint_is_read(tmp_path):
+    from jaxmvd.inference.load import load_members
+
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="keep-triangulation"):
+            load_members([tmp_path / "missing"], keep_triangulation=bad)

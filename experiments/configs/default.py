@@ -43,7 +43,7 @@ def get_config() -> config_dict.ConfigDict:
         # (exact: multi-view geometry is scale-covariant); (): off.
         scale_augment=(),
         # DRN training only: each example's image through another colour camera (gamma, contrast,
-        # channel gains, noise); the geometry is unchanged.
+        # channel gains, blur, noise); the geometry is unchanged.
         photometric_augment=False,
         # Training reads a prepared cache of array_record shards through grain (jaxmvd prepare);
         # "": WORKDIR/cache/prepared, prepared by the run itself. Loader worker processes: 0 = none.

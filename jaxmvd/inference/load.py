@@ -169,6 +169,8 @@ def load_members(workdirs, *, raft: RaftFlow | None = None, flow: str | None = N
     `flow` (`size`) chooses: `EnsembleMismatch` names the WORKDIR and the option.
     `calibrated=False`: every member's sigma raw (`--no-calibration`). `keep_triangulation`
     replaces every member's triangulation gate (`--keep-triangulation`; 0: off)."""
+    if keep_triangulation is not None and not 0.0 <= keep_triangulation < float("inf"):
+        raise ValueError(f"--keep-triangulation {keep_triangulation}: use a relative error >= 0 (0: off)")
     members = []
     for workdir in workdirs:
         model, variables, meta, own_raft = load_trained(workdir, raft=raft is None)

@@ -102,7 +102,7 @@ class DataSettings:
     # longer be learnt as such.
     scale_augment: tuple[float, ...] = ()
     # DRN training only: each example's image seen through another colour camera (gamma,
-    # contrast, channel gains, noise; `jaxmvd.train.data.photometric_example`); the geometry and
+    # contrast, channel gains, blur, noise; `jaxmvd.train.data.photometric_example`); the geometry and
     # the normals are unchanged.
     photometric_augment: bool = False
 
