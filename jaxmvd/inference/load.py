@@ -18,7 +18,7 @@ from jaxmvd.checkpoint import Checkpointer, drn_model, read_calibration, resolve
 from jaxmvd.models import DRN, RAFT
 from jaxmvd.models.normal_net import NormalNet
 from jaxmvd.models.raft import load_orbax_variables
-from jaxmvd.pipeline import RaftFlow, make_refiner, with_kept_triangulation
+from jaxmvd.pipeline import RaftFlow, check_gate, make_refiner, with_kept_triangulation
 
 
 def _weights(stored: str, workdir: Path, what: str) -> Path:
@@ -169,8 +169,8 @@ def load_members(workdirs, *, raft: RaftFlow | None = None, flow: str | None = N
     `flow` (`size`) chooses: `EnsembleMismatch` names the WORKDIR and the option.
     `calibrated=False`: every member's sigma raw (`--no-calibration`). `keep_triangulation`
     replaces every member's triangulation gate (`--keep-triangulation`; 0: off)."""
-    if keep_triangulation is not None and not 0.0 <= keep_triangulation < float("inf"):
-        raise ValueError(f"--keep-triangulation {keep_triangulation}: use a relative error >= 0 (0: off)")
+    if keep_triangulation is not None:
+        check_gate(keep_triangulation, "--keep-triangulation")
     members = []
     for workdir in workdirs:
         model, variables, meta, own_raft = load_trained(workdir, raft=raft is None)

@@ -7,6 +7,7 @@ from jaxmvd.pipeline.baseline import WEIGHTINGS, choose_baseline, classical_base
 from jaxmvd.pipeline.flow import FLOW_SOURCES, RaftFlow, compute_flows, dis_flow, gt_flows
 from jaxmvd.pipeline.keyframe import (
     DEPTH_RANGE,
+    check_gate,
     drn_inputs,
     keep_triangulation,
     make_ensemble_refiner,
@@ -22,6 +23,7 @@ __all__ = [
     "NORMAL_SOURCES",
     "WEIGHTINGS",
     "RaftFlow",
+    "check_gate",
     "choose_baseline",
     "classical_baseline",
     "compute_flows",

@@ -48,6 +48,13 @@ def sigma_metres(log_scale, depth, relative: bool):
     return scale * depth if relative else scale
 
 
+def check_gate(tau: float, name: str = "keep_triangulation") -> float:
+    """tau as a float, or a ValueError naming `name` when it is not a relative error >= 0."""
+    if not 0.0 <= tau < float("inf"):  # also refuses NaN
+        raise ValueError(f"{name}={tau!r}: use a relative error >= 0 (0: off)")
+    return float(tau)
+
+
 def keep_triangulation(out: dict, tau: float) -> dict:
     """A refiner's outputs with the refined depth (the last IRM step) replaced by the
     triangulated one wherever the triangulation's own first-order relative depth error,

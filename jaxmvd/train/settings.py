@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from jaxmvd.data.dataset import parse_sources
 from jaxmvd.data.keyframes import FrameRange
 from jaxmvd.models.drn import DEPTH_SCALES
+from jaxmvd.pipeline import check_gate
 
 
 @dataclass(frozen=True)
@@ -150,9 +151,7 @@ class ModelSettings:
     def __post_init__(self):
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
-        if not 0.0 <= self.keep_triangulation < float("inf"):
-            raise ValueError(f"config.model.keep_triangulation={self.keep_triangulation!r}; use a "
-                             "relative error >= 0 (0: off)")
+        check_gate(self.keep_triangulation, "config.model.keep_triangulation")
         if self.global_log_scale and self.depth_scale != "median_global":
             raise ValueError("config.model.global_log_scale=True needs "
                              "config.model.depth_scale=median_global")
