@@ -114,6 +114,7 @@ def cmd_predict(args) -> int:
         keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
         flow=flow, max_sigma=args.max_sigma, calibrated=not args.no_calibration, panels=not args.no_panels,
         keep_triangulation=tuple(m.triangulation_gate for m in members),
+        triangulation_sigma=tuple(m.triangulation_sigma for m in members),
         extra={"checkpoint": str(args.checkpoint[0]) if len(args.checkpoint) == 1
                else [str(c) for c in args.checkpoint], "pose_convention": args.pose_convention,
                "sigma_scale": [m.sigma_scale for m in members]})

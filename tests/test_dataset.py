@@ -10,7 +10,7 @@ import pytest
 from jaxmvd.cli import main as cli
 from jaxmvd.data.dataset import list_scenes, parse_dataset, parse_sources
 from jaxmvd.data.keyframes import FrameRange
-from jaxmvd.train.data import gaussian_blur, training_examples
+from jaxmvd.train.data import DRN_KEYS, gaussian_blur, training_examples, zoomed_crop
 from jaxmvd.train.prepare import EXAMPLE_KEYS, PreparedCache, prepare
 from jaxmvd.train.settings import settings_from_dict
 
@@ -174,6 +174,27 @@ def test_grain_batches_equal_the_step_indexed_batches_and_resume_mid_epoch(tmp_p
         assert x["image"].dtype == np.float32 and 0 <= x["image"].min() and x["image"].max() <= 1
         change = np.abs(x["image"] - y["image"]).reshape(4, -1).mean(1)
         assert np.all(change > 1e-3), change  # every example's colours moved
+    # Zoom (intrinsics) augmentation: crops of the same size through other focal lengths, the
+    # depths resampled, never blended; the same again; at factors (1, 1) the plain crop.
+    zoomed = [GrainBatches(cache, 4, steps, 3, True, (16, 32), groups, process_index=0, process_count=1,
+                           zoom=(0.8, 1.25)) for _ in range(2)]
+    assert "zoom=(0.8, 1.25)" in repr(zoomed[0].source) and "zoom" not in repr(loader.source)
+    for step in range(2):
+        x, again, y = zoomed[0](step), zoomed[1](step), reference(step)
+        for key in y:
+            assert x[key].shape == y[key].shape and x[key].dtype == np.float32, key
+            np.testing.assert_array_equal(x[key], again[key], err_msg=key)
+        assert np.isin(x["gt_depth"], examples["gt_depth"]).all()  # nearest: values of the examples
+        assert np.isin(x["tri_depth"], examples["tri_depth"]).all()
+        assert not np.array_equal(x["image"], y["image"])
+    example = {k: examples[k][0] for k in DRN_KEYS}
+    plain = zoomed_crop(example, (3, 5), (16, 32), (1.0, 1.0))
+    for key in DRN_KEYS:
+        np.testing.assert_allclose(plain[key], example[key][3:19, 5:37], atol=1e-6, err_msg=key)
+    closer = zoomed_crop(example, (0, 0), (16, 32), (2.0, 2.0))  # twice the focal length: half the window
+    np.testing.assert_array_equal(closer["gt_depth"][::2, ::2], example["gt_depth"][:8, :16])
+    norm = np.linalg.norm(closer["normals"], axis=-1)
+    assert np.all((np.abs(norm - 1) < 1e-5) | (norm == 0))
     # The blur keeps a flat image flat and its mean, and smooths an edge.
     flat = np.full((6, 7, 3), 0.4)
     np.testing.assert_allclose(gaussian_blur(flat, 0.8), flat, rtol=1e-12)

@@ -20,8 +20,11 @@ from jaxmvd.pipeline import (
     make_ensemble_refiner,
     make_refiner,
     triangulate_sample,
+    triangulation_error,
+    triangulation_outputs,
 )
 from jaxmvd.pipeline.baseline import weighted_median_filter
+from jaxmvd.pipeline.keyframe import add_triangulation_error, sigma_metres
 from jaxmvd.train.data import batch_indices, flip_horizontally
 
 
@@ -274,3 +277,42 @@ def test_keep_triangulation_keeps_the_triangulated_depth_where_its_own_error_is_
         np.testing.assert_array_equal(gated["log_scale"], part["log_scale"])
         assert not keep_triangulation(part, 0.0)["kept_triangulation"].any()
     assert not expected[0, 0, :3].any() and not expected[1, 2].any()
+
+
+def test_the_triangulation_error_enters_sigma_as_a_floor_in_either_unit():
+    """sigma (metres) -> hypot(sigma, w residual / sqrt_hessian), the error at most the depth (and
+    that cap where there is no parallax); no triangulated depth adds nothing; a relative
+    log-scale stays relative to the clipped depth; every step, finite, float32."""
+    rng = np.random.default_rng(1)
+    tri = rng.uniform(0.5, 4.0, (2, 5, 6)).astype(np.float32)
+    tri[0, 0, :2] = 0.0  # no triangulated depth
+    sqrt_h = rng.uniform(0.5, 20.0, tri.shape).astype(np.float32)
+    sqrt_h[1, 1, :] = 0.0  # no parallax
+    residual = rng.uniform(0.0, 0.5, tri.shape).astype(np.float32)
+    depth = rng.uniform(-1.0, 5.0, (3, *tri.shape)).astype(np.float32)  # the linear head can go negative
+    log_scale = rng.normal(-2.0, 1.0, depth.shape).astype(np.float32)
+    log_scale[0, 0, 0, 0] = -200.0  # underflows to 0
+    out = {"tri_depth": tri, "residual": residual, "sqrt_hessian": sqrt_h, "depth": depth,
+           "log_scale": log_scale}
+    error = np.where(sqrt_h > 0, residual / np.where(sqrt_h > 0, sqrt_h, 1.0), tri)
+    error = np.minimum(error, np.maximum(tri, 0.0))
+    np.testing.assert_allclose(triangulation_error(tri, residual, sqrt_h), error, rtol=1e-6)
+    assert np.all(error[0, 0, :2] == 0) and np.all(error[1, 1] == tri[1, 1])
+    clipped = np.clip(depth, *DEPTH_RANGE)
+    for relative in (True, False):
+        got = add_triangulation_error(out, 2.0, relative)
+        assert got["log_scale"].dtype == np.float32 and np.all(np.isfinite(got["log_scale"]))
+        before = sigma_metres(log_scale, clipped, relative)
+        after = sigma_metres(got["log_scale"], clipped, relative)
+        np.testing.assert_allclose(after[:, 0, 0, 1:], np.hypot(before, 2.0 * error)[:, 0, 0, 1:], rtol=1e-5)
+        np.testing.assert_allclose(after[1:], np.hypot(before, 2.0 * error)[1:], rtol=1e-5)
+        assert np.all(after >= before * (1 - 1e-6))
+        np.testing.assert_array_equal(got["depth"], depth)
+    unbatched = {k: v[:, 1] if k in ("depth", "log_scale") else v[1] for k, v in out.items()}
+    np.testing.assert_allclose(add_triangulation_error(unbatched, 2.0, True)["log_scale"],
+                               add_triangulation_error(out, 2.0, True)["log_scale"][:, 1], rtol=1e-6)
+    # The chain: gate first, then the floor on the gated depth; both 0: the outputs unchanged.
+    both = triangulation_outputs(out, 0.1, 2.0, True)
+    gated_first = add_triangulation_error(keep_triangulation(out, 0.1), 2.0, True)
+    np.testing.assert_array_equal(both["log_scale"], gated_first["log_scale"])
+    assert triangulation_outputs(out, 0.0, 0.0, True) is out

@@ -72,6 +72,23 @@ def test_scale_augment_bounds_are_checked():
             settings_from_dict(c)
 
 
+def test_zoom_augment_needs_bounds_and_a_crop_whose_widest_window_fits():
+    from experiments.configs import default
+    from jaxmvd.train.settings import settings_from_dict
+
+    c = default.get_config().to_dict()  # 128x160 crops of 240x320
+    assert settings_from_dict(c).data.zoom_augment == ()
+    c["data"]["zoom_augment"] = (0.8, 1.25)
+    assert settings_from_dict(c).data.zoom_augment == (0.8, 1.25)
+    for bad, why in (((1.25, 0.8), "0 < lo < hi"), ((0.5, 2.0), "fits inside"), ((1.0,), "0 < lo < hi")):
+        c["data"]["zoom_augment"] = bad
+        with pytest.raises(ValueError, match=why):
+            settings_from_dict(c)
+    c["data"]["zoom_augment"], c["data"]["train_crop"] = (0.8, 1.25), ()
+    with pytest.raises(ValueError, match="needs a train_crop"):
+        settings_from_dict(c)
+
+
 def test_keep_triangulation_is_a_non_negative_relative_error():
     from experiments.configs import default
     from jaxmvd.train.settings import settings_from_dict
@@ -83,6 +100,11 @@ def test_keep_triangulation_is_a_non_negative_relative_error():
     for bad in (-0.1, float("nan"), float("inf")):
         c["model"]["keep_triangulation"] = bad
         with pytest.raises(ValueError, match="keep_triangulation"):
+            settings_from_dict(c)
+    c["model"]["keep_triangulation"] = 0.2
+    for bad in (-1.0, float("nan")):  # the triangulation's weight in sigma: the same check
+        c["model"]["triangulation_sigma"] = bad
+        with pytest.raises(ValueError, match="triangulation_sigma"):
             settings_from_dict(c)
 
 

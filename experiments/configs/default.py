@@ -45,6 +45,9 @@ def get_config() -> config_dict.ConfigDict:
         # DRN training only: each example's image through another colour camera (gamma, contrast,
         # channel gains, blur, noise); the geometry is unchanged.
         photometric_augment=False,
+        # DRN training only: each crop as a camera with focal lengths (fy, fx) times f ~ logU(lo, hi)
+        # would see it, e.g. (0.8, 1.25); needs train_crop; (): off.
+        zoom_augment=(),
         # Training reads a prepared cache of array_record shards through grain (jaxmvd prepare);
         # "": WORKDIR/cache/prepared, prepared by the run itself. Loader worker processes: 0 = none.
         prepared="", loader_workers=0,

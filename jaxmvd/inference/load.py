@@ -131,13 +131,21 @@ class Member:
             return float(self.keep_triangulation)
         return float(self.meta["model"].get("keep_triangulation", 0.0))  # older checkpoints: off
 
+    @property
+    def triangulation_sigma(self) -> float:
+        """The weight of the triangulation's own depth error in sigma
+        (`jaxmvd.pipeline.add_triangulation_error`; 0: off). The checkpoint's own: its sigma
+        scale was fitted with it."""
+        return float(self.meta["model"].get("triangulation_sigma", 0.0))  # older checkpoints: off
+
     def refiner(self, calibrated: bool = True):
-        """`jaxmvd.pipeline.make_refiner` of this member, with its triangulation gate; with
-        `calibrated`, its log-scale output carries the member's sigma scale (a scalar factor: no
-        ranking changes)."""
+        """`jaxmvd.pipeline.make_refiner` of this member, with its triangulation gate and the
+        triangulation's error in sigma; with `calibrated`, its log-scale output carries the
+        member's sigma scale (a scalar factor: no ranking changes)."""
         refine = make_refiner(self.model, self.variables, normal_source=self.normal_source,
                               normal_network=self.normal_network)
-        refine = with_kept_triangulation(refine, self.triangulation_gate)
+        refine = with_kept_triangulation(refine, self.triangulation_gate, self.triangulation_sigma,
+                                         self.sigma_relative)
         return with_sigma_scale(refine, self.sigma_scale) if calibrated else refine
 
 

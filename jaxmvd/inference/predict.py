@@ -36,9 +36,9 @@ from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
 from jaxmvd.pipeline.keyframe import (
     STEP_KEYS,
     ensemble_outputs,
-    keep_triangulation,
     make_keyframe_predictor,
     sigma_metres,
+    triangulation_outputs,
 )
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
@@ -55,6 +55,7 @@ class PredictSettings:
     max_sigma: float | None = None
     calibrated: bool = True  # sigma with the checkpoints' post-hoc scale (False: --no-calibration)
     keep_triangulation: tuple = ()  # each checkpoint's triangulation gate (0: off)
+    triangulation_sigma: tuple = ()  # each checkpoint's weight of the triangulation's error in sigma
     panels: bool = True
     extra: dict = field(default_factory=dict)  # recorded only (checkpoint, pose convention, ...)
 
@@ -86,6 +87,7 @@ class Predictor:
         self.relative = member.sigma_relative
         self.sigma_scale = member.sigma_scale  # the checkpoint's calibration (1: raw)
         self.gate = member.triangulation_gate  # keep_triangulation's tau (0: off)
+        self.sigma_weight = member.triangulation_sigma  # add_triangulation_error's weight (0: off)
         variables, raft = member.variables, member.raft
         if flow.startswith("raft"):
             if raft is None:
@@ -133,10 +135,11 @@ class Predictor:
         timings["network"] = time.perf_counter() - t
         if self._args is None:  # drop the batch axis (it follows the IRM-step axis where there is one)
             out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
-        if self.sigma_scale != 1.0:  # sigma -> scale * sigma, before any ensemble mixes members
+        # The gate and the triangulation's error in sigma, then the scale fitted after them
+        # (as `Member.refiner`), before any ensemble mixes members.
+        out = triangulation_outputs(out, self.gate, self.sigma_weight, self.relative)
+        if self.sigma_scale != 1.0:  # sigma -> scale * sigma
             out["log_scale"] = out["log_scale"] + np.float32(np.log(self.sigma_scale))
-        if self.gate:
-            out = keep_triangulation(out, self.gate)
         return out, timings
 
 

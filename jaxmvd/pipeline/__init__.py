@@ -13,6 +13,8 @@ from jaxmvd.pipeline.keyframe import (
     make_ensemble_refiner,
     make_refiner,
     triangulate_sample,
+    triangulation_error,
+    triangulation_outputs,
     with_kept_triangulation,
 )
 from jaxmvd.pipeline.normals import NORMAL_SOURCES, keyframe_normals
@@ -35,5 +37,7 @@ __all__ = [
     "make_ensemble_refiner",
     "make_refiner",
     "triangulate_sample",
+    "triangulation_error",
+    "triangulation_outputs",
     "with_kept_triangulation",
 ]

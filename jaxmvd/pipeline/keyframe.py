@@ -51,7 +51,7 @@ def sigma_metres(log_scale, depth, relative: bool):
 def check_gate(tau: float, name: str = "keep_triangulation") -> float:
     """tau as a float, or a ValueError naming `name` when it is not a relative error >= 0."""
     if not 0.0 <= tau < float("inf"):  # also refuses NaN
-        raise ValueError(f"{name}={tau!r}: use a relative error >= 0 (0: off)")
+        raise ValueError(f"{name}={tau!r}: use a finite number >= 0 (0: off)")
     return float(tau)
 
 
@@ -72,13 +72,48 @@ def keep_triangulation(out: dict, tau: float) -> dict:
     return {**out, "depth": depth, "kept_triangulation": kept}
 
 
-def with_kept_triangulation(refine, tau: float):
-    """`refine` (a refiner) followed by `keep_triangulation(., tau)`; `refine` itself at tau 0."""
-    if not tau:
+def triangulation_error(tri_depth, residual, sqrt_hessian):
+    """The triangulation's own first-order depth error residual / sqrt_hessian (metres), at most
+    the triangulated depth (a relative error of 1); 0 where there is no triangulated depth."""
+    tri = np.maximum(np.asarray(tri_depth), 0.0)
+    sqrt_h = np.asarray(sqrt_hessian)
+    # Guard: no parallax (sqrt_h 0) says nothing about the depth: the cap, not a division by 0.
+    error = np.where(sqrt_h > 0, np.asarray(residual) / np.where(sqrt_h > 0, sqrt_h, 1.0), np.inf)
+    return np.minimum(error, tri)
+
+
+def add_triangulation_error(out: dict, weight: float, relative: bool) -> dict:
+    """A refiner's outputs with sigma -> hypot(sigma, weight * e_tri) at every IRM step, e_tri the
+    triangulation's own depth error (`triangulation_error`): where the triangulation says its
+    depth is uncertain, sigma is at least that, whatever the network learnt on its training
+    sources (docs/results/transfer.md). The log-scale keeps its units (relative to the clipped
+    depth, as `sigma_metres` reads it, or metric). Batched and unbatched outputs alike."""
+    e = weight * triangulation_error(out["tri_depth"], out["residual"], out["sqrt_hessian"])
+    depth = np.clip(np.asarray(out["depth"]), *DEPTH_RANGE)
+    sigma = np.hypot(sigma_metres(np.asarray(out["log_scale"]), depth, relative), e)
+    # Guard: an underflowed sigma with no triangulation term would give log 0 = -inf.
+    sigma = np.maximum(sigma / depth if relative else sigma, np.finfo(np.float32).tiny)
+    return {**out, "log_scale": np.log(sigma).astype(np.float32)}
+
+
+def triangulation_outputs(out: dict, tau: float, sigma_weight: float, relative: bool) -> dict:
+    """The refiner's outputs after the inference-only steps on the triangulation: the gate
+    (`keep_triangulation`, tau 0: off), then its error in sigma (`add_triangulation_error`, weight 0: off)."""
+    if tau:
+        out = keep_triangulation(out, tau)
+    if sigma_weight:
+        out = add_triangulation_error(out, sigma_weight, relative)
+    return out
+
+
+def with_kept_triangulation(refine, tau: float, sigma_weight: float = 0.0, relative: bool = True):
+    """`refine` (a refiner) followed by `triangulation_outputs(., tau, sigma_weight, relative)`;
+    `refine` itself when both are 0."""
+    if not (tau or sigma_weight):
         return refine
 
     def run(*args, **kwargs):
-        return keep_triangulation(refine(*args, **kwargs), tau)
+        return triangulation_outputs(refine(*args, **kwargs), tau, sigma_weight, relative)
 
     run.jitted = refine.jitted
     return run

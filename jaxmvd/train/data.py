@@ -17,6 +17,7 @@ import json
 import os
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -162,6 +163,41 @@ def scale_factors(step: int, global_batch: int, bounds, seed: int) -> np.ndarray
     function of (seed, step)."""
     rng = np.random.default_rng([seed, 3 << 30, step])
     return np.exp(rng.uniform(np.log(bounds[0]), np.log(bounds[1]), global_batch))
+
+
+def zoom_factors(step: int, global_batch: int, bounds, seed: int) -> np.ndarray:
+    """Each example's focal-length factors [B, 2] (fy, fx) of step `step`, each log-uniform in
+    `bounds` (lo, hi) and drawn independently (a zoom and an aspect change): a pure function of
+    (seed, step)."""
+    rng = np.random.default_rng([seed, 6 << 30, step])
+    return np.exp(rng.uniform(np.log(bounds[0]), np.log(bounds[1]), (global_batch, 2)))
+
+
+def zoomed_crop(example: dict, corner, crop, factors) -> dict:
+    """The `crop` (h, w) window of `example` as a camera with focal lengths times `factors`
+    (fy, fx) sees it: a window of (h / fy, w / fx) pixels, placed where `corner` (a `crop_windows`
+    corner) lies in the examples' range of corners, resized to (h, w). The DRN sees no K, so this
+    is the whole of a change of intrinsics: depths, residuals (metres) and sqrt_hessian (from
+    bearings) keep their values and are resampled by nearest neighbour (no depth mixed across an
+    edge, no invalid pixel blended in); the image bilinearly, the normals bilinearly and renormalised."""
+    (h, w), (fy, fx) = crop, factors
+    size = example["image"].shape[:2]
+    win = [min(int(round(n / f)), full) for n, f, full in zip((h, w), (fy, fx), size)]
+    # The corner's position in [0, size - crop], mapped onto [0, size - window].
+    start = [int(round(c * (full - n) / max(full - m, 1)))
+             for c, full, n, m in zip(corner, size, win, (h, w))]
+    out = {}
+    for key, x in example.items():
+        window = x[start[0]:start[0] + win[0], start[1]:start[1] + win[1]]
+        nearest = key not in ("image", "normals")
+        resized = cv2.resize(np.ascontiguousarray(window, np.float32), (w, h),
+                             interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR)
+        if key == "normals":
+            norm = np.linalg.norm(resized, axis=-1, keepdims=True)
+            # Guard: pixels without a normal (all zero) stay zero rather than 0 / 0.
+            resized = np.where(norm > 1e-6, resized / np.maximum(norm, 1e-6), 0.0)
+        out[key] = resized.reshape((h, w) + x.shape[2:]).astype(np.float32)
+    return out
 
 
 # Ranges of `photometric_params`: gamma (log-uniform), contrast, brightness, per-channel gain,

@@ -226,7 +226,7 @@ def drn_stage(s: RunSettings, train) -> tuple[DRN, Callable, GrainBatches]:
     groups = cache_groups(train) if d.balance == "range" else None
     batches = GrainBatches(train, s.optim.batch_size, s.loop.steps, s.seed, d.flip, d.train_crop or None,
                            groups, workers=d.loader_workers, scale=d.scale_augment or None,
-                           photometric=d.photometric_augment)
+                           photometric=d.photometric_augment, zoom=d.zoom_augment or None)
 
     def loss_fn_for(axis_name):
         return drn_loss_fn(model.clone(axis_name=axis_name), s.optim.loss, s.optim.loss_error,
@@ -236,11 +236,13 @@ def drn_stage(s: RunSettings, train) -> tuple[DRN, Callable, GrainBatches]:
 
 
 def _gated_refiner(meta: dict, variables, d: DataSettings, normal_network):
-    """The run's refiner with its triangulation gate (config.model.keep_triangulation), as a
-    loaded checkpoint runs it (`jaxmvd.inference.load.Member.refiner`)."""
+    """The run's refiner with its triangulation gate and the triangulation's error in sigma
+    (config.model.keep_triangulation, triangulation_sigma), as a loaded checkpoint runs it
+    (`jaxmvd.inference.load.Member.refiner`)."""
     refiner = make_refiner(drn_model(meta, evaluation=True), variables, normal_source=d.normals,
                            normal_network=normal_network)
-    return with_kept_triangulation(refiner, meta["model"].get("keep_triangulation", 0.0))
+    tau, weight = (meta["model"].get(k, 0.0) for k in ("keep_triangulation", "triangulation_sigma"))
+    return with_kept_triangulation(refiner, tau, weight, meta["optim"]["loss_error"] == "relative")
 
 
 def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,

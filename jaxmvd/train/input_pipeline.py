@@ -27,6 +27,8 @@ from jaxmvd.train.data import (
     photometric_params,
     scale_example,
     scale_factors,
+    zoom_factors,
+    zoomed_crop,
 )
 from jaxmvd.train.prepare import PreparedCache
 
@@ -40,7 +42,8 @@ class StepOrderSource(grain.RandomAccessDataSource):
 
     def __init__(self, cache: PreparedCache, global_batch: int, steps: int, seed: int, flip: bool,
                  crop: tuple[int, int] | None, groups: np.ndarray | None, process_count: int,
-                 scale: tuple[float, float] | None = None, photometric: bool = False):
+                 scale: tuple[float, float] | None = None, photometric: bool = False,
+                 zoom: tuple[float, float] | None = None):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} does not split over {process_count} processes")
         self.cache, self.global_batch, self.steps, self.seed = cache, global_batch, steps, seed
@@ -54,6 +57,10 @@ class StepOrderSource(grain.RandomAccessDataSource):
         self.crop = None if crop is None or tuple(crop) == size else tuple(crop)
         self.scale = None if not scale else (float(scale[0]), float(scale[1]))
         self.photometric = bool(photometric)
+        self.zoom = None if not zoom else (float(zoom[0]), float(zoom[1]))
+        if self.zoom and self.crop is None:
+            raise ValueError("the zoom augmentation resizes crop windows: it needs a crop smaller than "
+                             "the examples")
 
     def __len__(self) -> int:
         return self.steps * self.global_batch
@@ -66,7 +73,8 @@ class StepOrderSource(grain.RandomAccessDataSource):
                 f"global_batch={self.global_batch}, steps={self.steps}, seed={self.seed}, flip={self.flip}, "
                 f"crop={self.crop}, groups={groups}, processes={self.process_count}, scale={self.scale}"
                 # Named only when on, so that runs from before it existed resume.
-                + (", photometric=True" if self.photometric else "") + ")")
+                + (", photometric=True" if self.photometric else "")
+                + (f", zoom={self.zoom}" if self.zoom else "") + ")")
 
     @functools.lru_cache(maxsize=8)  # noqa: B019 (one source per run; a step's records come together)
     def _step(self, step: int):
@@ -76,32 +84,37 @@ class StepOrderSource(grain.RandomAccessDataSource):
         scales = (scale_factors(step, self.global_batch, self.scale, self.seed)
                   if self.scale is not None else None)
         colours = photometric_params(step, self.global_batch, self.seed) if self.photometric else None
-        return indices, flips, corners, scales, colours
+        zooms = zoom_factors(step, self.global_batch, self.zoom, self.seed) if self.zoom else None
+        return indices, flips, corners, scales, colours, zooms
 
     def __getitem__(self, g: int) -> dict:
         k, process = divmod(int(g), self.process_count)
         step, j = divmod(k, self.share)
         slot = process * self.share + j
-        indices, flips, corners, scales, colours = self._step(step)
+        indices, flips, corners, scales, colours, zooms = self._step(step)
         example = self.cache[int(indices[slot])]
         return {"example": {key: example[key] for key in DRN_KEYS},
                 "flip": bool(self.flip and flips[slot]),
                 "corner": None if corners is None else tuple(int(c) for c in corners[slot]),
                 "scale": None if scales is None else float(scales[slot]),
-                "colour": None if colours is None else (colours[slot], (self.seed, 5 << 30, step, slot))}
+                "colour": None if colours is None else (colours[slot], (self.seed, 5 << 30, step, slot)),
+                "zoom": None if zooms is None else tuple(float(z) for z in zooms[slot])}
 
 
 class Augment(grain.MapTransform):
-    """The crop window, then the horizontal flip, that the source chose for this record (as
-    `crop_examples` and `flip_horizontally` do to a batch), then its world scale
-    (`scale_example`) and its colour change (`photometric_example`), if any."""
+    """The crop window (seen through the record's zoom, `zoomed_crop`, if any), then the
+    horizontal flip, that the source chose for this record (as `crop_examples` and
+    `flip_horizontally` do to a batch), then its world scale (`scale_example`) and its colour
+    change (`photometric_example`), if any."""
 
     def __init__(self, crop: tuple[int, int] | None):
         self.crop = crop
 
     def map(self, record: dict) -> dict:
         x = record["example"]
-        if record["corner"] is not None:
+        if record.get("zoom") is not None:
+            x = zoomed_crop(x, record["corner"], self.crop, record["zoom"])
+        elif record["corner"] is not None:
             (r, c), (h, w) = record["corner"], self.crop
             x = {k: v[r:r + h, c:c + w] for k, v in x.items()}
         if record["flip"]:
@@ -123,12 +136,13 @@ class GrainBatches:
     def __init__(self, cache: PreparedCache, global_batch: int, steps: int, seed: int, flip: bool = True,
                  crop: tuple[int, int] | None = None, groups: np.ndarray | None = None,
                  process_index: int | None = None, process_count: int | None = None, workers: int = 0,
-                 scale: tuple[float, float] | None = None, photometric: bool = False):
+                 scale: tuple[float, float] | None = None, photometric: bool = False,
+                 zoom: tuple[float, float] | None = None):
         # Default: this JAX process's share (grain's ShardByJaxProcess); explicit for tests.
         shard = (grain.ShardByJaxProcess(drop_remainder=True) if process_index is None
                  else grain.ShardOptions(process_index, process_count or 1, drop_remainder=True))
         self.source = StepOrderSource(cache, global_batch, steps, seed, flip, crop, groups, shard.shard_count,
-                                      scale, photometric)
+                                      scale, photometric, zoom)
         self.loader = grain.DataLoader(
             data_source=self.source,
             sampler=grain.SequentialSampler(len(self.source), grain.NoSharding()),

@@ -106,6 +106,10 @@ class DataSettings:
     # contrast, channel gains, blur, noise; `jaxmvd.train.data.photometric_example`); the geometry and
     # the normals are unchanged.
     photometric_augment: bool = False
+    # DRN training only: each training crop as a camera with focal lengths fy, fx times
+    # f ~ logU(lo, hi) (each drawn alone: zoom and aspect) would see it (`jaxmvd.train.data.zoomed_crop`;
+    # the DRN sees no K); needs train_crop. (): off.
+    zoom_augment: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.train_crop:
@@ -118,6 +122,15 @@ class DataSettings:
                                        and 0 < self.scale_augment[0] < self.scale_augment[1]):
             raise ValueError(f"config.data.scale_augment={tuple(self.scale_augment)}: give (lo, hi) with "
                              "0 < lo < hi, or () for none")
+        if self.zoom_augment:
+            if not (len(self.zoom_augment) == 2 and 0 < self.zoom_augment[0] < self.zoom_augment[1]):
+                raise ValueError(f"config.data.zoom_augment={tuple(self.zoom_augment)}: give (lo, hi) with "
+                                 "0 < lo < hi, or () for none")
+            lo = self.zoom_augment[0]
+            if not self.train_crop or any(c / lo > s for c, s in zip(self.train_crop, self.size)):
+                raise ValueError(f"config.data.zoom_augment={tuple(self.zoom_augment)} needs a train_crop "
+                                 "whose window at the lowest zoom, crop / lo, fits inside "
+                                 f"size={tuple(self.size)}")
         if self.balance not in ("none", "range"):
             raise ValueError(f"config.data.balance={self.balance!r}; use 'none' or 'range'")
         for o in self.train_offsets:
@@ -147,11 +160,16 @@ class ModelSettings:
     # residual / (sqrt_hessian * depth) is at most this (`jaxmvd.pipeline.keep_triangulation`);
     # 0: the refined depth everywhere (the reference). Stored in the checkpoint's meta.
     keep_triangulation: float = 0.0
+    # Inference only: sigma = hypot(the network's sigma, this * the triangulation's own depth
+    # error residual / sqrt_hessian) (`jaxmvd.pipeline.add_triangulation_error`), before the
+    # post-hoc scale is fitted; 0: the network's sigma alone (the reference). Stored in the meta.
+    triangulation_sigma: float = 0.0
 
     def __post_init__(self):
         if self.depth_scale not in DEPTH_SCALES:
             raise ValueError(f"config.model.depth_scale={self.depth_scale!r}; use one of {DEPTH_SCALES}")
         check_gate(self.keep_triangulation, "config.model.keep_triangulation")
+        check_gate(self.triangulation_sigma, "config.model.triangulation_sigma")
         if self.global_log_scale and self.depth_scale != "median_global":
             raise ValueError("config.model.global_log_scale=True needs "
                              "config.model.depth_scale=median_global")
@@ -210,7 +228,7 @@ def settings_from_dict(c: dict) -> RunSettings:
     data["calibrate"] = parse_sources(data.get("calibrate", ""))
     if not data["train"]:
         raise ValueError("config.data.train names no frame range")
-    for key in ("size", "offsets", "train_crop", "scale_augment"):
+    for key in ("size", "offsets", "train_crop", "scale_augment", "zoom_augment"):
         if key in data:
             data[key] = tuple(data[key])
     if "train_offsets" in data:
