@@ -120,6 +120,36 @@ def test_the_triangulation_gate_runs_in_the_refiner_the_predictor_and_predict(pr
     assert not np.array_equal(*depths)
 
 
+def test_the_triangulation_error_in_sigma_runs_in_the_refiner_and_the_predictor(predicted):
+    """A checkpoint with model.triangulation_sigma = W: the refiner's and the predictor's sigma
+    (metres) are hypot(the network's, W residual / sqrt_hessian), then the post-hoc scale; the
+    depth is untouched. (The metas are edited as checkpoints with W and without would have them.)"""
+    from jaxmvd.inference.load import load_members
+    from jaxmvd.inference.predict import Predictor
+    from jaxmvd.pipeline import DEPTH_RANGE, compute_flows, triangulation_error
+    from jaxmvd.pipeline.keyframe import sigma_metres
+
+    workdir = predicted[0]
+    (plain,), (floored,) = load_members([workdir]), load_members([workdir])
+    plain.meta["model"]["triangulation_sigma"], floored.meta["model"]["triangulation_sigma"] = 0.0, 1.5
+    assert plain.triangulation_sigma == 0.0 and floored.triangulation_sigma == 1.5
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    sample = build_sample(seq, 152, [150, 151, 153, 154], plain.size)
+    flows, valid = compute_flows(sample, "dis")
+    args = (sample["images"][None], flows[None], valid[None], sample["K"][None], sample["rel_poses"][None])
+    raw, out = plain.refiner(calibrated=False)(*args), floored.refiner()(*args)
+    np.testing.assert_array_equal(out["depth"], raw["depth"])
+    depth = np.clip(raw["depth"][-1], *DEPTH_RANGE)
+    error = triangulation_error(raw["tri_depth"], raw["residual"], raw["sqrt_hessian"])
+    expected = floored.sigma_scale * np.hypot(sigma_metres(raw["log_scale"][-1], depth, plain.sigma_relative),
+                                              1.5 * error)
+    got = sigma_metres(out["log_scale"][-1], depth, floored.sigma_relative)
+    np.testing.assert_allclose(got, expected, rtol=1e-4)
+    assert np.mean(got > floored.sigma_scale * sigma_metres(raw["log_scale"][-1], depth, True) * 1.01) > 0.1
+    predicted_out, _ = Predictor(floored, "dis")(sample, (flows, valid))
+    np.testing.assert_allclose(predicted_out["log_scale"], out["log_scale"][:, 0], rtol=1e-4, atol=1e-5)
+
+
 def test_predict_writes_every_file_in_agreeing_units(predicted):
     _, out, _, _ = predicted
     summary = json.loads((out / "summary.json").read_text())
