@@ -141,3 +141,37 @@ def test_a_negative_or_nan_gate_is_refused_before_any_checkpoint_is_read(tmp_pat
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="keep-triangulation"):
             load_members([tmp_path / "missing"], keep_triangulation=bad)
+
+
+def test_the_sigma_models_are_fitted_on_the_calibration_split_and_the_fitted_weight_finds_e_tri():
+    """Where the errors follow the triangulation's own error and not the network's sigma, the
+    fitted weight b is large and its NLL the lowest; each model's scale a is the NLL-optimal one
+    at its b; scores come for every split with the residual's and e_tri's AUSE beside them."""
+    from jaxmvd.metrics.uncertainty import laplace_nll
+    from jaxmvd.studies.sigma_models import fit, format_report, model_sigma, scored_pixels, study
+
+    rng = np.random.default_rng(4)
+    shape = (3, 8, 9)
+
+    def arrays():
+        tri = rng.uniform(0.5, 4.0, shape)
+        sqrt_h = rng.uniform(1.0, 20.0, shape)
+        residual = rng.uniform(0.0, 0.5, shape)
+        e_tri = residual / sqrt_h
+        gt = tri + rng.laplace(0.0, e_tri)  # errors as the triangulation says
+        return {"gt_depth": gt, "tri_depth": tri, "residual": residual, "sqrt_hessian": sqrt_h,
+                "sigma": rng.uniform(0.05, 0.5, shape), "refined": tri.copy()}
+
+    collected = {"calibrate": arrays(), "target": arrays()}
+    p = scored_pixels(collected["calibrate"], 0.0)
+    models = {m: fit(p, m) for m in ("scale", "weight:1", "fitted")}
+    assert models["scale"]["b"] == 0.0 and models["weight:1"]["b"] == 1.0 and models["fitted"]["b"] > 3.0
+    nll = {m: laplace_nll(p["err"], model_sigma(p, v)) for m, v in models.items()}
+    assert nll["fitted"] < nll["weight:1"] < nll["scale"]
+    for m, v in models.items():  # a is optimal at its b: a 5 % change either way costs NLL
+        for f in (0.95, 1.05):
+            assert laplace_nll(p["err"], model_sigma(p, {**v, "a": f * v["a"]})) > nll[m]
+    report = study(collected, 0.0, weights=(1.0,))
+    assert set(report["models"]) == {"scale", "weight:1", "fitted"}
+    assert report["target"]["fitted"]["ause"] < report["target"]["scale"]["ause"]
+    assert "residual_ause" in report["target"] and "| target | fitted |" in format_report(report)
