@@ -18,7 +18,7 @@ from jaxmvd.checkpoint import Checkpointer, drn_model, read_calibration, resolve
 from jaxmvd.models import DRN, RAFT
 from jaxmvd.models.normal_net import NormalNet
 from jaxmvd.models.raft import load_orbax_variables
-from jaxmvd.pipeline import RaftFlow, check_gate, make_refiner, with_kept_triangulation
+from jaxmvd.pipeline import RaftFlow, check_gate, make_refiner, with_triangulation_outputs
 
 
 def _weights(stored: str, workdir: Path, what: str) -> Path:
@@ -144,7 +144,7 @@ class Member:
         member's sigma scale (a scalar factor: no ranking changes)."""
         refine = make_refiner(self.model, self.variables, normal_source=self.normal_source,
                               normal_network=self.normal_network)
-        refine = with_kept_triangulation(refine, self.triangulation_gate, self.triangulation_sigma,
+        refine = with_triangulation_outputs(refine, self.triangulation_gate, self.triangulation_sigma,
                                          self.sigma_relative)
         return with_sigma_scale(refine, self.sigma_scale) if calibrated else refine
 

@@ -15,7 +15,7 @@ from jaxmvd.pipeline.keyframe import (
     triangulate_sample,
     triangulation_error,
     triangulation_outputs,
-    with_kept_triangulation,
+    with_triangulation_outputs,
 )
 from jaxmvd.pipeline.normals import NORMAL_SOURCES, keyframe_normals
 
@@ -39,5 +39,5 @@ __all__ = [
     "triangulate_sample",
     "triangulation_error",
     "triangulation_outputs",
-    "with_kept_triangulation",
+    "with_triangulation_outputs",
 ]

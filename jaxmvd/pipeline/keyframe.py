@@ -106,7 +106,7 @@ def triangulation_outputs(out: dict, tau: float, sigma_weight: float, relative: 
     return out
 
 
-def with_kept_triangulation(refine, tau: float, sigma_weight: float = 0.0, relative: bool = True):
+def with_triangulation_outputs(refine, tau: float, sigma_weight: float = 0.0, relative: bool = True):
     """`refine` (a refiner) followed by `triangulation_outputs(., tau, sigma_weight, relative)`;
     `refine` itself when both are 0."""
     if not (tau or sigma_weight):

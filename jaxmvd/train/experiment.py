@@ -42,7 +42,7 @@ from jaxmvd.checkpoint import (
 from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.models import DRN, init_variables
-from jaxmvd.pipeline import choose_baseline, make_refiner, with_kept_triangulation
+from jaxmvd.pipeline import choose_baseline, make_refiner, with_triangulation_outputs
 from jaxmvd.train.data import Batches
 from jaxmvd.train.drn import drn_loss_fn
 from jaxmvd.train.flow_stage import flow_checkpoint, posed_keyframes, train_flow
@@ -242,7 +242,7 @@ def _gated_refiner(meta: dict, variables, d: DataSettings, normal_network):
     refiner = make_refiner(drn_model(meta, evaluation=True), variables, normal_source=d.normals,
                            normal_network=normal_network)
     tau, weight = (meta["model"].get(k, 0.0) for k in ("keep_triangulation", "triangulation_sigma"))
-    return with_kept_triangulation(refiner, tau, weight, meta["optim"]["loss_error"] == "relative")
+    return with_triangulation_outputs(refiner, tau, weight, meta["optim"]["loss_error"] == "relative")
 
 
 def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,
