@@ -89,15 +89,20 @@ def test_predict_applies_the_checkpoint_sigma_calibration_unless_told_not_to(pre
 
 def test_the_triangulation_gate_runs_in_the_refiner_the_predictor_and_predict(predicted, tmp_path):
     """--keep-triangulation TAU (load_members(keep_triangulation=...)) overrides the checkpoint's
-    gate (0 in the smoke run): the refiner and the predictor then return the triangulated depth
-    at the kept pixels and the plain refined depth elsewhere; predict records the gate."""
+    gate (0.2 in the smoke run, as the default): the refiner and the predictor then return the
+    triangulated depth at the kept pixels and the plain refined depth elsewhere; predict records
+    the gate. (Sigma's triangulation term is edited out of the metas: it is tested below.)"""
     from jaxmvd.inference.load import load_members
     from jaxmvd.inference.predict import Predictor
     from jaxmvd.pipeline import compute_flows
 
     workdir, out_all, _, _ = predicted
-    (plain,) = load_members([workdir])
+    (default,) = load_members([workdir])
+    assert default.triangulation_gate == 0.2
+    (plain,) = load_members([workdir], keep_triangulation=0.0)
     (gated,) = load_members([workdir], keep_triangulation=0.3)
+    for member in (plain, gated):
+        member.meta["model"]["triangulation_sigma"] = 0.0
     assert plain.triangulation_gate == 0.0 and gated.triangulation_gate == 0.3
     seq = open_sequence(EMBEDDED_SAMPLE)
     sample = build_sample(seq, 152, [150, 151, 153, 154], plain.size)

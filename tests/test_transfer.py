@@ -94,9 +94,10 @@ def test_keep_triangulation_is_a_non_negative_relative_error():
     from jaxmvd.train.settings import settings_from_dict
 
     c = default.get_config().to_dict()
+    assert settings_from_dict(c).model.keep_triangulation == 0.2  # the default recipe's gate
+    c["model"]["keep_triangulation"] = 0.0
     assert settings_from_dict(c).model.keep_triangulation == 0.0
     c["model"]["keep_triangulation"] = 0.2
-    assert settings_from_dict(c).model.keep_triangulation == 0.2
     for bad in (-0.1, float("nan"), float("inf")):
         c["model"]["keep_triangulation"] = bad
         with pytest.raises(ValueError, match="keep_triangulation"):

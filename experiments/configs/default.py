@@ -43,8 +43,9 @@ def get_config() -> config_dict.ConfigDict:
         # (exact: multi-view geometry is scale-covariant); (): off.
         scale_augment=(),
         # DRN training only: each example's image through another colour camera (gamma, contrast,
-        # channel gains, blur, noise); the geometry is unchanged.
-        photometric_augment=False,
+        # channel gains, blur, noise); the geometry is unchanged. On: the network leans less on
+        # the training camera's look (docs/results/transfer.md).
+        photometric_augment=True,
         # DRN training only: each crop as a camera with focal lengths (fy, fx) times f ~ logU(lo, hi)
         # would see it, e.g. (0.8, 1.25); needs train_crop; (): off.
         zoom_augment=(),
@@ -60,12 +61,14 @@ def get_config() -> config_dict.ConfigDict:
     # keyframe's median triangulated depth, outputs scaled back) | median_global (median, plus one
     # learned scale correction per keyframe); global_log_scale: with median_global, also one
     # learned log-scale (uncertainty) offset per keyframe. See jaxmvd.models.DRN.
-    # keep_triangulation (inference only): keep the triangulated depth where its own relative error
-    # residual / (sqrt_hessian * depth) is at most this; 0: off (see docs/results/transfer.md).
+    # Inference only, both stored in the checkpoint (see docs/results/transfer.md for why these
+    # values): keep_triangulation keeps the triangulated depth where its own relative error
+    # residual / (sqrt_hessian * depth) is at most this (0: off); triangulation_sigma makes sigma
+    # hypot(the network's, this * residual / sqrt_hessian) before the post-hoc scale (0: off).
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
                                           depth_scale="none", global_log_scale=False,
-                                          keep_triangulation=0.0))
+                                          keep_triangulation=0.2, triangulation_sigma=1.0))
     c.optim = config_dict.ConfigDict(dict(steps=800, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative", scale_loss_weight=0.0))
