@@ -26,17 +26,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the report here (JSON)")
     args = parser.parse_args()
 
-    from jaxmvd.data.dataset import parse_sources
     from jaxmvd.inference.load import load_members
-    from jaxmvd.studies.gates import collect, format_report, study
-    from jaxmvd.studies.transfer import transfer_section
-    from jaxmvd.train.settings import settings_from_dict
+    from jaxmvd.studies.gates import collect_run, format_report, study
 
     config = importlib.import_module(f"experiments.configs.{args.config}").get_config().to_dict()
-    targets = parse_sources(transfer_section(config)["targets"])
-    d = settings_from_dict(config).data
+    # The network's own depth and sigma: no gate, no triangulation term (the gates are the study's).
     (member,) = load_members([args.workdir], keep_triangulation=0.0)
-    report = study(collect(member, d, {"calibrate": d.calibrate, "own": d.eval, "target": targets}))
+    member.meta["model"]["triangulation_sigma"] = 0.0
+    report = study(collect_run(member, config))
     print(format_report(report))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")

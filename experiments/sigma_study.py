@@ -30,20 +30,18 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the report here (JSON)")
     args = parser.parse_args()
 
-    from jaxmvd.data.dataset import parse_sources
     from jaxmvd.inference.load import load_members
-    from jaxmvd.studies.gates import collect
+    from jaxmvd.studies.gates import collect_run
     from jaxmvd.studies.sigma_models import format_report, study
-    from jaxmvd.studies.transfer import transfer_section
-    from jaxmvd.train.settings import settings_from_dict
 
     config = importlib.import_module(f"experiments.configs.{args.config}").get_config().to_dict()
-    targets = parse_sources(transfer_section(config)["targets"])
-    d = settings_from_dict(config).data
-    (member,) = load_members([args.workdir], calibrated=False)
-    tau = member.triangulation_gate if args.keep_triangulation is None else args.keep_triangulation
-    collected = collect(member, d, {"calibrate": d.calibrate, "own": d.eval, "target": targets})
-    report = study(collected, tau)
+    # Raw sigma without the checkpoint's gate or sigma term: the study applies its own.
+    (member,) = load_members([args.workdir], calibrated=False, keep_triangulation=0.0)
+    member.meta["model"]["triangulation_sigma"] = 0.0
+    tau = args.keep_triangulation
+    if tau is None:
+        tau = float(member.meta["model"].get("keep_triangulation", 0.0))
+    report = study(collect_run(member, config), tau)
     print(format_report(report))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")

@@ -16,11 +16,16 @@ transfer target, over a grid of thresholds:
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
+from jaxmvd.data.dataset import parse_sources
 from jaxmvd.evaluation.refined import evaluate_ranges
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import keep_triangulation
+from jaxmvd.studies.transfer import transfer_section
+from jaxmvd.train.settings import settings_from_dict
 
 GRIDS = {"sigma": (0.5, 1.0, 1.5, 2.0, 3.0), "residual": (0.005, 0.01, 0.02, 0.05),
          "tri_rel": (0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0), "tri_vs_sigma": (0.1, 0.25, 0.5, 1.0, 2.0),
@@ -53,8 +58,10 @@ def gate_depth(a: dict, kind: str, k: float) -> tuple[np.ndarray, float]:
 
 
 def collect(member, d, splits: dict) -> dict[str, dict]:
-    """{split: ARRAYS concatenated over its ranges} of a loaded `Member`, without its own gate,
-    with its calibrated sigma, on the frame ranges of each split (DataSettings `d` says how)."""
+    """{split: ARRAYS concatenated over its ranges} of a loaded `Member` as it runs (load it with
+    keep_triangulation=0 and triangulation_sigma 0 for the network's own outputs, as the studies
+    do), with its sigma times the member's scale, on the frame ranges of each split
+    (DataSettings `d` says how)."""
     out = {}
     refine = member.refiner(calibrated=False)
     for split, ranges in splits.items():
@@ -66,6 +73,15 @@ def collect(member, d, splits: dict) -> dict[str, dict]:
         arrays["refined"] = np.concatenate([r.depth[:, -1] for r in results])
         out[split] = arrays
     return out
+
+
+def collect_run(member, config: dict) -> dict[str, dict]:
+    """`collect` on a transfer config's (a dict) calibration frames ("calibrate"), held-out frames
+    ("own") and `transfer.targets` ("target")."""
+    config = copy.deepcopy(config)
+    targets = parse_sources(transfer_section(config)["targets"])
+    d = settings_from_dict(config).data
+    return collect(member, d, {"calibrate": d.calibrate, "own": d.eval, "target": targets})
 
 
 def _scores(a: dict, depth: np.ndarray) -> dict[str, float]:
