@@ -35,13 +35,11 @@ def main() -> None:
     from jaxmvd.studies.sigma_models import format_report, study
 
     config = importlib.import_module(f"experiments.configs.{args.config}").get_config().to_dict()
-    # Raw sigma without the checkpoint's gate or sigma term: the study applies its own.
-    (member,) = load_members([args.workdir], calibrated=False, keep_triangulation=0.0)
+    # The network's raw sigma on the gated depth (as the pipeline makes it: the gate, then sigma
+    # in metres), without the checkpoint's triangulation term: the study adds its own.
+    (member,) = load_members([args.workdir], calibrated=False, keep_triangulation=args.keep_triangulation)
     member.meta["model"]["triangulation_sigma"] = 0.0
-    tau = args.keep_triangulation
-    if tau is None:
-        tau = float(member.meta["model"].get("keep_triangulation", 0.0))
-    report = study(collect_run(member, config), tau)
+    report = study(collect_run(member, config), member.triangulation_gate)
     print(format_report(report))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")
