@@ -20,7 +20,8 @@ from scipy.optimize import minimize_scalar
 
 from jaxmvd.metrics import sparsification
 from jaxmvd.metrics.uncertainty import fit_sigma_scale, laplace_coverage, laplace_nll
-from jaxmvd.pipeline import keep_triangulation, triangulation_error
+from jaxmvd.pipeline import triangulation_error
+from jaxmvd.studies.gates import gate_depth
 
 WEIGHTS = (0.25, 0.5, 1.0, 2.0, 4.0)
 
@@ -29,10 +30,8 @@ def scored_pixels(a: dict, tau: float) -> dict:
     """Per scored pixel (GT and a triangulated depth) of collected arrays `a`
     (`jaxmvd.studies.gates.collect`): the gated depth, its |error|, GT, the network's sigma, e_tri
     and the triangulation residual."""
-    gated = keep_triangulation({"tri_depth": a["tri_depth"], "residual": a["residual"],
-                                "sqrt_hessian": a["sqrt_hessian"], "depth": a["refined"][None]}, tau)
     scored = (a["gt_depth"] > 0) & (a["tri_depth"] > 0)
-    depth = gated["depth"][-1][scored]
+    depth = gate_depth(a, "tri_rel", tau)[0][scored]  # the pipeline's gate (tau 0: none)
     return {"depth": depth, "gt": a["gt_depth"][scored], "err": np.abs(depth - a["gt_depth"][scored]),
             "sigma": a["sigma"][scored], "residual": a["residual"][scored],
             "e_tri": triangulation_error(a["tri_depth"], a["residual"], a["sqrt_hessian"])[scored]}
