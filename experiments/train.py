@@ -56,7 +56,9 @@ def main(argv) -> None:
         (workdir / "config.json").write_text(config.to_json_best_effort(indent=2) + "\n")
         print(f"config {config.name} -> {workdir} on {jax.device_count()} device(s), "
               f"{jax.process_count()} process(es)")
-    out = run_experiment(workdir, settings_from_dict(config.to_dict()))
+    c = config.to_dict()
+    c.pop("transfer", None)  # a transfer config's targets: scored by experiments/transfer.py, not here
+    out = run_experiment(workdir, settings_from_dict(c))
     if out and jax.process_index() == 0:
         print(f"wrote {workdir}/eval.json ({', '.join(out)})")
 

@@ -161,11 +161,13 @@ def _forward(module: str, argv: list[str], prog: str) -> int:
 
 
 def cmd_synth(args) -> int:
-    from jaxmvd.data.synthetic import write_dataset
+    from jaxmvd.data.synthetic import load_textures, write_dataset
 
+    textures = load_textures(args.textures) if args.textures else ()
     splits = write_dataset(args.dir, args.scenes, args.frames, tuple(args.size), args.seed,
-                           progress=not args.no_progress)
-    print(f"{args.dir}: {args.scenes} scenes of {args.frames} frames at {args.size[0]}x{args.size[1]} "
+                           progress=not args.no_progress, textures=textures)
+    looks = f", textured with {len(textures)} photographs of {args.textures}" if textures else ""
+    print(f"{args.dir}: {args.scenes} scenes of {args.frames} frames at {args.size[0]}x{args.size[1]}{looks} "
           f"({', '.join(f'{k} {len(v)}' for k, v in splits.items())}); train on it with "
           f"--config.data.train=dataset:{args.dir}:train")
     return 0
@@ -291,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, required=True, help="frames per scene")
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), default=(240, 320))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--textures", metavar="RANGES",
+                   help="texture the surfaces with photographs from these frame ranges (e.g. "
+                        "hololens_dvmvs:0:140; take training frames only); default: value noise")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_synth)
 

@@ -180,6 +180,32 @@ def test_synthetic_photometric_check(synthetic):
     assert photometric_error(sample) < 3.0 < photometric_error(sample, invert_pose=True)
 
 
+def test_photograph_textures_keep_the_geometry_and_photo_consistency(synthetic):
+    rng = np.random.default_rng(0)
+    photos = tuple(cv2.resize(rng.integers(0, 256, (12, 16, 3), dtype=np.uint8), (64, 48),
+                              interpolation=cv2.INTER_CUBIC) for _ in range(3))
+    textured = SyntheticSequence(num_frames=8, size=(96, 128), seed=3, textures=photos)
+    again = SyntheticSequence(num_frames=8, size=(96, 128), seed=3, textures=photos)
+    np.testing.assert_array_equal(textured[3].depth, synthetic[3].depth)  # same room, same path
+    np.testing.assert_array_equal(textured[3].image, again[3].image)  # deterministic
+    assert not np.array_equal(textured[3].image, synthetic[3].image)
+    assert textured[3].image.std() > 10  # the photographs show, not a flat colour
+    sample = build_sample(textured, 3, [5], (96, 128))
+    assert photometric_error(sample) < 4.0 < photometric_error(sample, invert_pose=True)
+
+
+def test_textures_are_drawn_from_the_named_frames_only():
+    from jaxmvd.data.synthetic import load_textures
+
+    photos = load_textures("embedded:0:10", count=4, longest=64)
+    assert len(photos) == 4 and all(p.dtype == np.uint8 and max(p.shape[:2]) == 64 for p in photos)
+    sequence, _ = open_named("embedded")
+    first = cv2.resize(sequence[0].image, photos[0].shape[1::-1], interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(photos[0], first)
+    with pytest.raises(ValueError, match="no frames"):
+        load_textures("embedded:5:5")
+
+
 def _write_tum(folder, seq):
     (folder / "rgb").mkdir(parents=True)
     (folder / "depth").mkdir()

@@ -118,6 +118,32 @@ def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(one_device_run,
     np.testing.assert_allclose(_losses(tmp_path), _losses(one_device_run[0])[:2], rtol=1e-6)
 
 
+def test_a_run_starts_from_another_runs_weights(one_device_run, tmp_path):
+    from jaxmvd.train.experiment import initial_drn_variables
+
+    source = one_device_run[0]
+    c = _settings()
+    c["data"]["eval"] = c["data"]["calibrate"] = ""
+    # Otherwise the smoke run (its compiled programs are reused), from another seed: without the
+    # init, its weights would start ~0.1 away from the source run's.
+    c["optim"]["init"], c["seed"] = str(source), 1
+    run_experiment(tmp_path / "w", settings_from_dict(c))
+    # Adam moves a weight by at most about the learning rate per step: the run ends within
+    # steps * lr of the weights it started from (a random initialisation is ~0.1 away).
+    started, pretrained = _params(tmp_path / "w"), _params(source)
+    bound = 1.5 * c["optim"]["steps"] * c["optim"]["learning_rate"]
+    for a, b in zip(jax.tree.leaves(started["params"]), jax.tree.leaves(pretrained["params"])):
+        assert np.abs(a - b).max() <= bound
+    assert json.loads((tmp_path / "w" / "settings.json").read_text())["optim"]["init"] == str(source)
+    template = jax.tree.map(np.zeros_like, pretrained)
+    template["params"] = dict(template["params"])
+    template["params"].pop(next(iter(template["params"])))
+    with pytest.raises(ValueError, match="not this run's network"):
+        initial_drn_variables(source, template)
+    with pytest.raises(FileNotFoundError, match="no such run"):
+        initial_drn_variables(tmp_path / "missing", template)
+
+
 def test_evaluate_script_writes_finite_json(one_device_run, tmp_path):
     workdir, _ = one_device_run
     out = tmp_path / "eval.json"

@@ -71,7 +71,7 @@ def get_config() -> config_dict.ConfigDict:
                                           keep_triangulation=0.2, triangulation_sigma=1.0))
     c.optim = config_dict.ConfigDict(dict(steps=800, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
-                                          loss_error="relative", scale_loss_weight=0.0))
+                                          loss_error="relative", scale_loss_weight=0.0, init=""))
     c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0,
                                          progress=True, kill_at_step=-1, nan_at_step=-1))
     # The flow stage (RAFT trained here; used when data.flow is raft or raft_flip): off, DIS is used.

@@ -1,9 +1,12 @@
-"""Procedural posed RGB-D scenes with exact depth, poses and flow (tests, flow pre-training).
+"""Procedural posed RGB-D scenes with exact depth, poses and flow (tests, flow and DRN pre-training).
 
 A room (an axis-aligned box seen from inside) holds random spheres and boxes; every surface
 carries a multi-octave 3-D value-noise colour texture, so flow and photometric checks have
-texture everywhere. Cameras follow smooth random trajectories inside the room, looking at a
-slowly moving target. Images are ray-cast (NumPy), so depth is exact z-depth.
+texture everywhere, or, given photographs (`textures`), a photograph projected along the
+surface's dominant axis (planar on walls and box faces, triplanar on spheres) with Lambertian
+shading: scenes that look like the training images' world but have exact depth. Cameras
+follow smooth random trajectories inside the room, looking at a slowly moving target. Images
+are ray-cast (NumPy), so depth is exact z-depth.
 World axes: y points down (as the OpenCV camera's y when the camera is upright).
 """
 
@@ -65,9 +68,12 @@ class SyntheticScene:
     spheres: list[tuple[np.ndarray, float]] = field(default_factory=list)
     boxes: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     seed: int = 0
+    # Photographs (uint8 [H, W, 3]) the surfaces are textured with; (): value noise.
+    textures: tuple[np.ndarray, ...] = ()
 
     @classmethod
-    def random(cls, seed: int = 0, num_spheres: int = 3, num_boxes: int = 3) -> SyntheticScene:
+    def random(cls, seed: int = 0, num_spheres: int = 3, num_boxes: int = 3,
+               textures: tuple[np.ndarray, ...] = ()) -> SyntheticScene:
         rng = np.random.default_rng(seed)
         spheres = [
             (rng.uniform(-1, 1, 3) * (ROOM_HALF_EXTENT - 0.7), float(rng.uniform(0.2, 0.5)))
@@ -78,7 +84,47 @@ class SyntheticScene:
             centre = rng.uniform(-1, 1, 3) * (ROOM_HALF_EXTENT - 0.7)
             half = rng.uniform(0.15, 0.45, 3)
             boxes.append((centre - half, centre + half))
-        return cls(spheres, boxes, seed)
+        return cls(spheres, boxes, seed, tuple(textures))
+
+    def _dominant_axis(self, points: np.ndarray, surface: np.ndarray) -> np.ndarray:
+        """Per hit point, the world axis its surface faces along (0, 1, 2)."""
+        axis = surface % 3  # walls: ids 0-5
+        for i, (centre, _) in enumerate(self.spheres):
+            on = surface == 10 + i
+            axis = np.where(on, np.argmax(np.abs(points - centre), axis=-1), axis)
+        for i, (lo, hi) in enumerate(self.boxes):
+            on = surface == 100 + i
+            face = np.argmin(np.minimum(np.abs(points - lo), np.abs(points - hi)), axis=-1)
+            axis = np.where(on, face, axis)
+        return axis
+
+    def _shading(self, points: np.ndarray, surface: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        """Lambertian shading in [0.55, 1] under one fixed light (view-independent, so the
+        photo-consistency that flow relies on holds)."""
+        light = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
+        normal = np.eye(3)[axis]  # planar faces: the axis; the sign does not matter below
+        for i, (centre, radius) in enumerate(self.spheres):
+            on = surface == 10 + i
+            normal = np.where(on[:, None], (points - centre) / radius, normal)
+        return 0.55 + 0.45 * np.abs(normal @ light)
+
+    def _photo_colour(self, points: np.ndarray, surface: np.ndarray) -> np.ndarray:
+        """[N, 3] colour in [0, 1]: each surface one photograph, at its own scale and offset,
+        projected along the point's dominant axis, mirrored-repeat tiled, sampled bilinearly."""
+        axis = self._dominant_axis(points, surface)
+        u = np.where(axis == 0, points[:, 2], points[:, 0])
+        v = np.where(axis == 1, points[:, 2], points[:, 1])
+        colour = np.zeros((len(points), 3))
+        for sid in np.unique(surface):
+            on = surface == sid
+            rng = np.random.default_rng([self.seed, int(sid)])
+            texture = self.textures[rng.integers(len(self.textures))].astype(np.float64) / 255.0
+            th, tw = texture.shape[:2]
+            metres = rng.uniform(0.8, 2.5)  # the photograph's width on the surface
+            x = u[on] / metres * tw + rng.uniform(0, tw)
+            y = v[on] / metres * tw + rng.uniform(0, th)
+            colour[on] = _bilinear_mirrored(texture, y, x)
+        return colour * self._shading(points, surface, axis)[:, None]
 
     def intersect(self, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ray parameter t of the first hit and its surface id, for rays origin + t * d."""
@@ -117,6 +163,9 @@ class SyntheticScene:
         origin = cam_to_world[:3, 3]
         t, surface = self.intersect(origin, directions)
         points = origin + t[:, None] * directions
+        if self.textures:
+            image = np.clip(255.0 * self._photo_colour(points, surface), 0, 255).astype(np.uint8)
+            return image.reshape(height, width, 3), t.reshape(height, width).astype(np.float32)
         colour = np.zeros((len(t), 3))
         for c in range(3):
             colour[:, c] = (
@@ -129,6 +178,49 @@ class SyntheticScene:
         )
         image = np.clip(255.0 * colour * tint * 1.3, 0, 255).astype(np.uint8)
         return image.reshape(height, width, 3), t.reshape(height, width).astype(np.float32)
+
+
+def _bilinear_mirrored(image: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """image [H, W, C] at real pixel coordinates (y, x), tiled by mirrored repetition."""
+    h, w = image.shape[:2]
+
+    def mirror(i, n):
+        i = np.mod(i, 2 * n)
+        return np.where(i < n, i, 2 * n - 1 - i)
+
+    y0, x0 = np.floor(y), np.floor(x)
+    fy, fx = (y - y0)[:, None], (x - x0)[:, None]
+    y0, x0 = y0.astype(np.int64), x0.astype(np.int64)
+    ya, yb, xa, xb = mirror(y0, h), mirror(y0 + 1, h), mirror(x0, w), mirror(x0 + 1, w)
+    top = image[ya, xa] * (1 - fx) + image[ya, xb] * fx
+    bottom = image[yb, xa] * (1 - fx) + image[yb, xb] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def load_textures(spec: str, count: int = 48, longest: int = 320) -> tuple[np.ndarray, ...]:
+    """Up to `count` photographs, evenly spaced over the frames of `spec` (frame ranges,
+    "SEQ:START:STOP[:STRIDE],..."), each resized so that its longest side is `longest`: the
+    textures of `SyntheticScene` (draw them from training frames only)."""
+    import cv2
+
+    from jaxmvd.data.catalog import open_named
+    from jaxmvd.data.keyframes import parse_ranges
+
+    picks = []
+    for r in parse_ranges(spec):
+        sequence, _ = open_named(r.sequence)
+        stop = len(sequence) if r.stop < 0 else min(r.stop, len(sequence))
+        picks += [(sequence, i) for i in range(max(r.start, 0), stop, r.stride)]
+    if not picks:
+        raise ValueError(f"textures {spec!r}: no frames")
+    out = []
+    for k in np.unique(np.linspace(0, len(picks) - 1, min(count, len(picks))).astype(int)):
+        sequence, i = picks[k]
+        image = sequence[i].image
+        scale = longest / max(image.shape[:2])
+        size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+        out.append(cv2.resize(image, size, interpolation=cv2.INTER_AREA))
+    return tuple(out)
 
 
 def random_trajectory(num_frames: int, seed: int = 0, step: float = 0.04) -> np.ndarray:
@@ -152,12 +244,12 @@ class SyntheticSequence:
     format = "synthetic"
 
     def __init__(self, num_frames: int = 20, size=(240, 320), seed: int = 0, fov_deg: float = 60.0,
-                 step: float = 0.04):
+                 step: float = 0.04, textures: tuple[np.ndarray, ...] = ()):
         height, width = size
         focal = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
         self.K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
         self.size, self.seed = tuple(size), seed
-        self.scene = SyntheticScene.random(seed)
+        self.scene = SyntheticScene.random(seed, textures=textures)
         self.cam_to_world = random_trajectory(num_frames, seed, step)
         for i, pose in enumerate(self.cam_to_world):
             check_pose(pose, f"synthetic frame {i}")
@@ -237,12 +329,13 @@ class SyntheticSequence:
 
 
 def write_dataset(root, scenes: int, frames: int, size=(240, 320), seed: int = 0, progress: bool = True,
-                  step: float = 0.04) -> dict[str, list[str]]:
+                  step: float = 0.04, textures: tuple[np.ndarray, ...] = ()) -> dict[str, list[str]]:
     """A procedural dataset of `scenes` rooms (`frames` frames each, rendered at `size`) in the
     ScanNet export layout, ROOT/sceneNNNN_00/{color,depth,pose,intrinsic}, with
     ROOT/splits/{train,val,test}.txt (80/10/10 %, at least one scene each from 3 scenes on).
-    Scene i is `SyntheticSequence(seed=seed * 100_003 + i)`: the same arguments write the same
-    files. Scenes already written (a `.done` marker) are kept: an interrupted call continues.
+    Scene i is `SyntheticSequence(seed=seed * 100_003 + i, textures=textures)`: the same
+    arguments write the same files. Scenes already written (a `.done` marker) are kept: an
+    interrupted call continues.
     Returns {split: scene names}."""
     from tqdm import tqdm
 
@@ -256,6 +349,7 @@ def write_dataset(root, scenes: int, frames: int, size=(240, 320), seed: int = 0
         folder = root / name
         if (folder / ".done").is_file():
             continue
-        SyntheticSequence(frames, size, seed * 100_003 + i, step=step).write_scannet(folder)
+        scene = SyntheticSequence(frames, size, seed * 100_003 + i, step=step, textures=textures)
+        scene.write_scannet(folder)
         (folder / ".done").write_text("")
     return write_split_lists(root, names)

@@ -182,6 +182,9 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
     x = {k: jnp.asarray(first[k][None]) for k in ("image", "normals", "tri_depth", "confidence")}
     variables = init_variables(model, jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
                                x["confidence"])
+    if s.optim.init:
+        variables = initial_drn_variables(Path(s.optim.init), variables)
+        meta["init"] = portable_path(Path(s.optim.init), workdir)
     t0 = time.perf_counter()
     variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
@@ -199,6 +202,29 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
         timings["joint_s"] = time.perf_counter() - t0
     return TrainedRun(meta, variables, raft, normal_network,
                       workdir / ("checkpoints_joint" if joint else "checkpoints"), timings)
+
+
+def initial_drn_variables(folder: Path, template: dict) -> dict:
+    """The DRN variables of the run at `folder` (a WORKDIR or its checkpoints folder), checked
+    against `template` (this run's freshly initialised variables): same tree, same shapes."""
+    checkpoints = folder / "checkpoints" if (folder / "checkpoints").is_dir() else folder
+    if not checkpoints.is_dir():
+        raise FileNotFoundError(f"config.optim.init={str(folder)!r}: no such run or checkpoints folder")
+    ckpt = Checkpointer(checkpoints)
+    try:
+        variables, _ = ckpt.restore_variables()
+    finally:
+        ckpt.close()
+    want = {"/".join(str(getattr(k, "key", k)) for k in path): np.shape(x)
+            for path, x in jax.tree_util.tree_leaves_with_path(template)}
+    got = {"/".join(str(getattr(k, "key", k)) for k in path): np.shape(x)
+           for path, x in jax.tree_util.tree_leaves_with_path(variables)}
+    if want != got:
+        differ = sorted(k for k in want.keys() | got.keys() if want.get(k) != got.get(k))
+        raise ValueError(f"config.optim.init: the DRN in {checkpoints} is not this run's network "
+                         f"({len(differ)} parameters differ, e.g. {differ[:3]}); give the same "
+                         "model.width and model.irm")
+    return jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), template, variables)
 
 
 def prepared_training(s: RunSettings, workdir: Path, cache_dir: Path | None, *, raft=None,
