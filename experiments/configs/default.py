@@ -2,10 +2,10 @@
 
     python experiments/train.py                       # = --config default --workdir runs/default
 
-Trains the `small` DRN (2.55 M parameters, surrogate IRM, K = 3 in training and evaluation) on
-embedded frames 0-139 (keyframes 2-137, 4 views at offsets -2, -1, 1, 2), then evaluates on
-the held-out frames 150-199 (keyframes 152-197, views from the same range: no frame is shared
-with training). Flow: OpenCV DIS (no pretrained RAFT exists here; see docs/training.md).
+Trains the `small` DRN (2.55 M parameters, surrogate IRM, K = 3 in training and evaluation),
+1,600 steps of batch 4 on 128x160 crops, on embedded frames 0-139 (keyframes 2-137, 4 views at
+offsets -2, -1, 1, 2), then evaluates on the held-out frames 150-199 (keyframes 152-197, views
+from the same range: no frame is shared with training). Flow: OpenCV DIS (no pretrained RAFT exists here; see docs/training.md).
 Normals: of the triangulated depth. Loss: the Laplace NLL on the relative error (see
 `jaxmvd.losses.refinement_loss`; the reference's absolute error is `--config.optim.loss_error=absolute`).
 
@@ -37,7 +37,7 @@ def get_config() -> config_dict.ConfigDict:
         train_offsets=(),
         # DRN training only: random (h, w) crops of the training keyframes; (): whole keyframes.
         # 128x160 crops of the 240x320 keyframes make a step about a third as costly (benchmarks/
-        # drn.py at batch 4: 0.47 s against 1.73 s), so 800 steps fit the main job's 15 minutes.
+        # drn.py at batch 4: 0.47 s against 1.73 s), so 1,600 steps fit the main job's 15 minutes.
         train_crop=(128, 160),
         # DRN training only: each example's world scaled by s ~ logU(lo, hi), e.g. (0.5, 2.0)
         # (exact: multi-view geometry is scale-covariant); (): off.
@@ -69,7 +69,7 @@ def get_config() -> config_dict.ConfigDict:
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
                                           depth_scale="none", global_log_scale=False,
                                           keep_triangulation=0.2, triangulation_sigma=1.0))
-    c.optim = config_dict.ConfigDict(dict(steps=800, batch_size=4, learning_rate=5e-4, schedule="cosine",
+    c.optim = config_dict.ConfigDict(dict(steps=1600, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",
                                           loss_error="relative", scale_loss_weight=0.0, init=""))
     c.loop = config_dict.ConfigDict(dict(checkpoint_every=200, keep_checkpoints=3, num_devices=0,

@@ -4,7 +4,7 @@
     python experiments/train.py --config transfer_hololens          # the training run alone
 
 The default run itself (the embedded sample is these HoloLens frames): small DRN, surrogate IRM,
-K = 3, 128x160 crops of 240x320 keyframes, 800 steps on frames 0-139 (offsets -2, -1, 1, 2);
+K = 3, 128x160 crops of 240x320 keyframes, 1,600 steps on frames 0-139 (offsets -2, -1, 1, 2);
 sigma's post-hoc scale fitted on frames 140-149; held out: frames 150-199 of the same source.
 `transfer.targets`: the sequences of other sources it is scored on by experiments/transfer.py
 (7-Scenes RedKitchen 400-499, its own offsets -6, -3, 3, 6 and the colour camera's K), never
