@@ -286,6 +286,18 @@ def test_console_script_help_on_every_subcommand(capsys):
         assert "usage" in out.lower() and len(out) > 200, sub
 
 
+def test_synth_textures_a_dataset_with_the_named_frames(tmp_path, capsys):
+    args = ["synth", str(tmp_path / "d"), "--scenes", "1", "--frames", "3", "--size", "48", "64",
+            "--no-progress"]
+    assert main(args + ["--textures", "embedded:0:4"]) == 0
+    assert "textured with 4 photographs of embedded:0:4" in capsys.readouterr().out
+    assert main([args[0], str(tmp_path / "n"), *args[2:]]) == 0  # value noise
+    photo, noise = (cv2.imread(str(tmp_path / d / "scene0000_00" / "color" / "1.jpg")) for d in ("d", "n"))
+    depth = [cv2.imread(str(tmp_path / d / "scene0000_00" / "depth" / "1.png"), -1) for d in ("d", "n")]
+    np.testing.assert_array_equal(*depth)  # the same room and path, other surfaces
+    assert photo.shape == noise.shape == (48, 64, 3) and np.abs(photo.astype(int) - noise).mean() > 10
+
+
 def test_whole_keyframe_predictor_equals_pairwise_raft_and_refiner():
     seq = open_sequence(EMBEDDED_SAMPLE)
     sample = build_sample(seq, 60, [58, 59, 61, 62], (64, 96))
