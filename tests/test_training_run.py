@@ -121,18 +121,23 @@ def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(one_device_run,
 def test_a_run_starts_from_another_runs_weights(one_device_run, tmp_path):
     from jaxmvd.train.experiment import initial_drn_variables
 
-    source = one_device_run[0]
+    # The source: the smoke run's weights moved by 0.25, saved as a run's checkpoint; the run
+    # is otherwise the smoke run (same seed, its compiled programs reused), which without the
+    # init would end within a few learning rates of the unmoved weights.
+    pretrained = _params(one_device_run[0])
+    moved = {**pretrained, "params": jax.tree.map(lambda x: x + 0.25, pretrained["params"])}
+    source = tmp_path / "pretrained"
+    ckpt = Checkpointer(source / "checkpoints")
+    ckpt.save(8, moved, {})
+    ckpt.close()
     c = _settings()
     c["data"]["eval"] = c["data"]["calibrate"] = ""
-    # Otherwise the smoke run (its compiled programs are reused), from another seed: without the
-    # init, its weights would start ~0.1 away from the source run's.
-    c["optim"]["init"], c["seed"] = str(source), 1
+    c["optim"]["init"] = str(source)
     run_experiment(tmp_path / "w", settings_from_dict(c))
-    # Adam moves a weight by at most about the learning rate per step: the run ends within
-    # steps * lr of the weights it started from (a random initialisation is ~0.1 away).
-    started, pretrained = _params(tmp_path / "w"), _params(source)
+    # Adam moves a weight by at most about the learning rate per step.
+    started = _params(tmp_path / "w")
     bound = 1.5 * c["optim"]["steps"] * c["optim"]["learning_rate"]
-    for a, b in zip(jax.tree.leaves(started["params"]), jax.tree.leaves(pretrained["params"])):
+    for a, b in zip(jax.tree.leaves(started["params"]), jax.tree.leaves(moved["params"])):
         assert np.abs(a - b).max() <= bound
     assert json.loads((tmp_path / "w" / "settings.json").read_text())["optim"]["init"] == str(source)
     template = jax.tree.map(np.zeros_like, pretrained)
