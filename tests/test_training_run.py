@@ -140,9 +140,15 @@ def test_a_run_starts_from_another_runs_weights(one_device_run, tmp_path):
     for a, b in zip(jax.tree.leaves(started["params"]), jax.tree.leaves(moved["params"])):
         assert np.abs(a - b).max() <= bound
     assert json.loads((tmp_path / "w" / "settings.json").read_text())["optim"]["init"] == str(source)
+    # A run that has checkpoints of its own resumes from them, even when the source is gone.
+    shutil.rmtree(source / "checkpoints")
+    run_experiment(tmp_path / "w", settings_from_dict(c))
     template = jax.tree.map(np.zeros_like, pretrained)
     template["params"] = dict(template["params"])
     template["params"].pop(next(iter(template["params"])))
+    ckpt = Checkpointer(source / "checkpoints")
+    ckpt.save(8, moved, {})
+    ckpt.close()
     with pytest.raises(ValueError, match="not this run's network"):
         initial_drn_variables(source, template)
     with pytest.raises(FileNotFoundError, match="no such run"):

@@ -183,8 +183,9 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
     variables = init_variables(model, jax.random.key(s.seed), x["image"], x["normals"], x["tri_depth"],
                                x["confidence"])
     if s.optim.init:
-        variables = initial_drn_variables(Path(s.optim.init), variables)
         meta["init"] = portable_path(Path(s.optim.init), workdir)
+        if not _has_checkpoint(workdir / "checkpoints"):  # a resumed run restores its own weights
+            variables = initial_drn_variables(Path(s.optim.init), variables)
     t0 = time.perf_counter()
     variables, records = fit("drn", loss_fn_for, make_optimizer(s.optim),
                              variables, batches, workdir, s.loop, loss_reduction="sum", meta=meta,
@@ -202,6 +203,16 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
         timings["joint_s"] = time.perf_counter() - t0
     return TrainedRun(meta, variables, raft, normal_network,
                       workdir / ("checkpoints_joint" if joint else "checkpoints"), timings)
+
+
+def _has_checkpoint(directory: Path) -> bool:
+    if not directory.is_dir():
+        return False
+    ckpt = Checkpointer(directory)
+    try:
+        return ckpt.latest_step() is not None
+    finally:
+        ckpt.close()
 
 
 def initial_drn_variables(folder: Path, template: dict) -> dict:
