@@ -124,11 +124,13 @@ def test_a_run_starts_from_another_runs_weights(one_device_run, tmp_path):
     # The source: the smoke run's weights moved by 0.25, saved as a run's checkpoint; the run
     # is otherwise the smoke run (same seed, its compiled programs reused), which without the
     # init would end within a few learning rates of the unmoved weights.
-    pretrained = _params(one_device_run[0])
+    ckpt = Checkpointer(one_device_run[0] / "checkpoints")
+    pretrained, meta = ckpt.restore_variables()
+    ckpt.close()
     moved = {**pretrained, "params": jax.tree.map(lambda x: x + 0.25, pretrained["params"])}
     source = tmp_path / "pretrained"
     ckpt = Checkpointer(source / "checkpoints")
-    ckpt.save(8, moved, {})
+    ckpt.save(8, moved, meta)
     ckpt.close()
     c = _settings()
     c["data"]["eval"] = c["data"]["calibrate"] = ""
@@ -147,11 +149,11 @@ def test_a_run_starts_from_another_runs_weights(one_device_run, tmp_path):
     template["params"] = dict(template["params"])
     template["params"].pop(next(iter(template["params"])))
     ckpt = Checkpointer(source / "checkpoints")
-    ckpt.save(8, moved, {})
+    ckpt.save(8, moved, meta)
     ckpt.close()
     with pytest.raises(ValueError, match="not this run's network"):
         initial_drn_variables(source, template)
-    with pytest.raises(FileNotFoundError, match="no such run"):
+    with pytest.raises(FileNotFoundError, match="config.optim.init.*holds no DRN checkpoint"):
         initial_drn_variables(tmp_path / "missing", template)
 
 

@@ -41,6 +41,7 @@ from jaxmvd.checkpoint import (
 )
 from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
+from jaxmvd.inference.load import load_trained
 from jaxmvd.models import DRN, init_variables
 from jaxmvd.pipeline import choose_baseline, make_refiner, with_triangulation_outputs
 from jaxmvd.train.data import Batches
@@ -215,24 +216,23 @@ def _has_checkpoint(directory: Path) -> bool:
         ckpt.close()
 
 
-def initial_drn_variables(folder: Path, template: dict) -> dict:
-    """The DRN variables of the run at `folder` (a WORKDIR or its checkpoints folder), checked
-    against `template` (this run's freshly initialised variables): same tree, same shapes."""
-    checkpoints = folder / "checkpoints" if (folder / "checkpoints").is_dir() else folder
-    if not checkpoints.is_dir():
-        raise FileNotFoundError(f"config.optim.init={str(folder)!r}: no such run or checkpoints folder")
-    ckpt = Checkpointer(checkpoints)
+def initial_drn_variables(workdir: Path, template: dict) -> dict:
+    """The DRN variables of the run at `workdir` (a training WORKDIR, joint stage included, or
+    `jaxmvd convert`'s output), checked against `template` (this run's freshly initialised
+    variables): same tree, same shapes."""
     try:
-        variables, _ = ckpt.restore_variables()
-    finally:
-        ckpt.close()
-    want = {"/".join(str(getattr(k, "key", k)) for k in path): np.shape(x)
-            for path, x in jax.tree_util.tree_leaves_with_path(template)}
-    got = {"/".join(str(getattr(k, "key", k)) for k in path): np.shape(x)
-           for path, x in jax.tree_util.tree_leaves_with_path(variables)}
+        _, variables, _, _ = load_trained(workdir, raft=False)
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"config.optim.init={str(workdir)!r}: {error}") from None
+
+    def shapes(tree):
+        leaves = jax.tree_util.tree_leaves_with_path(tree)
+        return {jax.tree_util.keystr(path): np.shape(x) for path, x in leaves}
+
+    want, got = shapes(template), shapes(variables)
     if want != got:
         differ = sorted(k for k in want.keys() | got.keys() if want.get(k) != got.get(k))
-        raise ValueError(f"config.optim.init: the DRN in {checkpoints} is not this run's network "
+        raise ValueError(f"config.optim.init: the DRN in {workdir} is not this run's network "
                          f"({len(differ)} parameters differ, e.g. {differ[:3]}); give the same "
                          "model.width and model.irm")
     return jax.tree.map(lambda t, v: jnp.asarray(v, t.dtype), template, variables)

@@ -187,8 +187,9 @@ class OptimSettings:
     loss_error: str = "absolute"  # absolute (the reference) | relative
     # > 0: weight of `keyframe_scale_loss` on median_global's per-keyframe scale (DRN stage only)
     scale_loss_weight: float = 0.0
-    # The DRN starts from this run's weights (a WORKDIR or its checkpoints folder; "": random
-    # init), e.g. pretrained on synthetic scenes; the optimiser and the schedule start afresh.
+    # The DRN starts from this run's weights (a training WORKDIR or `jaxmvd convert`'s output;
+    # "": random init), e.g. pretrained on synthetic scenes; the optimiser and the schedule start
+    # afresh. A run that has checkpoints of its own resumes from them instead.
     init: str = ""
 
 
