@@ -10,6 +10,7 @@ held-out frames and its `transfer.targets`; prints the table and writes it as JS
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -32,7 +33,7 @@ def main() -> None:
     config = importlib.import_module(f"experiments.configs.{args.config}").get_config().to_dict()
     # The network's own depth and sigma: no gate, no triangulation term (the gates are the study's).
     (member,) = load_members([args.workdir], keep_triangulation=0.0)
-    member.meta["model"]["triangulation_sigma"] = 0.0
+    member = dataclasses.replace(member, triangulation_error_weight=0.0)
     report = study(collect_run(member, config))
     print(format_report(report))
     if args.out:

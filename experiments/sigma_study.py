@@ -12,6 +12,7 @@ on its held-out frames and its `transfer.targets` (on the depth of the checkpoin
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -38,7 +39,7 @@ def main() -> None:
     # The network's raw sigma on the gated depth (as the pipeline makes it: the gate, then sigma
     # in metres), without the checkpoint's triangulation term: the study adds its own.
     (member,) = load_members([args.workdir], calibrated=False, keep_triangulation=args.keep_triangulation)
-    member.meta["model"]["triangulation_sigma"] = 0.0
+    member = dataclasses.replace(member, triangulation_error_weight=0.0)
     report = study(collect_run(member, config), member.triangulation_gate)
     print(format_report(report))
     if args.out:

@@ -1,6 +1,7 @@
 """The `jaxmvd` command on the embedded sample: predict's files, the fused point cloud, resuming,
 the pose check on real poses, whole-keyframe inference and checkpoint conversion."""
 
+import dataclasses
 import functools
 import json
 import subprocess
@@ -91,7 +92,7 @@ def test_the_triangulation_gate_runs_in_the_refiner_the_predictor_and_predict(pr
     """--keep-triangulation TAU (load_members(keep_triangulation=...)) overrides the checkpoint's
     gate (0.2 in the smoke run, as the default): the refiner and the predictor then return the
     triangulated depth at the kept pixels and the plain refined depth elsewhere; predict records
-    the gate. (Sigma's triangulation term is edited out of the metas: it is tested below.)"""
+    the gate. (Sigma's triangulation term is switched off here: it is tested below.)"""
     from jaxmvd.inference.load import load_members
     from jaxmvd.inference.predict import Predictor
     from jaxmvd.pipeline import compute_flows
@@ -101,8 +102,7 @@ def test_the_triangulation_gate_runs_in_the_refiner_the_predictor_and_predict(pr
     assert default.triangulation_gate == 0.2
     (plain,) = load_members([workdir], keep_triangulation=0.0)
     (gated,) = load_members([workdir], keep_triangulation=0.3)
-    for member in (plain, gated):
-        member.meta["model"]["triangulation_sigma"] = 0.0
+    plain, gated = (dataclasses.replace(m, triangulation_error_weight=0.0) for m in (plain, gated))
     assert plain.triangulation_gate == 0.0 and gated.triangulation_gate == 0.3
     seq = open_sequence(EMBEDDED_SAMPLE)
     sample = build_sample(seq, 152, [150, 151, 153, 154], plain.size)
@@ -128,15 +128,15 @@ def test_the_triangulation_gate_runs_in_the_refiner_the_predictor_and_predict(pr
 def test_the_triangulation_error_in_sigma_runs_in_the_refiner_and_the_predictor(predicted):
     """A checkpoint with model.triangulation_sigma = W: the refiner's and the predictor's sigma
     (metres) are hypot(the network's, W residual / sqrt_hessian), then the post-hoc scale; the
-    depth is untouched. (The metas are edited as checkpoints with W and without would have them.)"""
+    depth is untouched. (W is set on the members, as checkpoints with W and without would have it.)"""
     from jaxmvd.inference.load import load_members
     from jaxmvd.inference.predict import Predictor
     from jaxmvd.pipeline import DEPTH_RANGE, compute_flows, triangulation_error
     from jaxmvd.pipeline.keyframe import sigma_metres
 
     workdir = predicted[0]
-    (plain,), (floored,) = load_members([workdir]), load_members([workdir])
-    plain.meta["model"]["triangulation_sigma"], floored.meta["model"]["triangulation_sigma"] = 0.0, 1.5
+    (member,) = load_members([workdir])
+    plain, floored = (dataclasses.replace(member, triangulation_error_weight=w) for w in (0.0, 1.5))
     assert plain.triangulation_sigma == 0.0 and floored.triangulation_sigma == 1.5
     seq = open_sequence(EMBEDDED_SAMPLE)
     sample = build_sample(seq, 152, [150, 151, 153, 154], plain.size)

@@ -98,6 +98,9 @@ class Member:
     normal_network: tuple | None
     calibrated: bool = True  # apply the checkpoint's post-hoc sigma scale (False: raw sigma)
     keep_triangulation: float | None = None  # the triangulation gate; None: the checkpoint's own
+    # The weight of the triangulation's error in sigma; None: the checkpoint's own (its sigma
+    # scale was fitted with it; the studies set 0 to see the network's own sigma).
+    triangulation_error_weight: float | None = None
 
     @property
     def flow(self) -> str:
@@ -134,8 +137,9 @@ class Member:
     @property
     def triangulation_sigma(self) -> float:
         """The weight of the triangulation's own depth error in sigma
-        (`jaxmvd.pipeline.add_triangulation_error`; 0: off). The checkpoint's own: its sigma
-        scale was fitted with it."""
+        (`jaxmvd.pipeline.add_triangulation_error`; 0: off): the override, else the checkpoint's."""
+        if self.triangulation_error_weight is not None:
+            return float(self.triangulation_error_weight)
         return float(self.meta["model"].get("triangulation_sigma", 0.0))  # older checkpoints: off
 
     def refiner(self, calibrated: bool = True):
