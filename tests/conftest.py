@@ -20,9 +20,12 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 # random bits of their initial weights; training keeps JAX's default threefry.
 os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "unsafe_rbg")
 # One persistent compilation cache for the whole run, shared with the subprocesses that tests
-# start (the smoke runs compile the same train and inference steps several times).
+# start (the smoke runs compile the same train and inference steps several times); one folder
+# per host instruction set, so that a /tmp kept from a run on another CPU is never read here.
+from jaxmvd.xla_cache import host_cache_dir  # noqa: E402  (imports no JAX)
+
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      os.path.join(tempfile.gettempdir(), "jaxmvd_test_jit_cache"))
+                      host_cache_dir(os.path.join(tempfile.gettempdir(), "jaxmvd_test_jit_cache")))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 from pathlib import Path  # noqa: E402

@@ -1,6 +1,8 @@
 """The shared train core: a pmap step on 4 fake devices equals a single-device step on the same
 global batch (DRN with synchronised BatchNorm, RAFT), and a non-finite step changes nothing."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,3 +167,16 @@ def test_split_step_is_the_fused_step_in_two_programs():
     jax.tree.map(np.testing.assert_array_equal, new, b)
     with pytest.raises(ValueError, match="one device"):
         make_train_step(_toy_loss, opt, axis_name="batch", split=True)
+
+
+def test_the_compilation_cache_folder_is_keyed_by_the_host_instruction_set(tmp_path):
+    """XLA:CPU executables are compiled for the host's CPU, and JAX's cache keys do not say which:
+    hosts with other CPU flags get other folders, the same host the same one (this run's too)."""
+    from jaxmvd.xla_cache import _cpu_flags, host_cache_dir, host_key
+
+    avx2, avx512 = "fpu sse2 avx avx2 fma", "fpu sse2 avx avx2 fma avx512f avx512bw"
+    assert host_cache_dir(tmp_path, avx2) != host_cache_dir(tmp_path, avx512)
+    assert host_cache_dir(tmp_path, avx2) == host_cache_dir(tmp_path, avx2)
+    assert Path(host_cache_dir(tmp_path, avx2)).parent == tmp_path
+    assert _cpu_flags() and host_key() == host_key(_cpu_flags())
+    assert Path(jax.config.jax_compilation_cache_dir).name == host_key()

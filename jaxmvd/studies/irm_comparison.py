@@ -38,6 +38,7 @@ from jaxmvd.train.drn import drn_loss_fn, drn_optimizer
 from jaxmvd.train.experiment import TrainedRun, drn_stage, prepared_training, train_run, training_drn
 from jaxmvd.train.logging import read_metrics
 from jaxmvd.train.settings import apply_compile_settings, settings_from_dict
+from jaxmvd.xla_cache import host_cache_dir
 
 TABLE_METRICS = ("rmse", "abs_rel", "delta_1.25", "ause")
 COST_METRICS = ("train_step_s", "peak_mib", "inference_s")
@@ -163,11 +164,12 @@ def run_comparison(workdir: Path, config: dict, compare: dict, with_costs: bool 
 
 def _share_compiles(workdir: Path) -> str:
     """The persistent compilation cache of this comparison's processes: the one configured
-    (e.g. JAX_COMPILATION_CACHE_DIR), else WORKDIR/xla_cache. Variants with the same variables
-    share their init program (DRN.for_init) and those that differ only in their backward pass
-    (grad and grad_fo, the solver's two adjoints) their evaluation program: one compiles, the
-    other reads it."""
-    cache = jax.config.jax_compilation_cache_dir or str(Path(workdir) / "xla_cache")
+    (e.g. JAX_COMPILATION_CACHE_DIR), else WORKDIR/xla_cache/HOST (`jaxmvd.xla_cache`: a
+    WORKDIR moved to a host with another instruction set starts a new folder). Variants with
+    the same variables share their init program (DRN.for_init) and those that differ only in
+    their backward pass (grad and grad_fo, the solver's two adjoints) their evaluation program:
+    one compiles, the other reads it."""
+    cache = jax.config.jax_compilation_cache_dir or host_cache_dir(Path(workdir) / "xla_cache")
     jax.config.update("jax_compilation_cache_dir", cache)
     return cache
 
