@@ -63,8 +63,10 @@ def load_trained(workdir: Path, step: int | None = None, raft: bool = True):
     ckpt, joint = _drn_checkpoint(workdir)
     latest = step is None
     step = ckpt.latest_step() if latest else step
-    variables, meta = ckpt.restore_variables(step)
-    ckpt.close()
+    try:
+        variables, meta = ckpt.restore_variables(step)
+    finally:
+        ckpt.close()
     # (an earlier step than the calibrated one, asked for by number, is silently raw)
     calibration = read_calibration(ckpt.directory, step, warn=latest)
     if calibration is not None:
