@@ -4,7 +4,9 @@
         --out runs/transfer/gates_hololens.json
 
 Scores every gate of `jaxmvd.studies.gates` over its grid on the config's calibration frames, its
-held-out frames and its `transfer.targets`; prints the table and writes it as JSON.
+held-out frames and its `transfer.targets`, and the learned soft gates fitted on the calibration
+frames and, with `--synthetic DATA`, on synthetic scenes (e.g. `dataset:SYN:val,dataset:SYN:test`
+of `jaxmvd synth`); prints the table and writes it as JSON.
 """
 
 from __future__ import annotations
@@ -24,17 +26,26 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("workdir", type=Path, help="a finished run (its checkpoint)")
     parser.add_argument("--config", required=True, help="the run's config (experiments/configs)")
+    parser.add_argument("--synthetic", default="", help="a data list of synthetic scenes to fit "
+                        "learned gates on too (scored as the split 'synthetic')")
     parser.add_argument("--out", type=Path, help="write the report here (JSON)")
     args = parser.parse_args()
 
     from jaxmvd.inference.load import load_members
-    from jaxmvd.studies.gates import collect_run, format_report, study
+    from jaxmvd.studies.gates import collect_run, format_report, learned_study, study
 
     config = importlib.import_module(f"experiments.configs.{args.config}").get_config().to_dict()
     # The network's own depth and sigma: no gate, no triangulation term (the gates are the study's).
     (member,) = load_members([args.workdir], keep_triangulation=0.0)
     member = dataclasses.replace(member, triangulation_error_weight=0.0)
-    report = study(collect_run(member, config))
+    collected = collect_run(member, config, {"synthetic": args.synthetic} if args.synthetic else None)
+    report = study(collected)
+    report["_learned_fits"] = {}
+    for fit_on in ("calibrate", "synthetic") if args.synthetic else ("calibrate",):
+        rows, fits = learned_study(collected, fit_on)
+        for split, r in rows.items():
+            report[split].update(r)
+        report["_learned_fits"][fit_on] = fits
     print(format_report(report))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")

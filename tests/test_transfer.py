@@ -136,6 +136,41 @@ def test_the_studied_gates_keep_the_triangulation_where_their_test_passes_and_fu
     assert set(report["own"]) == {"triangulated", "refined", "tri_rel:0.2"}
 
 
+def test_the_learned_gate_keeps_the_triangulation_where_its_own_error_says_it_is_right():
+    """Pixels whose triangulation's own relative error is small have an exact triangulation and a
+    wrong refinement, the rest the opposite: the fitted gate takes each from the right one; where
+    the refinement is exact everywhere it learns to keep almost nothing."""
+    from jaxmvd.studies.gates import fit_learned_gate, learned_gate_depth, learned_study
+
+    rng = np.random.default_rng(4)
+    shape = (3, 16, 16)
+    gt = rng.uniform(1.0, 4.0, shape)
+    sqrt_h = rng.uniform(0.5, 2.0, shape)
+    precise = rng.random(shape) < 0.5
+    tri_rel = np.where(precise, 0.02, 0.6)  # residual / (sqrt_h tri)
+    noise = rng.choice([-1.0, 1.0], shape) * 0.3 * gt
+    tri = np.where(precise, gt, gt + noise)
+    refined = np.where(precise, gt + noise, gt)
+    a = {"tri_depth": tri, "refined": refined, "sigma": rng.uniform(0.05, 0.5, shape),
+         "residual": tri_rel * sqrt_h * tri, "sqrt_hessian": sqrt_h, "gt_depth": gt}
+    a["tri_depth"][0, 0, 0] = 0.0  # no triangulation: the refined depth, no NaN
+    a["sqrt_hessian"][1, 1, 1] = 0.0  # no parallax
+    for loss in ("l2", "log_l1"):
+        theta = fit_learned_gate(a, (0,), loss)
+        depth, kept = learned_gate_depth(a, theta, (0,))
+        assert np.all(np.isfinite(depth)) and depth[0, 0, 0] == refined[0, 0, 0]
+        has = a["tri_depth"] > 0
+        assert np.abs(depth - gt)[has].mean() < 0.02 * np.abs(noise).mean(), loss
+        assert 0.4 < kept < 0.6
+    b = {**a, "refined": gt.copy()}
+    theta = fit_learned_gate(b, (0, 1, 2), "l2")
+    assert learned_gate_depth(b, theta)[1] < 0.05
+    rows, fits = learned_study({"calibrate": b, "own": a}, "calibrate")
+    assert set(rows["own"]) == {f"learned@calibrate:{n}" for n in fits} and len(fits) == 4
+    with pytest.raises(ValueError, match="no pixel with GT"):
+        fit_learned_gate({**a, "gt_depth": np.zeros(shape)})
+
+
 def test_a_negative_or_nan_gate_is_refused_before_any_checkpoint_is_read(tmp_path):
     from jaxmvd.inference.load import load_members
 

@@ -12,6 +12,12 @@ transfer target, over a grid of thresholds:
 - tri_vs_sigma: residual / sqrt_hessian <= k sigma (the triangulation more certain than the DRN);
 - fuse: inverse-variance average of the two, the triangulation's sigma residual / sqrt_hessian
   scaled by k (no hard gate).
+
+And a learned soft gate (`fit_learned_gate`): weight w = sigmoid(theta . features + b) on the
+triangulated depth, 1 - w on the refined, the features the logs of the triangulation's own
+relative error, sigma / refined and |refined - triangulated| / triangulated, fitted by least
+squares (or L1 of log depth) on a split that is not evaluated: the training source's calibration
+frames, or synthetic scenes (a source the network never saw, allowed for training).
 """
 
 from __future__ import annotations
@@ -19,11 +25,12 @@ from __future__ import annotations
 import copy
 
 import numpy as np
+from scipy.optimize import minimize
 
 from jaxmvd.data.dataset import parse_sources
 from jaxmvd.evaluation.refined import evaluate_ranges
 from jaxmvd.metrics import depth_metrics
-from jaxmvd.pipeline import keep_triangulation
+from jaxmvd.pipeline import keep_triangulation, triangulation_error
 from jaxmvd.studies.transfer import transfer_section
 from jaxmvd.train.settings import settings_from_dict
 
@@ -57,6 +64,78 @@ def gate_depth(a: dict, kind: str, k: float) -> tuple[np.ndarray, float]:
     return np.where(keep, tri, ref), float(keep[has].mean())
 
 
+FEATURES = ("tri_rel", "sigma_rel", "change_rel")
+LEARNED = {"tri_rel:l2": ((0,), "l2"), "tri_rel:log_l1": ((0,), "log_l1"),
+           "all:l2": ((0, 1, 2), "l2"), "all:log_l1": ((0, 1, 2), "log_l1")}
+
+
+def gate_features(a: dict) -> tuple[np.ndarray, np.ndarray]:
+    """([N, H, W, 3] FEATURES, pixels with a triangulated depth) of arrays `a`."""
+    tri, ref = a["tri_depth"], a["refined"]
+    has = tri > 0
+    t = np.where(has, tri, 1.0)  # guard: no triangulation, no ratio (those pixels keep the refined)
+    # triangulation_error is at most the depth (no parallax: as large as the depth itself)
+    tri_rel = triangulation_error(tri, a["residual"], a["sqrt_hessian"]) / t
+    sigma_rel = a["sigma"] / np.maximum(ref, 1e-3)
+    change_rel = np.abs(ref - tri) / t
+    # logs of ratios floored away from 0, so that every feature is finite
+    f = np.stack([np.log(np.maximum(tri_rel, 1e-4)), np.log(np.maximum(sigma_rel, 1e-4)),
+                  np.log(change_rel + 1e-3)], axis=-1)
+    return np.where(has[..., None], f, 0.0), has
+
+
+def learned_gate_depth(a: dict, theta: np.ndarray, features=(0, 1, 2)) -> tuple[np.ndarray, float]:
+    """(depth, mean weight on the triangulation) of the soft gate `theta` (weights, then bias)."""
+    f, has = gate_features(a)
+    z = np.clip(f[..., list(features)] @ theta[:-1] + theta[-1], -50, 50)  # no exp overflow
+    w = np.where(has, 1 / (1 + np.exp(-z)), 0.0)
+    return w * a["tri_depth"] + (1 - w) * a["refined"], float(w[has].mean())
+
+
+def fit_learned_gate(a: dict, features=(0, 1, 2), loss: str = "l2") -> np.ndarray:
+    """The soft gate's theta minimising the mean squared depth error ("l2") or mean |log(depth /
+    GT)| ("log_l1", smoothed) on arrays `a`'s pixels with GT and a triangulation; the best of three
+    starts (bias -2, 0, 2: mostly refined, even, mostly triangulated)."""
+    f, has = gate_features(a)
+    m = has & (a["gt_depth"] > 0)
+    if not m.any():
+        raise ValueError("the gate's fitting frames hold no pixel with GT and a triangulated depth")
+    x = f[m][:, list(features)].astype(np.float64)
+    tri, ref, gt = (a[k][m].astype(np.float64) for k in ("tri_depth", "refined", "gt_depth"))
+
+    def objective(theta):
+        w = 1 / (1 + np.exp(-np.clip(x @ theta[:-1] + theta[-1], -50, 50)))
+        depth = w * tri + (1 - w) * ref
+        if loss == "l2":
+            r = depth - gt
+            value, d_depth = r * r, 2 * r
+        elif loss == "log_l1":
+            r = np.log(depth / gt)
+            value = np.sqrt(r * r + 1e-4)
+            d_depth = r / value / depth
+        else:
+            raise ValueError(f"unknown gate loss {loss!r}: l2 or log_l1")
+        d_z = d_depth * (tri - ref) * w * (1 - w)
+        return value.mean(), np.concatenate([x.T @ d_z, [d_z.sum()]]) / len(value)
+
+    fits = [minimize(objective, np.r_[np.zeros(len(features)), b], jac=True, method="L-BFGS-B")
+            for b in (-2.0, 0.0, 2.0)]
+    return min(fits, key=lambda r: r.fun).x
+
+
+def learned_study(collected: dict[str, dict], fit_on: str) -> tuple[dict, dict]:
+    """({split: {"learned@FIT_ON:NAME": scores + "kept"}}, {NAME: the fit}) of every LEARNED
+    gate, fitted on collected[fit_on] and scored on every split."""
+    rows, fits = {}, {}
+    for name, (features, loss) in LEARNED.items():
+        theta = fit_learned_gate(collected[fit_on], features, loss)
+        fits[name] = {"features": [FEATURES[i] for i in features], "loss": loss, "theta": theta.tolist()}
+        for split, a in collected.items():
+            depth, kept = learned_gate_depth(a, theta, features)
+            rows.setdefault(split, {})[f"learned@{fit_on}:{name}"] = {**_scores(a, depth), "kept": kept}
+    return rows, fits
+
+
 def collect(member, d, splits: dict) -> dict[str, dict]:
     """{split: ARRAYS concatenated over its ranges} of a loaded `Member` as it runs (load it with
     keep_triangulation=0 and triangulation_sigma 0 for the network's own outputs, as the studies
@@ -75,13 +154,14 @@ def collect(member, d, splits: dict) -> dict[str, dict]:
     return out
 
 
-def collect_run(member, config: dict) -> dict[str, dict]:
+def collect_run(member, config: dict, extra: dict | None = None) -> dict[str, dict]:
     """`collect` on a transfer config's (a dict) calibration frames ("calibrate"), held-out frames
-    ("own") and `transfer.targets` ("target")."""
+    ("own") and `transfer.targets` ("target"), and `extra` {split: data list}."""
     config = copy.deepcopy(config)
     targets = parse_sources(transfer_section(config)["targets"])
     d = settings_from_dict(config).data
-    return collect(member, d, {"calibrate": d.calibrate, "own": d.eval, "target": targets})
+    extra = {k: parse_sources(v) for k, v in (extra or {}).items()}
+    return collect(member, d, {"calibrate": d.calibrate, "own": d.eval, "target": targets, **extra})
 
 
 def _scores(a: dict, depth: np.ndarray) -> dict[str, float]:
@@ -106,6 +186,8 @@ def format_report(report: dict) -> str:
     """Markdown: every split's rows relative to its triangulation."""
     lines = ["| split | depth | RMSE | abs_rel | δ<1.05 | δ<1.25 | kept |", "|---" * 7 + "|"]
     for split, rows in report.items():
+        if split.startswith("_"):  # not a split (e.g. the learned gates' fits)
+            continue
         t = rows["triangulated"]
         for name, m in rows.items():
             kept = f"{100 * m['kept']:.0f} %" if "kept" in m else "-"
