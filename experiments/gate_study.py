@@ -6,7 +6,7 @@
 Scores every gate of `jaxmvd.studies.gates` over its grid on the config's calibration frames, its
 held-out frames and its `transfer.targets`, and the learned soft gates fitted on the calibration
 frames and, with `--synthetic DATA`, on synthetic scenes (e.g. `dataset:SYN:val,dataset:SYN:test`
-of `jaxmvd synth`); prints the table and writes it as JSON.
+of `jaxmvd synth`) and on both (each weighing the same); prints the table and writes it as JSON.
 """
 
 from __future__ import annotations
@@ -41,11 +41,12 @@ def main() -> None:
     collected = collect_run(member, config, {"synthetic": args.synthetic} if args.synthetic else None)
     report = study(collected)
     report["_learned_fits"] = {}
-    for fit_on in ("calibrate", "synthetic") if args.synthetic else ("calibrate",):
+    fit_sets = ["calibrate", "synthetic", ("calibrate", "synthetic")] if args.synthetic else ["calibrate"]
+    for fit_on in fit_sets:
         rows, fits = learned_study(collected, fit_on)
         for split, r in rows.items():
             report[split].update(r)
-        report["_learned_fits"][fit_on] = fits
+        report["_learned_fits"]["+".join(fit_on) if isinstance(fit_on, tuple) else fit_on] = fits
     print(format_report(report))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")

@@ -132,7 +132,7 @@ def test_a_run_starts_from_another_runs_weights(one_device_run, tmp_path):
     ckpt = Checkpointer(source / "checkpoints")
     ckpt.save(8, moved, meta)
     ckpt.close()
-    c = _settings()
+    c = _settings(num_devices=1)  # the smoke run's (4 devices: test_four_devices_give_the_one_device_losses)
     c["data"]["eval"] = c["data"]["calibrate"] = ""
     c["optim"]["init"] = str(source)
     run_experiment(tmp_path / "w", settings_from_dict(c))

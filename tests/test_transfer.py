@@ -167,6 +167,11 @@ def test_the_learned_gate_keeps_the_triangulation_where_its_own_error_says_it_is
     assert learned_gate_depth(b, theta)[1] < 0.05
     rows, fits = learned_study({"calibrate": b, "own": a}, "calibrate")
     assert set(rows["own"]) == {f"learned@calibrate:{n}" for n in fits} and len(fits) == 4
+    # Two fitting sets weigh the same whatever their sizes: a copy of the one set changes nothing.
+    twice = {k: np.concatenate([v, v]) for k, v in a.items()}
+    np.testing.assert_allclose(fit_learned_gate([a, twice], (0,)), fit_learned_gate(a, (0,)), atol=1e-3)
+    rows, _ = learned_study({"calibrate": b, "synthetic": a}, ("calibrate", "synthetic"))
+    assert all(k.startswith("learned@calibrate+synthetic:") for k in rows["synthetic"])
     with pytest.raises(ValueError, match="no pixel with GT"):
         fit_learned_gate({**a, "gt_depth": np.zeros(shape)})
 

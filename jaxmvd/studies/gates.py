@@ -16,8 +16,8 @@ transfer target, over a grid of thresholds:
 And a learned soft gate (`fit_learned_gate`): weight w = sigmoid(theta . features + b) on the
 triangulated depth, 1 - w on the refined, the features the logs of the triangulation's own
 relative error, sigma / refined and |refined - triangulated| / triangulated, fitted by least
-squares (or L1 of log depth) on a split that is not evaluated: the training source's calibration
-frames, or synthetic scenes (a source the network never saw, allowed for training).
+squares (or L1 of log depth) on splits that are not evaluated: the training source's calibration
+frames, synthetic scenes (a source the network never saw, allowed for training), or both.
 """
 
 from __future__ import annotations
@@ -92,16 +92,20 @@ def learned_gate_depth(a: dict, theta: np.ndarray, features=(0, 1, 2)) -> tuple[
     return w * a["tri_depth"] + (1 - w) * a["refined"], float(w[has].mean())
 
 
-def fit_learned_gate(a: dict, features=(0, 1, 2), loss: str = "l2") -> np.ndarray:
+def fit_learned_gate(a: dict | list[dict], features=(0, 1, 2), loss: str = "l2") -> np.ndarray:
     """The soft gate's theta minimising the mean squared depth error ("l2") or mean |log(depth /
-    GT)| ("log_l1", smoothed) on arrays `a`'s pixels with GT and a triangulation; the best of three
-    starts (bias -2, 0, 2: mostly refined, even, mostly triangulated)."""
-    f, has = gate_features(a)
-    m = has & (a["gt_depth"] > 0)
-    if not m.any():
-        raise ValueError("the gate's fitting frames hold no pixel with GT and a triangulated depth")
-    x = f[m][:, list(features)].astype(np.float64)
-    tri, ref, gt = (a[k][m].astype(np.float64) for k in ("tri_depth", "refined", "gt_depth"))
+    GT)| ("log_l1", smoothed) over arrays `a`'s pixels with GT and a triangulation (a list of
+    arrays: each set weighs the same, whatever its pixel count); the best of three starts (bias
+    -2, 0, 2: mostly refined, even, mostly triangulated)."""
+    parts = []
+    for arrays in a if isinstance(a, (list, tuple)) else [a]:
+        f, has = gate_features(arrays)
+        m = has & (arrays["gt_depth"] > 0)
+        if not m.any():
+            raise ValueError("the gate's fitting frames hold no pixel with GT and a triangulated depth")
+        parts.append((f[m][:, list(features)], *(arrays[k][m] for k in ("tri_depth", "refined", "gt_depth"))))
+    x, tri, ref, gt = (np.concatenate([p[i] for p in parts]).astype(np.float64) for i in range(4))
+    weight = np.concatenate([np.full(len(p[1]), 1.0 / (len(p[1]) * len(parts))) for p in parts])
 
     def objective(theta):
         w = 1 / (1 + np.exp(-np.clip(x @ theta[:-1] + theta[-1], -50, 50)))
@@ -115,20 +119,23 @@ def fit_learned_gate(a: dict, features=(0, 1, 2), loss: str = "l2") -> np.ndarra
             d_depth = r / value / depth
         else:
             raise ValueError(f"unknown gate loss {loss!r}: l2 or log_l1")
-        d_z = d_depth * (tri - ref) * w * (1 - w)
-        return value.mean(), np.concatenate([x.T @ d_z, [d_z.sum()]]) / len(value)
+        d_z = weight * d_depth * (tri - ref) * w * (1 - w)
+        return weight @ value, np.concatenate([x.T @ d_z, [d_z.sum()]])
 
     fits = [minimize(objective, np.r_[np.zeros(len(features)), b], jac=True, method="L-BFGS-B")
             for b in (-2.0, 0.0, 2.0)]
     return min(fits, key=lambda r: r.fun).x
 
 
-def learned_study(collected: dict[str, dict], fit_on: str) -> tuple[dict, dict]:
+def learned_study(collected: dict[str, dict], fit_on: str | tuple[str, ...]) -> tuple[dict, dict]:
     """({split: {"learned@FIT_ON:NAME": scores + "kept"}}, {NAME: the fit}) of every LEARNED
-    gate, fitted on collected[fit_on] and scored on every split."""
+    gate, fitted on collected[fit_on] (several splits: each weighs the same; FIT_ON "a+b") and
+    scored on every split."""
+    splits = (fit_on,) if isinstance(fit_on, str) else tuple(fit_on)
+    fit_on = "+".join(splits)
     rows, fits = {}, {}
     for name, (features, loss) in LEARNED.items():
-        theta = fit_learned_gate(collected[fit_on], features, loss)
+        theta = fit_learned_gate([collected[k] for k in splits], features, loss)
         fits[name] = {"features": [FEATURES[i] for i in features], "loss": loss, "theta": theta.tolist()}
         for split, a in collected.items():
             depth, kept = learned_gate_depth(a, theta, features)

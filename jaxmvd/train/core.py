@@ -142,11 +142,15 @@ def replicate(tree, devices=None):
 
 
 def unreplicate(tree):
-    """This process's first device's copy of a replicated pytree (pmap outputs span every
-    process's devices; indexing one that lives on another process would be a collective)."""
+    """This process's first device's copy of a replicated pytree, read from that device's shard.
+
+    Indexing the global array instead (x[0]) runs a gather over every device for each leaf: a
+    collective where the outputs span several processes, and on one host a fresh multi-device
+    program per leaf shape at every checkpoint (on XLA:CPU's fake devices one of those aborted a
+    test worker while the train step's collectives were in flight)."""
     def first(x):
-        if isinstance(x, jax.Array) and not x.is_fully_addressable:
-            local = x.addressable_data(0)
+        if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+            local = x.addressable_data(0)  # [1, ...] (a sharded leading axis) or [...] (pmap's)
             return local[0] if local.ndim == x.ndim else local
         return x[0]
 
