@@ -41,12 +41,14 @@ def main() -> None:
     collected = collect_run(member, config, {"synthetic": args.synthetic} if args.synthetic else None)
     report = study(collected)
     report["_learned_fits"] = {}
-    fit_sets = ["calibrate", "synthetic", ("calibrate", "synthetic")] if args.synthetic else ["calibrate"]
+    fit_sets = [("calibrate",)]
+    if args.synthetic:
+        fit_sets += [("synthetic",), ("calibrate", "synthetic")]
     for fit_on in fit_sets:
         rows, fits = learned_study(collected, fit_on)
         for split, r in rows.items():
             report[split].update(r)
-        report["_learned_fits"]["+".join(fit_on) if isinstance(fit_on, tuple) else fit_on] = fits
+        report["_learned_fits"]["+".join(fit_on)] = fits
     print(format_report(report))
     if args.out:
         args.out.write_text(json.dumps(report, indent=1) + "\n")
