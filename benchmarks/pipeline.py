@@ -59,7 +59,7 @@ def main() -> None:
     from jaxmvd.models import DRN, RAFT
     from jaxmvd.models.drn import from_reference_state_dict
     from jaxmvd.models.raft import from_torch_state_dict
-    from jaxmvd.pipeline import DEPTH_RANGE, RaftFlow
+    from jaxmvd.pipeline import DEPTH_RANGE, RaftFlow, post_settings
     from jaxmvd.pipeline.keyframe import make_keyframe_predictor
     from jaxmvd.pipeline.normals import keyframe_normals
 
@@ -112,7 +112,8 @@ def main() -> None:
     rows = {}
     for flip in (False, True):
         predict = make_keyframe_predictor(drn, drn_variables, raft, flip=flip)
-        jargs = (drn_variables, raft.variables, jnp.asarray(images), jnp.asarray(K), jnp.asarray(rel))
+        jargs = (drn_variables, raft.variables, jnp.asarray(images), jnp.asarray(K), jnp.asarray(rel),
+                 post_settings())
         t = time.perf_counter()
         compiled = predict.jitted.lower(*jargs).compile()
         compile_s = time.perf_counter() - t

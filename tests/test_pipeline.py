@@ -15,13 +15,14 @@ from jaxmvd.pipeline import (
     classical_baseline,
     compute_flows,
     drn_inputs,
+    inference_outputs,
     keep_triangulation,
     keyframe_normals,
     make_ensemble_refiner,
     make_refiner,
+    post_settings,
     triangulate_sample,
     triangulation_error,
-    triangulation_outputs,
 )
 from jaxmvd.pipeline.baseline import weighted_median_filter
 from jaxmvd.pipeline.keyframe import add_triangulation_error, sigma_metres
@@ -112,7 +113,10 @@ def test_refiner_is_the_chain_of_stages():
     out = refine(sample["images"][None], flows[None], valid[None], sample["K"][None],
                  sample["rel_poses"][None])
     assert out["depth"].shape == (3, 1, 64, 64) and out["log_scale"].shape == (3, 1, 64, 64)
-    np.testing.assert_allclose(out["depth"], expected["depth"][..., 0], rtol=1e-5, atol=1e-5)
+    # The linear head's depth, clipped to the triangulation's (metric) range inside the program.
+    np.testing.assert_array_equal(out["depth_range"], np.float32([DEPTH_RANGE]))
+    np.testing.assert_allclose(out["depth"], np.clip(expected["depth"][..., 0], *DEPTH_RANGE), rtol=1e-5,
+                               atol=1e-5)
     np.testing.assert_allclose(out["tri_depth"][0], tri.depth, rtol=1e-6)
     # A second refiner of an equal model (an ensemble member) shares the jitted function, and
     # so its compilations, while its own variables give its own outputs.
@@ -122,8 +126,9 @@ def test_refiner_is_the_chain_of_stages():
     out_other = refine_other(sample["images"][None], flows[None], valid[None], sample["K"][None],
                              sample["rel_poses"][None])
     expected_other = apply(other, x["image"], x["normals"], x["tri_depth"], x["confidence"])
-    np.testing.assert_allclose(out_other["depth"], expected_other["depth"][..., 0], rtol=1e-5, atol=1e-5)
-    assert not np.allclose(out_other["depth"], out["depth"])
+    np.testing.assert_allclose(out_other["depth"], np.clip(expected_other["depth"][..., 0], *DEPTH_RANGE),
+                               rtol=1e-5, atol=1e-5)
+    assert not np.allclose(out_other["log_scale"], out["log_scale"])  # (random depths clip to 0.1 m)
 
 
 def test_weighted_median_filter_and_hole_filling():
@@ -236,10 +241,6 @@ def test_ensemble_averages_depth_and_adds_the_members_disagreement_to_the_varian
     np.testing.assert_allclose(out["depth"], (d1 + d2) / 2, rtol=1e-6)
     np.testing.assert_allclose(np.exp(out["log_scale"]), np.sqrt(variance / 2), rtol=1e-5)
     assert np.all(np.exp(out["log_scale"]) >= np.minimum(b1, b2))
-    # Depth is clipped to the triangulation's range before averaging, as evaluation clips it.
-    negative = _fake_member(np.full_like(d1, -3.0), u1)
-    wild = make_ensemble_refiner([(negative, False), (_fake_member(d1, u1), False)])(*args)
-    np.testing.assert_allclose(wild["depth"], (DEPTH_RANGE[0] + np.clip(d1, *DEPTH_RANGE)) / 2, rtol=1e-6)
     # An underflowing scale gives a finite log-scale, not -inf.
     tiny = make_ensemble_refiner([(_fake_member(d1, u1 * 0 - 200.0), False)] * 2)(*args)
     assert np.isfinite(tiny["log_scale"]).all()
@@ -299,6 +300,8 @@ def test_the_triangulation_error_enters_sigma_as_a_floor_in_either_unit():
     np.testing.assert_allclose(triangulation_error(tri, residual, sqrt_h), error, rtol=1e-6)
     assert np.all(error[0, 0, :2] == 0) and np.all(error[1, 1] == tri[1, 1])
     clipped = np.clip(depth, *DEPTH_RANGE)
+    ranged = {**out, "depth_range": np.broadcast_to(np.float32(DEPTH_RANGE), (2, 2))}
+    out = {**out, "depth": clipped}  # add_triangulation_error runs on the refiner's clipped depth
     for relative in (True, False):
         got = add_triangulation_error(out, 2.0, relative)
         assert got["log_scale"].dtype == np.float32 and np.all(np.isfinite(got["log_scale"]))
@@ -307,12 +310,17 @@ def test_the_triangulation_error_enters_sigma_as_a_floor_in_either_unit():
         np.testing.assert_allclose(after[:, 0, 0, 1:], np.hypot(before, 2.0 * error)[:, 0, 0, 1:], rtol=1e-5)
         np.testing.assert_allclose(after[1:], np.hypot(before, 2.0 * error)[1:], rtol=1e-5)
         assert np.all(after >= before * (1 - 1e-6))
-        np.testing.assert_array_equal(got["depth"], depth)
+        np.testing.assert_array_equal(got["depth"], clipped)
     unbatched = {k: v[:, 1] if k in ("depth", "log_scale") else v[1] for k, v in out.items()}
     np.testing.assert_allclose(add_triangulation_error(unbatched, 2.0, True)["log_scale"],
                                add_triangulation_error(out, 2.0, True)["log_scale"][:, 1], rtol=1e-6)
-    # The chain: gate first, then the floor on the gated depth; both 0: the outputs unchanged.
-    both = triangulation_outputs(out, 0.1, 2.0, True)
+    # The chain inside the refiner: clip, gate, the floor on the gated depth, the post-hoc scale;
+    # all off: the clipped outputs, sigma unchanged.
+    both = inference_outputs(ranged, post_settings(0.1, 2.0, True, 1.5))
     gated_first = add_triangulation_error(keep_triangulation(out, 0.1), 2.0, True)
-    np.testing.assert_array_equal(both["log_scale"], gated_first["log_scale"])
-    assert triangulation_outputs(out, 0.0, 0.0, True) is out
+    np.testing.assert_allclose(both["log_scale"], gated_first["log_scale"] + np.log(1.5), rtol=1e-6,
+                               atol=1e-6)
+    np.testing.assert_array_equal(both["depth"], gated_first["depth"])
+    off = inference_outputs(ranged, post_settings())
+    np.testing.assert_array_equal(off["log_scale"], log_scale)
+    np.testing.assert_array_equal(off["depth"], clipped)

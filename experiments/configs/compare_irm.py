@@ -18,9 +18,9 @@ def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
     c.data.train_crop = ()  # whole keyframes, as its numbers were measured
     # The networks themselves are compared: no photometric augmentation, no triangulation gate,
-    # sigma the network's alone (as its numbers were measured).
+    # sigma the network's alone, metric inputs (as its numbers were measured).
     c.data.photometric_augment = False
-    c.model.update(keep_triangulation=0.0, triangulation_sigma=0.0)
+    c.model.update(keep_triangulation=0.0, triangulation_sigma=0.0, depth_scale="none")
     c.name = "compare_irm"
     c.data.size = (64, 96)
     c.model.width = "tiny"

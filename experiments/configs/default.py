@@ -41,7 +41,9 @@ def get_config() -> config_dict.ConfigDict:
         # drn.py at batch 4: 0.47 s against 1.73 s), so 1,600 steps fit the main job's 15 minutes.
         train_crop=(128, 160),
         # DRN training only: each example's world scaled by s ~ logU(lo, hi), e.g. (0.5, 2.0)
-        # (exact: multi-view geometry is scale-covariant); (): off.
+        # (exact: multi-view geometry is scale-covariant); (): off. A no-op for the scale-free
+        # DRN below (model.depth_scale=median) with the relative-error loss: it sees the same
+        # example at every s.
         scale_augment=(),
         # DRN training only: each example's image through another colour camera (gamma, contrast,
         # channel gains, blur, noise); the geometry is unchanged. On: the network leans less on
@@ -58,17 +60,20 @@ def get_config() -> config_dict.ConfigDict:
     ))
     # irm: surrogate | grad | grad_fo | solver | none (see jaxmvd.models.irm); the solver's steps
     # per IRM step and its adjoint (recursive: backprop through the unrolled steps; implicit: IFT).
-    # depth_scale: none (metric inputs, the reference) | median (inputs in units of each
-    # keyframe's median triangulated depth, outputs scaled back) | median_global (median, plus one
-    # learned scale correction per keyframe); global_log_scale: with median_global, also one
-    # learned log-scale (uncertainty) offset per keyframe. See jaxmvd.models.DRN.
+    # depth_scale: none (metric inputs, the reference) | median (the scale-free pipeline: the DRN
+    # works in units of each keyframe's median triangulated depth, outputs scaled back, and the
+    # triangulation's gate and the depth clip are relative to the keyframe's scale: the sequence
+    # scaled by s gives s times the depth and sigma; docs/models.md) | median_global (median, plus
+    # one learned scale correction per keyframe; not scale-free); global_log_scale: with
+    # median_global, also one learned log-scale (uncertainty) offset per keyframe. See
+    # jaxmvd.models.DRN.
     # Inference only, both stored in the checkpoint (see docs/results/transfer.md for why these
     # values): keep_triangulation keeps the triangulated depth where its own relative error
     # residual / (sqrt_hessian * depth) is at most this (0: off); triangulation_sigma makes sigma
     # hypot(the network's, this * residual / sqrt_hessian) before the post-hoc scale (0: off).
     c.model = config_dict.ConfigDict(dict(irm="surrogate", iterations=3, eval_iterations=0, width="small",
                                           remat=False, solver_steps=4, solver_adjoint="recursive",
-                                          depth_scale="none", global_log_scale=False,
+                                          depth_scale="median", global_log_scale=False,
                                           keep_triangulation=0.2, triangulation_sigma=1.0))
     c.optim = config_dict.ConfigDict(dict(steps=1600, batch_size=4, learning_rate=5e-4, schedule="cosine",
                                           warmup_steps=50, grad_clip=0.0, loss="laplace",

@@ -23,9 +23,9 @@ def get_config() -> config_dict.ConfigDict:
     c.name = "paper"
     c.data.flow = "raft_flip"
     # The reference's network as it is: no transfer levers (photometric augmentation, the
-    # triangulation gate, the triangulation's error in sigma).
+    # triangulation gate, the triangulation's error in sigma) and metric inputs.
     c.model.update(irm="surrogate", iterations=5, eval_iterations=7, width="reference",
-                   keep_triangulation=0.0, triangulation_sigma=0.0)
+                   keep_triangulation=0.0, triangulation_sigma=0.0, depth_scale="none")
     c.data.photometric_augment = False
     c.optim.update(steps=50_000, batch_size=16, learning_rate=1e-4, schedule="constant", warmup_steps=0,
                    grad_clip=0.0, loss="laplace", loss_error="absolute")

@@ -31,6 +31,7 @@ from experiments.configs import default
 def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
     c.data.train_crop = ()  # whole keyframes, as its numbers were measured
+    c.model.depth_scale = "none"  # metric inputs, as its numbers were measured
     c.name = "shared"
     c.data.train = "hololens_dvmvs:0:150,7scenes_redkitchen:0:400"
     c.data.eval = "hololens_dvmvs:150:200,7scenes_redkitchen:400:500"

@@ -4,7 +4,7 @@ from pathlib import Path
 
 from jaxmvd.data.readers import FORMATS, detect_format, open_sequence
 from jaxmvd.data.sample import SAMPLE_KEYS, build_sample, photometric_error, prepare_frame
-from jaxmvd.data.sequence import Frame, Sequence, check_intrinsics, check_pose
+from jaxmvd.data.sequence import Frame, RescaledSequence, Sequence, check_intrinsics, check_pose
 from jaxmvd.data.synthetic import SyntheticScene, SyntheticSequence, random_trajectory
 
 # The DeepVideoMVS HoloLens sample (MIT, 200 frames at 240x320), shipped with the package.
@@ -15,6 +15,7 @@ __all__ = [
     "FORMATS",
     "SAMPLE_KEYS",
     "Frame",
+    "RescaledSequence",
     "Sequence",
     "SyntheticScene",
     "SyntheticSequence",

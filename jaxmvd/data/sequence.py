@@ -259,6 +259,10 @@ class Sequence:
         seq.dropped_frames = self.dropped_frames  # left out when this sequence was opened
         return seq
 
+    def rescaled(self, s: float) -> RescaledSequence:
+        """This sequence in a world scaled by s (`RescaledSequence`)."""
+        return RescaledSequence(self, s)
+
     @staticmethod
     def _check_size(shape, expected, path):
         shape = tuple(shape)
@@ -269,3 +273,39 @@ class Sequence:
 
     def __repr__(self) -> str:
         return f"Sequence({str(self.root)!r}, format={self.format!r}, frames={len(self)})"
+
+
+class RescaledSequence:
+    """A sequence in a world scaled by s > 0: every camera translation and depth map times s,
+    images and intrinsics unchanged. Metric scale is only a unit, so a scale-free pipeline must
+    give s times the depth and sigma of the original (the tests and the scale study check it on
+    real data). Wraps anything with the `Sequence` interface (`SyntheticSequence` too);
+    attributes it does not change are the wrapped sequence's."""
+
+    def __init__(self, seq, s: float):
+        s = float(s)
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"a world scale must be a finite number > 0, got {s!r}")
+        self.sequence, self.scale = seq, s
+        self.cam_to_world = np.array(seq.cam_to_world, dtype=np.float64, copy=True)
+        self.cam_to_world[:, :3, 3] *= s
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def __getattr__(self, name):  # root, names, intrinsics, format, has_depth, ...
+        return getattr(self.sequence, name)
+
+    def __getitem__(self, index: int) -> Frame:
+        frame = self.sequence[index]
+        pose = frame.cam_to_world.copy()
+        pose[:3, 3] *= self.scale
+        depth = None if frame.depth is None else (frame.depth * np.float32(self.scale)).astype(np.float32)
+        return Frame(image=frame.image, depth=depth, cam_to_world=pose, K=frame.K, name=frame.name,
+                     depth_K=frame.depth_K)
+
+    def rescaled(self, s: float) -> RescaledSequence:
+        return RescaledSequence(self.sequence, self.scale * float(s))
+
+    def __repr__(self) -> str:
+        return f"RescaledSequence({self.sequence!r}, s={self.scale:g})"

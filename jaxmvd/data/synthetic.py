@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmvd.data.sequence import Frame, check_pose
+from jaxmvd.data.sequence import Frame, RescaledSequence, check_pose
 from jaxmvd.geometry.host import pixel_rays
 
 ROOM_HALF_EXTENT = np.array([2.5, 1.4, 2.5])
@@ -261,6 +261,10 @@ class SyntheticSequence:
 
     def __len__(self) -> int:
         return len(self.cam_to_world)
+
+    def rescaled(self, s: float):
+        """This sequence in a world scaled by s (`jaxmvd.data.sequence.RescaledSequence`)."""
+        return RescaledSequence(self, s)
 
     def __getitem__(self, index: int) -> Frame:
         if not -len(self) <= index < len(self):

@@ -33,14 +33,15 @@ from jaxmvd.metrics import (
     reliability,
     sparsification,
 )
-from jaxmvd.pipeline import DEPTH_RANGE, classical_baseline, triangulate_sample
+from jaxmvd.pipeline import classical_baseline, triangulate_sample
 from jaxmvd.pipeline.keyframe import keyframe_samples, sigma_metres
 
 KEPT = (100, 95, 90, 80, 70)
 PROTOCOL = (
     "Protocol (REFERENCE §6): {h}x{w}; metrics per image over pixels with GT > 0 and a triangulated "
     "depth (the same pixels for every row), averaged over keyframes; no median scaling, no depth cap; "
-    "refined depth clipped to the triangulation's (0.1, 10) m. "
+    "refined depth clipped to the triangulation's range ((0.1, 10) m; for a scale-free DRN (0.05, 5) "
+    "times the keyframe's scale). "
     "Coverage = % of GT-valid pixels scored. Baseline = confidence-weighted median filter of the "
     "triangulation (window {window}, {weighting} weights, chosen on training frames). Uncertainty: "
     "pixels pooled; RMSE of the least-uncertain share kept; oracle = ranking by the true error."
@@ -71,13 +72,14 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                   flow: str, baseline: dict, refiner=None, raft=None, sigma_relative: bool = False,
                   keyframes=None, format: str = "auto", calibration: dict | None = None,  # noqa: A002
                   progress: bool = True, opened: tuple | None = None,
-                  sigma_scale: float = 1.0) -> KeyframeResults:
+                  sigma_scale: float = 1.0, scale_free: bool = False) -> KeyframeResults:
     """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
     keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
     listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"};
     `calibration`: open_sequence overrides (intrinsics, depth_intrinsics, ...); `opened`: the
     (Sequence, default offsets) that `open_named` already returned for them, not opened again;
-    `sigma_scale`: the checkpoint's post-hoc factor for sigma (`fit_calibration`)."""
+    `sigma_scale`: the checkpoint's post-hoc factor for sigma (`fit_calibration`); `scale_free`:
+    without a refiner, triangulate with the scale-free depth gate (a refiner has its own)."""
     seq, default_offsets = opened or open_named(sequence, format, **(calibration or {}))
     path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
@@ -101,7 +103,7 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
         out["image"].append(sample["images"][0] / 255.0)
         out["gt_depth"].append(sample["gt_depth"])
         if refiner is None:
-            tri = [np.asarray(x) for x in triangulate_sample(sample, flows, valid)]
+            tri = [np.asarray(x) for x in triangulate_sample(sample, flows, valid, scale_free)]
             for k, x in zip(("tri_depth", "residual", "sqrt_hessian"), tri):
                 out[k].append(x)
             continue
@@ -113,9 +115,9 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
         out["irm_converged"].append(r["irm_converged"][:, 0])
         if "kept_triangulation" in r:  # the refiner's triangulation gate is on
             out["kept_triangulation"].append(r["kept_triangulation"][0])
-        # The DRN's depth head is linear (REFERENCE §3): clip to the triangulation's range, so
-        # that a negative or huge prediction is scored as a bad depth, not as a NaN log.
-        out["depth"].append(np.clip(r["depth"][:, 0], *DEPTH_RANGE))
+        # Already clipped by the refiner to the keyframe's depth range (the DRN's depth head is
+        # linear, REFERENCE §3): a negative or huge prediction scores as a bad depth, not a NaN log.
+        out["depth"].append(r["depth"][:, 0])
         out["sigma"].append(sigma_scale * sigma_metres(r["log_scale"][-1, 0], out["depth"][-1][-1],
                                                        sigma_relative))
     arrays = {k: np.stack(v) if v else None for k, v in out.items()}

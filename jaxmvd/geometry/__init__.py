@@ -17,8 +17,10 @@ from jaxmvd.geometry.normals import normals_from_depth
 from jaxmvd.geometry.triangulation import (
     Triangulation,
     collinearity_terms,
+    keyframe_scale,
     residual_at_depth,
     triangulate,
+    triangulate_relative,
 )
 
 __all__ = [
@@ -26,6 +28,7 @@ __all__ = [
     "backproject",
     "collinearity_terms",
     "flow_from_depth",
+    "keyframe_scale",
     "normals_from_depth",
     "pixel_grid",
     "pixel_to_ray",
@@ -39,4 +42,5 @@ __all__ = [
     "select_frames",
     "transform_points",
     "triangulate",
+    "triangulate_relative",
 ]

@@ -104,18 +104,63 @@ def collinearity_terms(
     return jnp.stack(s, axis=-1), jnp.stack(r, axis=-1)
 
 
+def _view_depths(s, r):
+    """(z_k, informative) per view: the single-view least-squares depth and whether the view
+    has parallax enough to carry one (H_k > MIN_VIEW_HESSIAN)."""
+    hess_k = _dot(s, s)
+    informative = hess_k > MIN_VIEW_HESSIAN
+    return -_dot(s, r) / jnp.where(informative, hess_k, 1.0), informative
+
+
+def keyframe_scale(
+    flows: Float[Array, "... v h w 2"],
+    intrinsics: Float[Array, "... 3 3"],
+    rel_poses: Float[Array, "... v 4 4"],
+    flow_valid: Bool[Array, "... v h w"] | None = None,
+) -> Float[Array, ...]:
+    """The keyframe's scene scale: the median of its views' single-view depths z_k in front of
+    the camera (z_k > 0, views with parallax, valid flow), [...]. Scaling the world by s scales
+    it by s exactly, so a depth gate in its units is scale-free. 1 where no view has a depth."""
+    s, r = _terms(flows, intrinsics, rel_poses)
+    z_k, informative = _view_depths(s, r)
+    usable = informative & (z_k > 0)
+    if flow_valid is not None:
+        usable = usable & flow_valid
+    flat = lambda x: x.reshape(x.shape[:-3] + (-1,))  # noqa: E731  [..., V, H, W] -> [..., V H W]
+    median = jnp.nanmedian(jnp.where(flat(usable), flat(z_k), jnp.nan), axis=-1)
+    # Guard: no usable view (zero parallax everywhere) leaves nanmedian NaN; keep metric units.
+    return jnp.where(jnp.any(flat(usable), axis=-1), median, 1.0)
+
+
+def triangulate_relative(
+    flows: Float[Array, "... v h w 2"],
+    intrinsics: Float[Array, "... 3 3"],
+    rel_poses: Float[Array, "... v 4 4"],
+    relative_range: tuple[float, float],
+    flow_valid: Bool[Array, "... v h w"] | None = None,
+) -> tuple[Triangulation, Float[Array, ...]]:
+    """(`triangulate` with the depth gate `relative_range` in units of the keyframe's own scale
+    (`keyframe_scale`), that scale [...]): the scale-free triangulation. The world scaled by s
+    gives s times the depth and residual, the same sqrt Hessian and the same valid pixels."""
+    scale = jax.lax.stop_gradient(keyframe_scale(flows, intrinsics, rel_poses, flow_valid))
+    lo, hi = relative_range
+    bound = scale[..., None, None, None]  # broadcast over (view, row, column)
+    return triangulate(flows, intrinsics, rel_poses, (lo * bound, hi * bound), flow_valid), scale
+
+
 def triangulate(
     flows: Float[Array, "... v h w 2"],
     intrinsics: Float[Array, "... 3 3"],
     rel_poses: Float[Array, "... v 4 4"],
-    depth_range: tuple[float, float] = (0.1, 10.0),
+    depth_range: tuple = (0.1, 10.0),
     flow_valid: Bool[Array, "... v h w"] | None = None,
 ) -> Triangulation:
     """Triangulate every reference pixel from its flow to V views (REFERENCE §2.3).
 
     flows: keyframe -> view k, pixels (dx, dy); intrinsics: K shared by all views, at the flow
     resolution; rel_poses: T_{k<-ref}. Per view the closed-form least-squares depth z_k is kept
-    only inside `depth_range` (open interval, metres); views are fused weighted by their
+    only inside `depth_range` (open interval, metres; arrays that broadcast against
+    [..., V, H, W] for a per-keyframe gate, as `triangulate_relative`); views are fused weighted by their
     Hessians. `flow_valid` (optional) marks the flows that are matches at all (e.g. GT-induced
     flow is undefined where the point lies behind a view camera): other views of that pixel are
     left out, as an out-of-range z_k is. Finite values and gradients everywhere, including zero
@@ -124,8 +169,7 @@ def triangulate(
     lo, hi = depth_range
     s, r = _terms(flows, intrinsics, rel_poses)
     hess_k = _dot(s, s)
-    informative = hess_k > MIN_VIEW_HESSIAN
-    z_k = -_dot(s, r) / jnp.where(informative, hess_k, 1.0)
+    z_k, informative = _view_depths(s, r)
     valid = informative & (z_k > lo) & (z_k < hi)
     if flow_valid is not None:
         valid = valid & flow_valid

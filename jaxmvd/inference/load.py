@@ -12,13 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from jaxmvd.checkpoint import Checkpointer, drn_model, read_calibration, resolve_path, split_variables
 from jaxmvd.models import DRN, RAFT
 from jaxmvd.models.normal_net import NormalNet
 from jaxmvd.models.raft import load_orbax_variables
-from jaxmvd.pipeline import RaftFlow, check_gate, make_refiner, with_triangulation_outputs
+from jaxmvd.pipeline import RaftFlow, check_gate, make_refiner, post_settings
 
 
 def _weights(stored: str, workdir: Path, what: str) -> Path:
@@ -144,33 +142,21 @@ class Member:
             return float(self.triangulation_error_weight)
         return float(self.meta["model"].get("triangulation_sigma", 0.0))  # older checkpoints: off
 
+    def post(self, calibrated: bool = True) -> dict:
+        """This member's inference-only settings (`jaxmvd.pipeline.post_settings`): its
+        triangulation gate, the triangulation's error in sigma and, with `calibrated`, its
+        post-hoc sigma scale (a scalar factor: no ranking changes)."""
+        return post_settings(self.triangulation_gate, self.triangulation_sigma, self.sigma_relative,
+                             self.sigma_scale if calibrated else 1.0)
+
     def refiner(self, calibrated: bool = True):
-        """`jaxmvd.pipeline.make_refiner` of this member, with its triangulation gate and the
-        triangulation's error in sigma; with `calibrated`, its log-scale output carries the
-        member's sigma scale (a scalar factor: no ranking changes)."""
-        refine = make_refiner(self.model, self.variables, normal_source=self.normal_source,
-                              normal_network=self.normal_network)
-        refine = with_triangulation_outputs(refine, self.triangulation_gate, self.triangulation_sigma,
-                                         self.sigma_relative)
-        return with_sigma_scale(refine, self.sigma_scale) if calibrated else refine
+        """`jaxmvd.pipeline.make_refiner` of this member, with `post(calibrated)` in its program."""
+        return make_refiner(self.model, self.variables, normal_source=self.normal_source,
+                            normal_network=self.normal_network, post=self.post(calibrated))
 
 
 class EnsembleMismatch(ValueError):
     """Ensemble members trained on other flows or sizes than the first, with no option choosing."""
-
-
-def with_sigma_scale(refine, scale: float):
-    """`refine` with log(scale) added to its log-scale output (sigma -> scale * sigma)."""
-    if scale == 1.0:
-        return refine
-
-    def run(*args, **kwargs):
-        out = dict(refine(*args, **kwargs))
-        out["log_scale"] = out["log_scale"] + np.float32(np.log(scale))
-        return out
-
-    run.jitted = refine.jitted
-    return run
 
 
 def load_members(workdirs, *, raft: RaftFlow | None = None, flow: str | None = None,

@@ -32,14 +32,8 @@ from jaxmvd.geometry import select_frames
 from jaxmvd.inference import outputs
 from jaxmvd.inference.load import Member
 from jaxmvd.metrics import depth_metrics
-from jaxmvd.pipeline import DEPTH_RANGE, compute_flows
-from jaxmvd.pipeline.keyframe import (
-    STEP_KEYS,
-    ensemble_outputs,
-    make_keyframe_predictor,
-    sigma_metres,
-    triangulation_outputs,
-)
+from jaxmvd.pipeline import compute_flows
+from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, sigma_metres
 
 SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
 
@@ -85,9 +79,9 @@ class Predictor:
     def __init__(self, member: Member, flow: str):
         self.meta, self.flow, self.raft = member.meta, flow, member.raft
         self.relative = member.sigma_relative
-        self.sigma_scale = member.sigma_scale  # the checkpoint's calibration (1: raw)
-        self.gate = member.triangulation_gate  # keep_triangulation's tau (0: off)
-        self.sigma_weight = member.triangulation_sigma  # add_triangulation_error's weight (0: off)
+        # The gate, the triangulation's error in sigma and the post-hoc scale fitted after them
+        # (as `Member.refiner`), inside the jitted program, before any ensemble mixes members.
+        self.post = member.post(calibrated=True)
         variables, raft = member.variables, member.raft
         if flow.startswith("raft"):
             if raft is None:
@@ -95,11 +89,11 @@ class Predictor:
                                  "flow, or --raft-weights (an orbax folder from `jaxmvd convert`)")
             self._keyframe = make_keyframe_predictor(member.model, variables, raft, flip=flow == "raft_flip",
                                                      normal_source=member.normal_source,
-                                                     normal_network=member.normal_network)
-            self._args = lambda s: (variables, raft.variables, s["images"], s["K"], s["rel_poses"])
+                                                     normal_network=member.normal_network, post=self.post)
+            self._args = lambda s: (variables, raft.variables, s["images"], s["K"], s["rel_poses"], self.post)
             self._fn = self._keyframe.jitted
         else:
-            self._fn = member.refiner().jitted
+            self._fn = member.refiner(calibrated=True).jitted
             self._args = None
             self._variables = variables
         self._compiled = None
@@ -121,7 +115,7 @@ class Predictor:
                 timings["flow"] = time.perf_counter() - t
             flows, valid = flows
             args = (self._variables, sample["images"][None], flows[None], valid[None],
-                    sample["K"][None], sample["rel_poses"][None], None)
+                    sample["K"][None], sample["rel_poses"][None], None, self.post)
         else:
             if flows is not None:
                 raise ValueError(f"flow {self.flow!r} is computed inside the network; got flows")
@@ -135,11 +129,8 @@ class Predictor:
         timings["network"] = time.perf_counter() - t
         if self._args is None:  # drop the batch axis (it follows the IRM-step axis where there is one)
             out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
-        # The gate and the triangulation's error in sigma, then the scale fitted after them
-        # (as `Member.refiner`), before any ensemble mixes members.
-        out = triangulation_outputs(out, self.gate, self.sigma_weight, self.relative)
-        if self.sigma_scale != 1.0:  # sigma -> scale * sigma
-            out["log_scale"] = out["log_scale"] + np.float32(np.log(self.sigma_scale))
+        if not self.post["keep_triangulation"]:
+            out.pop("kept_triangulation", None)
         return out, timings
 
 
@@ -208,7 +199,7 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         out, net_timings = predictor(sample)
         timings.update(net_timings)
         t = time.perf_counter()
-        depth = np.clip(out["depth"][-1], *DEPTH_RANGE)  # the linear head's output, in the valid range
+        depth = out["depth"][-1]  # clipped to the keyframe's depth range by the refiner
         sigma = sigma_metres(out["log_scale"][-1], depth, predictor.relative).astype(np.float32)
         outputs.write_depth_png(out_dir / "depth" / f"{name}.png", depth)
         outputs.write_npy(out_dir / "depth" / f"{name}.npy", depth)

@@ -18,11 +18,15 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxmvd.data.sample import build_sample
-from jaxmvd.geometry import Triangulation, triangulate
+from jaxmvd.geometry import Triangulation, triangulate, triangulate_relative
 from jaxmvd.pipeline.flow import compute_flows
 from jaxmvd.pipeline.normals import keyframe_normals
 
 DEPTH_RANGE = (0.1, 10.0)  # REFERENCE §2.3: triangulated depths outside it are dropped
+# The scale-free pipeline's gate, in units of each keyframe's scale (`keyframe_scale`, the median
+# of its views' depths): at the 2 m median of the rooms measured here it is the reference's
+# (0.1, 10) m; a 0.4 m tabletop keeps points from 2 cm and a hall's far walls stay in.
+RELATIVE_DEPTH_RANGE = (0.05, 5.0)
 STEP_KEYS = ("depth", "log_scale", "irm_cost", "irm_converged")  # outputs with a leading IRM-step axis
 
 
@@ -55,68 +59,100 @@ def check_gate(tau: float, name: str = "keep_triangulation") -> float:
     return float(tau)
 
 
-def keep_triangulation(out: dict, tau: float) -> dict:
-    """A refiner's outputs with the refined depth (the last IRM step) replaced by the
-    triangulated one wherever the triangulation's own first-order relative depth error,
-    residual / (sqrt_hessian * depth), is at most `tau` (0: nothing kept); the pixels kept are
-    `kept_triangulation`. The network's sigma stays: it ranks and is calibrated after the gate.
+def is_scale_free(depth_scale: str) -> bool:
+    """True for the DRN form whose whole pipeline is scale-equivariant (`depth_scale="median"`):
+    its triangulation gate and depth clip are relative to the keyframe's scale."""
+    return depth_scale == "median"
 
-    Works on batched (`make_refiner`) and unbatched (predictor) outputs alike."""
-    tri, residual, sqrt_h = (np.asarray(out[k]) for k in ("tri_depth", "residual", "sqrt_hessian"))
+
+def triangulate_keyframe(flows, K, rel_poses, flow_valid=None, scale_free: bool = False):
+    """(Triangulation, depth range [..., 2]) of keyframes: the reference's metric gate
+    DEPTH_RANGE, or with `scale_free` the gate RELATIVE_DEPTH_RANGE in units of each keyframe's
+    scale (`jaxmvd.geometry.triangulate_relative`). The range is also where refined depth is
+    clipped to."""
+    if scale_free:
+        tri, scale = triangulate_relative(flows, K, rel_poses, RELATIVE_DEPTH_RANGE, flow_valid)
+        depth_range = jnp.stack([RELATIVE_DEPTH_RANGE[0] * scale, RELATIVE_DEPTH_RANGE[1] * scale], axis=-1)
+        return tri, depth_range
+    tri = triangulate(flows, K, rel_poses, DEPTH_RANGE, flow_valid)
+    return tri, jnp.broadcast_to(jnp.asarray(DEPTH_RANGE, tri.depth.dtype), tri.depth.shape[:-2] + (2,))
+
+
+def gate_mask(tri_depth, residual, sqrt_hessian, tau):
+    """Where the triangulation's own first-order relative depth error residual / (sqrt_hessian *
+    depth) is at most tau (tau 0: nowhere). Scale-free: residual and depth both scale with s."""
     # Guard: no depth (tri 0) or no parallax (sqrt_h 0) gives no error estimate; never kept.
-    estimable = (tri > 0) & (sqrt_h > 0)
-    rel_error = residual / np.where(estimable, sqrt_h * tri, 1.0)
-    kept = estimable & (rel_error <= tau) & (tau > 0)
-    depth = np.array(out["depth"], copy=True)
-    depth[-1] = np.where(kept, tri, depth[-1])
+    estimable = (tri_depth > 0) & (sqrt_hessian > 0)
+    rel_error = residual / jnp.where(estimable, sqrt_hessian * tri_depth, 1.0)
+    return estimable & (rel_error <= tau) & (tau > 0)
+
+
+def keep_triangulation(out: dict, tau) -> dict:
+    """A refiner's outputs with the refined depth (the last IRM step) replaced by the
+    triangulated one wherever `gate_mask` holds (tau 0: nothing kept); the pixels kept are
+    `kept_triangulation`. The network's sigma stays: it ranks and is calibrated after the gate.
+    jnp; works on batched (`make_refiner`) and unbatched (predictor) outputs alike."""
+    tri = jnp.asarray(out["tri_depth"])
+    kept = gate_mask(tri, jnp.asarray(out["residual"]), jnp.asarray(out["sqrt_hessian"]), tau)
+    depth = jnp.asarray(out["depth"])
+    depth = depth.at[-1].set(jnp.where(kept, tri, depth[-1]))
     return {**out, "depth": depth, "kept_triangulation": kept}
 
 
 def triangulation_error(tri_depth, residual, sqrt_hessian):
     """The triangulation's own first-order depth error residual / sqrt_hessian (metres), at most
     the triangulated depth (a relative error of 1); 0 where there is no triangulated depth."""
-    tri = np.maximum(np.asarray(tri_depth), 0.0)
-    sqrt_h = np.asarray(sqrt_hessian)
+    tri = jnp.maximum(jnp.asarray(tri_depth), 0.0)
+    sqrt_h = jnp.asarray(sqrt_hessian)
     # Guard: no parallax (sqrt_h 0) says nothing about the depth: the cap, not a division by 0.
-    error = np.where(sqrt_h > 0, np.asarray(residual) / np.where(sqrt_h > 0, sqrt_h, 1.0), np.inf)
-    return np.minimum(error, tri)
+    error = jnp.where(sqrt_h > 0, jnp.asarray(residual) / jnp.where(sqrt_h > 0, sqrt_h, 1.0), jnp.inf)
+    return jnp.minimum(error, tri)
 
 
-def add_triangulation_error(out: dict, weight: float, relative: bool) -> dict:
+def add_triangulation_error(out: dict, weight, relative) -> dict:
     """A refiner's outputs with sigma -> hypot(sigma, weight * e_tri) at every IRM step, e_tri the
     triangulation's own depth error (`triangulation_error`): where the triangulation says its
     depth is uncertain, sigma is at least that, whatever the network learnt on its training
-    sources (docs/results/transfer.md). The log-scale keeps its units (relative to the clipped
-    depth, as `sigma_metres` reads it, or metric). Batched and unbatched outputs alike."""
-    e = weight * triangulation_error(out["tri_depth"], out["residual"], out["sqrt_hessian"])
-    depth = np.clip(np.asarray(out["depth"]), *DEPTH_RANGE)
-    sigma = np.hypot(sigma_metres(np.asarray(out["log_scale"]), depth, relative), e)
-    # Guard: an underflowed sigma with no triangulation term would give log 0 = -inf.
-    sigma = np.maximum(sigma / depth if relative else sigma, np.finfo(np.float32).tiny)
-    return {**out, "log_scale": np.log(sigma).astype(np.float32)}
+    sources (docs/results/transfer.md). The log-scale keeps its units (relative to the depth,
+    already clipped, as `sigma_metres` reads it, or metric); weight 0 leaves it as it is. jnp;
+    `weight` and `relative` may be traced. Batched and unbatched outputs alike."""
+    e = weight * triangulation_error(out["tri_depth"], out["residual"], out["sqrt_hessian"])[None]
+    depth, log_scale = jnp.asarray(out["depth"]), jnp.asarray(out["log_scale"])
+    scale = jnp.exp(log_scale)
+    sigma = jnp.hypot(jnp.where(relative, scale * depth, scale), e)
+    # Guard: an underflowed sigma with no triangulation term would give log 0 = -inf (and the
+    # clipped depth is > 0, so the division is safe).
+    sigma = jnp.maximum(jnp.where(relative, sigma / depth, sigma), jnp.finfo(jnp.float32).tiny)
+    return {**out, "log_scale": jnp.where(weight > 0, jnp.log(sigma), log_scale).astype(log_scale.dtype)}
 
 
-def triangulation_outputs(out: dict, tau: float, sigma_weight: float, relative: bool) -> dict:
-    """The refiner's outputs after the inference-only steps on the triangulation: the gate
-    (`keep_triangulation`, tau 0: off), then its error in sigma (`add_triangulation_error`, weight 0: off)."""
-    if tau:
-        out = keep_triangulation(out, tau)
-    if sigma_weight:
-        out = add_triangulation_error(out, sigma_weight, relative)
-    return out
+def inference_outputs(out: dict, post: dict) -> dict:
+    """A refiner's outputs after the inference-only steps, in jnp (inside the jitted program):
+    the depth of every IRM step clipped to the keyframe's depth range (the linear head may go
+    negative or huge), the triangulation gate (`keep_triangulation`, post["keep_triangulation"]
+    0: off), the triangulation's error in sigma (`add_triangulation_error`,
+    post["triangulation_sigma"] 0: off), then the post-hoc sigma scale (post["sigma_scale"]).
+    The depth range is [..., 2] per keyframe; depth [K+1, ..., H, W]."""
+    # [..., 2] -> [1, ..., 1, 1] against depth [K+1, ..., H, W]
+    lo, hi = (jnp.expand_dims(out["depth_range"][..., i], (0, -2, -1)) for i in (0, 1))
+    out = {**out, "depth": jnp.clip(out["depth"], lo, hi)}
+    out = keep_triangulation(out, post["keep_triangulation"])
+    out = add_triangulation_error(out, post["triangulation_sigma"], post["sigma_relative"])
+    log_scale = out["log_scale"]
+    return {**out, "log_scale": log_scale + jnp.log(post["sigma_scale"]).astype(log_scale.dtype)}
 
 
-def with_triangulation_outputs(refine, tau: float, sigma_weight: float = 0.0, relative: bool = True):
-    """`refine` (a refiner) followed by `triangulation_outputs(., tau, sigma_weight, relative)`;
-    `refine` itself when both are 0."""
-    if not (tau or sigma_weight):
-        return refine
-
-    def run(*args, **kwargs):
-        return triangulation_outputs(refine(*args, **kwargs), tau, sigma_weight, relative)
-
-    run.jitted = refine.jitted
-    return run
+def post_settings(keep_triangulation: float = 0.0, triangulation_sigma: float = 0.0,
+                  sigma_relative: bool = True, sigma_scale: float = 1.0) -> dict:
+    """The inference-only settings of `inference_outputs`, as the arrays the jitted refiners
+    take (traced: changing them compiles nothing)."""
+    check_gate(keep_triangulation)
+    check_gate(triangulation_sigma, "triangulation_sigma")
+    if not 0.0 < sigma_scale < float("inf"):
+        raise ValueError(f"sigma_scale={sigma_scale!r}: use a finite number > 0")
+    return {"keep_triangulation": np.float32(keep_triangulation),
+            "triangulation_sigma": np.float32(triangulation_sigma),
+            "sigma_relative": np.bool_(sigma_relative), "sigma_scale": np.float32(sigma_scale)}
 
 
 def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
@@ -138,28 +174,33 @@ def drn_inputs(sample: dict, triangulation: Triangulation, normals) -> dict:
     return out
 
 
-_triangulate = jax.jit(triangulate, static_argnames="depth_range")
+_triangulate = jax.jit(triangulate_keyframe, static_argnames="scale_free")
 
 
-def triangulate_sample(sample: dict, flows, flow_valid) -> Triangulation:
-    """Triangulation [H, W] of one sample from its flows [V, H, W, 2] and validity [V, H, W]."""
-    return _triangulate(jnp.asarray(flows), jnp.asarray(sample["K"]), jnp.asarray(sample["rel_poses"]),
-                        depth_range=DEPTH_RANGE, flow_valid=jnp.asarray(flow_valid))
+def triangulate_sample(sample: dict, flows, flow_valid, scale_free: bool = False) -> Triangulation:
+    """Triangulation [H, W] of one sample from its flows [V, H, W, 2] and validity [V, H, W]
+    (`triangulate_keyframe`: the metric or, with `scale_free`, the relative depth gate)."""
+    tri, _ = _triangulate(jnp.asarray(flows), jnp.asarray(sample["K"]), jnp.asarray(sample["rel_poses"]),
+                          jnp.asarray(flow_valid), scale_free=scale_free)
+    return tri
 
 
 def _refine_fn(model, normal_source: str, normal_network):
     """Traceable triangulation -> normals -> DRN of a batch (see `make_refiner`)."""
 
-    def refine(variables, images, flows, flow_valid, K, rel_poses, gt_depth):
-        tri = triangulate(flows, K, rel_poses, DEPTH_RANGE, flow_valid)
+    scale_free = is_scale_free(model.depth_scale)
+
+    def refine(variables, images, flows, flow_valid, K, rel_poses, gt_depth, post):
+        tri, depth_range = triangulate_keyframe(flows, K, rel_poses, flow_valid, scale_free)
         image = images[:, 0] / 255.0
         normals = keyframe_normals(normal_source, image, tri.depth, K, gt_depth, normal_network)
         x = drn_inputs({"images": images}, tri, normals)
         out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
-        return {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
-                "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
-                "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"],
-                "log_correction": out["log_correction"]}
+        out = {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
+               "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
+               "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"],
+               "log_correction": out["log_correction"], "depth_range": depth_range}
+        return inference_outputs(out, post)
 
     return refine
 
@@ -169,8 +210,8 @@ def ensemble_outputs(outs: list[dict], relative: list[bool]) -> dict[str, Any]:
     the same flows: `make_refiner` dicts (or unbatched ones), `relative[i]` True where member
     i's log-scale is that of the relative error (sigma / depth).
 
-    depth (every IRM step) is the members' mean, each first clipped to DEPTH_RANGE as
-    evaluation clips one model's depth; log_scale is the log of a metric Laplace scale b whose
+    depth (every IRM step) is the members' mean (each already clipped to its keyframe's depth
+    range by its refiner); log_scale is the log of a metric Laplace scale b whose
     variance is the mixture's, 2 b^2 = mean_i 2 b_i^2 + var_i d_i, so that members that disagree
     (the epistemic part) raise it. The result's log-scale is metric (sigma_relative=False).
     Everything else is the first member's (the same flows give the same triangulation), except
@@ -182,7 +223,7 @@ def ensemble_outputs(outs: list[dict], relative: list[bool]) -> dict[str, Any]:
     if len({o["depth"].shape for o in outs}) != 1:
         steps = [o["depth"].shape[0] - 1 for o in outs]
         raise ValueError(f"ensemble members differ in their IRM steps: {steps}")
-    depths = np.stack([np.clip(o["depth"], *DEPTH_RANGE) for o in outs])
+    depths = np.stack([np.asarray(o["depth"]) for o in outs])
     scales = np.stack([sigma_metres(o["log_scale"], d, rel) for o, d, rel in zip(outs, depths, relative)])
     variance = np.mean(2.0 * np.square(scales), axis=0) + np.var(depths, axis=0)
     out = dict(outs[0])
@@ -209,32 +250,42 @@ def make_ensemble_refiner(members):
     return run
 
 
+def _host_outputs(out: dict, post: dict) -> dict[str, Any]:
+    """A jitted refiner's outputs as NumPy; `kept_triangulation` only where the gate is on."""
+    out = {k: np.asarray(v) for k, v in out.items()}
+    if not post["keep_triangulation"]:
+        out.pop("kept_triangulation")
+    return out
+
+
 def make_keyframe_predictor(model, variables, raft, flip: bool = False, normal_source: str = "tri_depth",
-                            normal_network=None):
+                            normal_network=None, post: dict | None = None):
     """One jitted function for a whole keyframe with RAFT flow: the V views' flows in one RAFT
     call sharing the keyframe's encodings (`RaftFlow`), triangulation, normals and the DRN.
 
     predict(images [V+1, H, W, 3] in [0, 255], K [3, 3], rel_poses [V, 4, 4]) -> the dict of
-    `make_refiner` without the batch axis, plus flows [V, H, W, 2]. `predict.jitted` is the
-    jitted function of (drn_variables, raft_variables, images, K, rel_poses) (for benchmarks).
+    `make_refiner` without the batch axis, plus flows [V, H, W, 2]. `post` are the inference-only
+    settings (`post_settings(...)`; default: none). `predict.jitted` is the jitted function of
+    (drn_variables, raft_variables, images, K, rel_poses, post) (for benchmarks and export).
     """
     if normal_source == "gt_depth":
         raise ValueError("the whole-keyframe predictor has no GT depth; use another normal source")
     refine = _refine_fn(model, normal_source, normal_network)
+    post = post or post_settings()
 
     @jax.jit
-    def jitted(variables, raft_variables, images, K, rel_poses):
+    def jitted(variables, raft_variables, images, K, rel_poses, post):
         flows = raft.flows(raft_variables, images, flip=flip)
         valid = jnp.ones(flows.shape[:-1], bool)
-        out = refine(variables, images[None], flows[None], valid[None], K[None], rel_poses[None], None)
+        out = refine(variables, images[None], flows[None], valid[None], K[None], rel_poses[None], None, post)
         # Drop the batch axis: it follows the IRM-step axis in depth, log_scale and irm_cost.
         out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
         return {**out, "flows": flows}
 
     def predict(images, K, rel_poses) -> dict[str, Any]:
         args = (jnp.asarray(x, jnp.float32) for x in (images, K, rel_poses))
-        out = jitted(variables, raft.variables, *args)
-        return {k: np.asarray(v) for k, v in out.items()}
+        out = jitted(variables, raft.variables, *args, post)
+        return _host_outputs(out, post)
 
     predict.jitted = jitted
     return predict
@@ -253,24 +304,33 @@ def _jitted_refine(model, normal_source: str, normal_network):
     return _shared_refine(model, normal_source)
 
 
-def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None):
-    """One jitted function for a batch of keyframes:
+def make_refiner(model, variables, normal_source: str = "tri_depth", normal_network=None,
+                 post: dict | None = None):
+    """One jitted function for a batch of keyframes, from flows to refined depth and sigma:
 
     refine(images [B, V+1, H, W, 3] in [0, 255], flows [B, V, H, W, 2], flow_valid [B, V, H, W],
     K [B, 3, 3], rel_poses [B, V, 4, 4], gt_depth [B, H, W] (only for the oracle normal source
     "gt_depth")) -> dict with tri_depth, residual, sqrt_hessian [B, H, W],
     normals [B, H, W, 3], depth and log_scale [K+1, B, H, W] (every IRM step; the last is the
-    refined output), irm_cost [K, B, 2], irm_converged [K, B], log_correction [B] (the learned
-    per-keyframe log-scale of `depth_scale="median_global"`; zero otherwise).
+    refined output; depth clipped to depth_range), irm_cost [K, B, 2], irm_converged [K, B],
+    log_correction [B] (the learned per-keyframe log-scale of `depth_scale="median_global"`;
+    zero otherwise), depth_range [B, 2] (the triangulation's gate: metric, or relative to the
+    keyframe's scale for a scale-free DRN), and kept_triangulation [B, H, W] where the gate is on.
+
+    `post` (`post_settings`: the triangulation gate, its error in sigma, sigma's post-hoc scale)
+    runs inside the same jitted program (`inference_outputs`); default: none of them.
     """
 
     refine = _jitted_refine(model, normal_source, normal_network)
+    post = post or post_settings()
 
     def run(images, flows, flow_valid, K, rel_poses, gt_depth=None) -> dict[str, Any]:
         args = [jnp.asarray(x) for x in (images, flows, flow_valid, K, rel_poses)]
         gt = None if gt_depth is None or normal_source != "gt_depth" else jnp.asarray(gt_depth)
-        out = refine(variables, *args, gt)
-        return {k: np.asarray(v) for k, v in out.items()}
+        return _host_outputs(refine(variables, *args, gt, post), post)
 
-    run.jitted = refine  # (variables, images, flows, flow_valid, K, rel_poses, gt_depth), batched;
-    return run           # shared by every refiner of the same model and normal source (no normal net)
+    # (variables, images, flows, flow_valid, K, rel_poses, gt_depth, post), batched; shared by every
+    # refiner of the same model and normal source (no normal net)
+    run.jitted = refine
+    run.post = post
+    return run

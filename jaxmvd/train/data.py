@@ -43,8 +43,9 @@ def _cache_key(**fields) -> str:
 
 def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, num_views: int, flow: str,
                            normals: str, cache_dir: Path | None = None, raft=None, normal_network=None,
-                           progress: bool = True) -> dict[str, np.ndarray]:
-    """Examples [N, ...] of one frame range (keys `DRN_KEYS` plus K, keyframe, views)."""
+                           progress: bool = True, scale_free: bool = False) -> dict[str, np.ndarray]:
+    """Examples [N, ...] of one frame range (keys `DRN_KEYS` plus K, keyframe, views);
+    `scale_free`: the triangulation's depth gate relative to each keyframe's scale."""
     seq, default_offsets = open_named(frames.sequence)
     path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
@@ -53,7 +54,8 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     if cache_dir is not None and flow in ("gt", "dis"):  # RAFT flows depend on its weights: not cached
         key = _cache_key(path=str(Path(path).resolve()), pairs=pairs, size=tuple(size), flow=flow,
                          calibration=_calibration(seq),
-                         min_view_hessian=MIN_VIEW_HESSIAN)  # a new floor may change it
+                         min_view_hessian=MIN_VIEW_HESSIAN,  # a new floor may change it
+                         **({"depth_gate": "relative"} if scale_free else {}))
         cache = Path(cache_dir) / f"tri_{Path(path).name}_{flow}_{key}.npz"
     cached = dict(np.load(cache)) if cache is not None and cache.is_file() else None
 
@@ -65,7 +67,7 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
         out["gt_depth"].append(sample["gt_depth"])
         out["K"].append(sample["K"])
         if cached is None:
-            tri = [np.asarray(x) for x in triangulate_sample(sample, flows, valid)]
+            tri = [np.asarray(x) for x in triangulate_sample(sample, flows, valid, scale_free)]
         else:
             tri = [cached[k][i] for k in ("tri_depth", "residual", "sqrt_hessian")]
         for k, x in zip(("tri_depth", "residual", "sqrt_hessian"), tri):
@@ -109,7 +111,7 @@ def training_examples(ranges, d, cache_dir, progress, raft=None, normal_network=
             part = triangulated_keyframes(r, size=d.size, policy=d.policy, offsets=offsets,
                                           num_views=d.num_views, flow=d.flow, normals=d.normals,
                                           cache_dir=cache_dir, raft=raft, normal_network=normal_network,
-                                          progress=progress)
+                                          progress=progress, scale_free=d.scale_free)
             part["range"] = np.full(len(part["image"]), i)
             parts.append(part)
     return concatenate(parts)
@@ -252,9 +254,10 @@ def scale_example(example: dict, s: float, depth_range=(0.1, 10.0)) -> dict:
     valid example, since multi-view geometry is scale-covariant. Flow, bearings and so the
     Hessian's square root are unchanged; the triangulated and GT depths and the residual
     (metres) scale by s. A triangulated depth that leaves `depth_range` (the triangulation's
-    gate) becomes a pixel without triangulation, as the triangulation would have made it."""
+    metric gate) becomes a pixel without triangulation, as the triangulation would have made it;
+    None: the scale-free gate, which scaling cannot cross."""
     tri = example["tri_depth"] * np.float32(s)
-    keep = (tri > depth_range[0]) & (tri < depth_range[1])
+    keep = tri > 0 if depth_range is None else (tri > depth_range[0]) & (tri < depth_range[1])
     confidence = example["confidence"] * np.asarray([s, 1.0], np.float32)
     return {**example, "tri_depth": np.where(keep, tri, 0.0).astype(np.float32),
             "confidence": np.where(keep, confidence, 0.0).astype(np.float32),

@@ -43,7 +43,7 @@ from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_t
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.inference.load import load_trained
 from jaxmvd.models import DRN, init_variables
-from jaxmvd.pipeline import choose_baseline, make_refiner, with_triangulation_outputs
+from jaxmvd.pipeline import choose_baseline, make_refiner, post_settings
 from jaxmvd.train.data import Batches
 from jaxmvd.train.drn import drn_loss_fn
 from jaxmvd.train.flow_stage import flow_checkpoint, posed_keyframes, train_flow
@@ -276,10 +276,10 @@ def _gated_refiner(meta: dict, variables, d: DataSettings, normal_network):
     """The run's refiner with its triangulation gate and the triangulation's error in sigma
     (config.model.keep_triangulation, triangulation_sigma), as a loaded checkpoint runs it
     (`jaxmvd.inference.load.Member.refiner`)."""
-    refiner = make_refiner(drn_model(meta, evaluation=True), variables, normal_source=d.normals,
-                           normal_network=normal_network)
     tau, weight = (meta["model"].get(k, 0.0) for k in ("keep_triangulation", "triangulation_sigma"))
-    return with_triangulation_outputs(refiner, tau, weight, meta["optim"]["loss_error"] == "relative")
+    post = post_settings(tau, weight, meta["optim"]["loss_error"] == "relative")
+    return make_refiner(drn_model(meta, evaluation=True), variables, normal_source=d.normals,
+                        normal_network=normal_network, post=post)
 
 
 def _calibrate(checkpoint_dir: Path, meta: dict, variables, d: DataSettings, raft, normal_network, baseline,

@@ -107,8 +107,9 @@ class Augment(grain.MapTransform):
     `flip_horizontally` do to a batch), then its world scale (`scale_example`) and its colour
     change (`photometric_example`), if any."""
 
-    def __init__(self, crop: tuple[int, int] | None):
+    def __init__(self, crop: tuple[int, int] | None, depth_range=DEPTH_RANGE):
         self.crop = crop
+        self.depth_range = depth_range  # the cache's metric gate; None: its scale-free one
 
     def map(self, record: dict) -> dict:
         x = record["example"]
@@ -122,7 +123,7 @@ class Augment(grain.MapTransform):
                  for k, v in x.items()}
             x = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in x.items()}
         if record.get("scale") is not None:
-            x = scale_example(x, record["scale"], DEPTH_RANGE)
+            x = scale_example(x, record["scale"], self.depth_range)
         if record.get("colour") is not None:
             x = photometric_example(x, *record["colour"])
         return x
@@ -146,7 +147,8 @@ class GrainBatches:
         self.loader = grain.DataLoader(
             data_source=self.source,
             sampler=grain.SequentialSampler(len(self.source), grain.NoSharding()),
-            operations=[Augment(self.source.crop), grain.Batch(self.source.share, drop_remainder=True)],
+            operations=[Augment(self.source.crop, None if cache.manifest.get("depth_gate") else DEPTH_RANGE),
+                        grain.Batch(self.source.share, drop_remainder=True)],
             worker_count=workers,
             shard_options=shard,
         )

@@ -23,11 +23,10 @@ import jax
 import optax
 
 from jaxmvd.checkpoint import JOINT_PARTS as PARTS
-from jaxmvd.geometry import triangulate
 from jaxmvd.losses import refinement_loss, triangulation_loss
 from jaxmvd.models.drn import DRN
 from jaxmvd.models.raft import RAFT
-from jaxmvd.pipeline.keyframe import DEPTH_RANGE, drn_inputs
+from jaxmvd.pipeline.keyframe import drn_inputs, is_scale_free, triangulate_keyframe
 from jaxmvd.pipeline.normals import keyframe_normals
 from jaxmvd.train.raft import keyframe_flows, raft_optimizer
 from jaxmvd.train.settings import JointSettings
@@ -61,7 +60,8 @@ def joint_loss_fn(raft: RAFT, drn: DRN, *, iters: int, normal_source: str = "tri
         images, gt = batch["images"], batch["gt_depth"]
         flows, raft_stats = flows_of(params["raft"], batch_stats["raft"], images)
         flow_loss = triangulation_loss(flows, gt, batch["K"], batch["rel_poses"], gamma)
-        tri = triangulate(flows[-1], batch["K"], batch["rel_poses"], DEPTH_RANGE)
+        tri, _ = triangulate_keyframe(flows[-1], batch["K"], batch["rel_poses"],
+                                      scale_free=is_scale_free(drn.depth_scale))
         normals = jax.lax.stop_gradient(
             keyframe_normals(normal_source, images[:, 0] / 255.0, tri.depth, batch["K"], gt, normal_network))
         x = drn_inputs({"images": images}, tri, normals)

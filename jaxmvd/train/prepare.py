@@ -26,6 +26,7 @@ import numpy as np
 
 from jaxmvd.data.keyframes import FrameRange
 from jaxmvd.geometry.triangulation import MIN_VIEW_HESSIAN
+from jaxmvd.pipeline.keyframe import RELATIVE_DEPTH_RANGE
 
 CACHE_VERSION = 1
 # The arrays of one example, as the DRN's training batches name them (`jaxmvd.train.data`).
@@ -58,6 +59,8 @@ def manifest_of(ranges, d, raft=None, normal_network=None) -> dict:
                  if d.flow.startswith("raft") and raft is not None else None),
         "normal_weights": _weights_hash(normal_network[1]) if normal_network is not None else None,
         "min_view_hessian": MIN_VIEW_HESSIAN,
+        # Written only for the scale-free gate, so that the metric runs' caches keep their keys.
+        **({"depth_gate": {"relative": list(RELATIVE_DEPTH_RANGE)}} if d.scale_free else {}),
     }
 
 
@@ -123,7 +126,8 @@ def _scene_examples(index: int, frames: FrameRange, d, raft, normal_network) -> 
     for offsets in d.train_offsets or (d.offsets,):
         part = triangulated_keyframes(frames, size=d.size, policy=d.policy, offsets=offsets,
                                       num_views=d.num_views, flow=d.flow, normals=d.normals, cache_dir=None,
-                                      raft=raft, normal_network=normal_network, progress=False)
+                                      raft=raft, normal_network=normal_network, progress=False,
+                                      scale_free=d.scale_free)
         for i in range(len(part["image"])):
             ex = {k: part[k][i] for k in part}
             ex["image"] = np.round(ex["image"] * 255.0).astype(np.uint8)  # resized uint8 images: exact

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from jaxmvd.data.dataset import parse_sources
 from jaxmvd.data.keyframes import FrameRange
 from jaxmvd.models.drn import DEPTH_SCALES
-from jaxmvd.pipeline import check_gate
+from jaxmvd.pipeline import check_gate, is_scale_free
 
 
 @dataclass(frozen=True)
@@ -110,6 +110,10 @@ class DataSettings:
     # f ~ logU(lo, hi) (each drawn alone: zoom and aspect) would see it (`jaxmvd.train.data.zoomed_crop`;
     # the DRN sees no K); needs train_crop. (): off.
     zoom_augment: tuple[float, ...] = ()
+    # The triangulation's depth gate relative to each keyframe's scale (the scale-free pipeline of
+    # a DRN with model.depth_scale="median", `jaxmvd.pipeline.triangulate_keyframe`) instead of the
+    # reference's metric (0.1, 10) m. Not a config entry: `settings_from_dict` sets it from the model.
+    scale_free: bool = False
 
     def __post_init__(self):
         if self.train_crop:
@@ -228,6 +232,11 @@ def settings_from_dict(c: dict) -> RunSettings:
     if unknown:
         raise KeyError(f"unknown config entries {sorted(unknown)}")
     data = dict(c["data"])
+    if "scale_free" in data:
+        raise KeyError("config.data.scale_free is not a config entry: config.model.depth_scale='median' "
+                       "makes the whole pipeline scale-free")
+    model = ModelSettings(**c.get("model", {}))
+    data["scale_free"] = is_scale_free(model.depth_scale)
     data["train"], data["eval"] = parse_sources(data["train"]), parse_sources(data["eval"])
     data["calibrate"] = parse_sources(data.get("calibrate", ""))
     if not data["train"]:
@@ -244,7 +253,7 @@ def settings_from_dict(c: dict) -> RunSettings:
     flow = FlowSettings(**c.get("flow", {}))
     joint = JointSettings(**c.get("joint", {}))
     normal_net = NormalSettings(**c.get("normal_net", {}))
-    return RunSettings(DataSettings(**data), ModelSettings(**c.get("model", {})), optim, loop, flow, joint,
+    return RunSettings(DataSettings(**data), model, optim, loop, flow, joint,
                        normal_net, c.get("seed", 0), **extra)
 
 
