@@ -131,7 +131,7 @@ def test_the_triangulation_error_in_sigma_runs_in_the_refiner_and_the_predictor(
     depth is untouched. (W is set on the members, as checkpoints with W and without would have it.)"""
     from jaxmvd.inference.load import load_members
     from jaxmvd.inference.predict import Predictor
-    from jaxmvd.pipeline import DEPTH_RANGE, compute_flows, triangulation_error
+    from jaxmvd.pipeline import compute_flows, triangulation_error
     from jaxmvd.pipeline.keyframe import sigma_metres
 
     workdir = predicted[0]
@@ -144,7 +144,8 @@ def test_the_triangulation_error_in_sigma_runs_in_the_refiner_and_the_predictor(
     args = (sample["images"][None], flows[None], valid[None], sample["K"][None], sample["rel_poses"][None])
     raw, out = plain.refiner(calibrated=False)(*args), floored.refiner()(*args)
     np.testing.assert_array_equal(out["depth"], raw["depth"])
-    depth = np.clip(raw["depth"][-1], *DEPTH_RANGE)
+    depth = raw["depth"][-1]  # clipped to the keyframe's depth range by the refiner
+    assert np.all(depth >= raw["depth_range"][:, :1, None] * (1 - 1e-6))
     error = triangulation_error(raw["tri_depth"], raw["residual"], raw["sqrt_hessian"])
     expected = floored.sigma_scale * np.hypot(sigma_metres(raw["log_scale"][-1], depth, plain.sigma_relative),
                                               1.5 * error)

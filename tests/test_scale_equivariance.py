@@ -153,3 +153,17 @@ def test_the_keyframe_predictor_is_scale_equivariant_for_every_irm_variant(sampl
     predict = make_keyframe_predictor(model, variables, raft, post=POST)
     _assert_equivariant({s: predict(x["images"], x["K"], x["rel_poses"]) for s, x in by_scale.items()},
                         gated=False)
+
+
+def test_pictures_colour_depth_over_the_scene_s_own_range(embedded):
+    """Panels and predict's sigma PNG colour over the scene's range: the same keyframe at s = 0.15
+    (a tabletop) gets s times the colour range, not one dark colour of a fixed 0-5 m map; GT first,
+    else the next map with valid pixels; nothing valid: the reference's 0-5 m."""
+    from jaxmvd.evaluation.report import ERROR_SHARE, colour_ranges
+
+    depth = embedded[KEYFRAME].depth
+    lo, hi, err = colour_ranges(depth)
+    assert 0 < lo < hi < 10 and err == pytest.approx(ERROR_SHARE * hi)
+    np.testing.assert_allclose(colour_ranges(0.15 * depth), (0.15 * lo, 0.15 * hi, 0.15 * err), rtol=1e-5)
+    np.testing.assert_allclose(colour_ranges(np.zeros_like(depth), 0.15 * depth), colour_ranges(0.15 * depth))
+    assert colour_ranges(None, np.zeros((4, 4))) == (0.0, 5.0, ERROR_SHARE * 5.0)

@@ -72,14 +72,16 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                   flow: str, baseline: dict, refiner=None, raft=None, sigma_relative: bool = False,
                   keyframes=None, format: str = "auto", calibration: dict | None = None,  # noqa: A002
                   progress: bool = True, opened: tuple | None = None,
-                  sigma_scale: float = 1.0, scale_free: bool = False) -> KeyframeResults:
+                  sigma_scale: float = 1.0, scale_free: bool = False,
+                  flow_cache: dict | None = None) -> KeyframeResults:
     """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
     keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
     listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"};
     `calibration`: open_sequence overrides (intrinsics, depth_intrinsics, ...); `opened`: the
     (Sequence, default offsets) that `open_named` already returned for them, not opened again;
     `sigma_scale`: the checkpoint's post-hoc factor for sigma (`fit_calibration`); `scale_free`:
-    without a refiner, triangulate with the scale-free depth gate (a refiner has its own)."""
+    without a refiner, triangulate with the scale-free depth gate (a refiner has its own);
+    `flow_cache`: see `jaxmvd.pipeline.keyframe.keyframe_samples`."""
     seq, default_offsets = opened or open_named(sequence, format, **(calibration or {}))
     path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
@@ -98,7 +100,7 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
     keys = ("image", "gt_depth", "tri_depth", "residual", "sqrt_hessian", "normals", "depth", "sigma",
             "irm_cost", "irm_converged", "kept_triangulation")
     out = {k: [] for k in keys}
-    samples = keyframe_samples(seq, pairs, size, flow, raft, progress, f"evaluate {path.name}")
+    samples = keyframe_samples(seq, pairs, size, flow, raft, progress, f"evaluate {path.name}", flow_cache)
     for sample, flows, valid in samples:
         out["image"].append(sample["images"][0] / 255.0)
         out["gt_depth"].append(sample["gt_depth"])

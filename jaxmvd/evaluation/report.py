@@ -6,30 +6,54 @@ from pathlib import Path
 
 import numpy as np
 
-PANEL_LIMITS = {"depth": 5.0, "error": 2.0}  # metres, as the reference's figures (REFERENCE §6)
+# The reference's figures colour depth over 0-5 m and error and sigma over 0-2 m (REFERENCE §6):
+# error and sigma over ERROR_SHARE of the depth range's top. Panels use the scene's own range.
+ERROR_SHARE = 0.4
+DEPTH_PERCENTILES = (2.0, 98.0)
+
+
+def colour_ranges(*depths) -> tuple[float, float, float]:
+    """(depth_min, depth_max, error_max) in metres for colouring one keyframe: percentiles
+    DEPTH_PERCENTILES of the first map with valid (> 0, finite) pixels among `depths` (e.g. GT,
+    then the triangulated depth), and ERROR_SHARE of depth_max for error and sigma. A 0.4 m
+    tabletop and a 30 m hall both fill the colour map; no valid pixel: the reference's 0-5 m."""
+    for d in depths:
+        if d is None:
+            continue
+        d = np.asarray(d)
+        valid = d[np.isfinite(d) & (d > 0)]
+        if valid.size:
+            lo, hi = (float(x) for x in np.percentile(valid, DEPTH_PERCENTILES))
+            hi = max(hi, lo * 1.01, np.finfo(np.float32).tiny)  # a flat wall still gets a range
+            return lo, hi, ERROR_SHARE * hi
+    return 0.0, 5.0, ERROR_SHARE * 5.0
 
 
 def _keyframe_panels(image, normals, tri_depth, depth, sigma, gt_depth=None) -> list[tuple]:
-    """(image, title, colormap, vmax) of one keyframe's panel: RGB, normals, triangulated,
-    refined, (GT,) sigma(, |error|) — GT and error only where the keyframe has GT depth."""
-    dmax, emax = PANEL_LIMITS["depth"], PANEL_LIMITS["error"]
-    normals = np.zeros_like(image) if normals is None else np.clip(0.5 - 0.5 * normals, 0, 1)
+    """(image, title, colormap, (vmin, vmax)) of one keyframe's panel: RGB, normals, triangulated,
+    refined, (GT,) sigma(, |error|) — GT and error only where the keyframe has GT depth. Depth is
+    coloured over the scene's own range (`colour_ranges` of GT, else the triangulated depth),
+    sigma and error over 0 to ERROR_SHARE of its top."""
     has_gt = gt_depth is not None and (gt_depth > 0).any()
+    dmin, dmax, emax = colour_ranges(gt_depth if has_gt else None, tri_depth, depth)
+    drange, erange = (dmin, dmax), (0.0, emax)
+    normals = np.zeros_like(image) if normals is None else np.clip(0.5 - 0.5 * normals, 0, 1)
     panels = [(image, "RGB", None, None), (normals, "normals", None, None),
-              (np.where(tri_depth > 0, tri_depth, np.nan), "triangulated (m)", "viridis", dmax),
-              (depth, "refined (m)", "viridis", dmax)]
+              (np.where(tri_depth > 0, tri_depth, np.nan), "triangulated (m)", "viridis", drange),
+              (depth, "refined (m)", "viridis", drange)]
     if has_gt:
-        panels.append((np.where(gt_depth > 0, gt_depth, np.nan), "GT (m)", "viridis", dmax))
-    panels.append((sigma, "uncertainty sigma (m)", "magma", emax))
+        panels.append((np.where(gt_depth > 0, gt_depth, np.nan), "GT (m)", "viridis", drange))
+    panels.append((sigma, "uncertainty sigma (m)", "magma", erange))
     if has_gt:
         error = np.where(gt_depth > 0, np.abs(depth - gt_depth), np.nan)
-        panels.append((error, "|error| (m)", "magma", emax))
+        panels.append((error, "|error| (m)", "magma", erange))
     return panels
 
 
 def _draw_row(fig, axes, panels, rgb_title: str = "RGB"):
-    for ax, (img, title, cmap, vmax) in zip(axes, panels):
-        im = ax.imshow(img, cmap=cmap, vmin=0 if cmap else None, vmax=vmax)
+    for ax, (img, title, cmap, limits) in zip(axes, panels):
+        vmin, vmax = limits if cmap else (None, None)
+        im = ax.imshow(img, cmap=cmap, vmin=vmin, vmax=vmax)
         ax.set_title(rgb_title if title == "RGB" else title, fontsize=9)
         ax.axis("off")
         if cmap:

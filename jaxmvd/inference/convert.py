@@ -10,7 +10,7 @@ from jaxmvd.checkpoint import Checkpointer, portable_path
 # trained with K = 5 and run with K = 7, the absolute-error Laplace loss, 240x320, RAFT flow.
 REFERENCE_META = {
     "model": {"irm": "surrogate", "iterations": 5, "eval_iterations": 7, "width": "reference",
-              "remat": False},
+              "remat": False, "depth_scale": "none"},  # metric inputs, as the authors trained it
     "optim": {"loss": "laplace", "loss_error": "absolute"},
     "baseline": {"window": 7, "weighting": "inverse_residual"},
 }

@@ -28,14 +28,13 @@ from tqdm.auto import tqdm
 
 from jaxmvd.data import build_sample, prepare_frame
 from jaxmvd.data.keyframes import parse_keyframes
+from jaxmvd.evaluation.report import colour_ranges
 from jaxmvd.geometry import select_frames
 from jaxmvd.inference import outputs
 from jaxmvd.inference.load import Member
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import compute_flows
 from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, sigma_metres
-
-SIGMA_COLOUR_MAX = 0.5  # metres: the uncertainty PNG's colour range without --max-sigma
 
 
 @dataclass
@@ -186,7 +185,6 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         (done if (out_dir / "frames" / f"{seq.names[k]}.json").is_file() else todo).append(k)
     if done:
         log(f"{len(done)} of {len(keyframes)} keyframes already in {out_dir}: skipped")
-    vmax = settings.max_sigma or SIGMA_COLOUR_MAX
     for k in tqdm(todo, desc=f"predict {seq.root.name}", disable=not progress):
         name = seq.names[k]
         views = select_frames(seq.cam_to_world, k, settings.policy, settings.offsets, settings.num_views)
@@ -204,6 +202,8 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         outputs.write_depth_png(out_dir / "depth" / f"{name}.png", depth)
         outputs.write_npy(out_dir / "depth" / f"{name}.npy", depth)
         outputs.write_npy(out_dir / "uncertainty" / f"{name}.npy", sigma)
+        # Over --max-sigma, else the scene's own range (a 0.4 m tabletop is not one dark colour).
+        vmax = settings.max_sigma or colour_ranges(depth)[2]
         outputs.write_colour_map(out_dir / "uncertainty" / f"{name}.png", sigma, vmax)
         gt = sample["gt_depth"] if seq.has_depth else None
         if settings.panels:

@@ -31,17 +31,29 @@ STEP_KEYS = ("depth", "log_scale", "irm_cost", "irm_converged")  # outputs with 
 
 
 def keyframe_samples(seq, pairs, size, flow: str | None = None, raft=None, progress: bool = True,
-                     desc: str | None = None):
+                     desc: str | None = None, flow_cache: dict | None = None):
     """Yield (sample, flows [V, H, W, 2], valid [V, H, W]) of every (keyframe, views) pair of a
     sequence at the working size (`build_sample`, then the flow source `flow`); flows and valid
-    are None where `flow` is None (the samples alone are needed)."""
+    are None where `flow` is None (the samples alone are needed). `flow_cache`: a dict that keeps
+    the flows of image-only sources (DIS, RAFT) by keyframe, views, size and source, for a study
+    that runs the same images again (e.g. the sequence rescaled: the images, hence flows, stay)."""
     desc = desc or f"{seq.root.name} {flow or 'keyframes'}"
     for ref, views in tqdm(pairs, desc=desc, disable=not progress, leave=False):
         sample = build_sample(seq, ref, views, size)
         if flow is None:
             yield sample, None, None
-        else:
+            continue
+        # GT flow is induced by the depth and poses: never taken from the cache.
+        key = (str(seq.root), int(ref), tuple(views), tuple(size), flow) if flow != "gt" else None
+        if flow_cache is None or key is None:
             yield (sample, *compute_flows(sample, flow, raft))
+            continue
+        if key not in flow_cache:
+            flow_cache[key] = (sample["images"], compute_flows(sample, flow, raft))
+        images, flows = flow_cache[key]
+        if not np.array_equal(images, sample["images"]):
+            raise ValueError(f"{seq.root} keyframe {ref}: its images changed since its flows were cached")
+        yield (sample, *flows)
 
 
 def sigma_metres(log_scale, depth, relative: bool):
