@@ -8,6 +8,12 @@ scored on each target range (default: the embedded sample's held-out frames 150-
 RedKitchen 400-499) rescaled by every s, with its own triangulation, gate and sigma. Writes
 WORKDIR/scale_study.json, scale_study.md (tables, and the targets of the label given by
 --check) and scale_study.png (metric against s). See jaxmvd.studies.scale.
+
+    python experiments/scale_study.py --merge A/scale_study.json B/scale_study.json \
+        --checkpoint "scale-free default=seed 0,seed 1" --workdir runs/scale_study
+
+combines studies run apart (e.g. one seed while the next trains): each --checkpoint then names
+LABEL=the labels of the merged studies whose checkpoints it averages.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def main(argv=None) -> int:
     from jaxmvd.data.dataset import parse_sources
-    from jaxmvd.studies.scale import SCALES, check_targets, markdown, plot, scale_sweep
+    from jaxmvd.studies.scale import SCALES, check_targets, markdown, merge_sweeps, plot, scale_sweep
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", action="append", required=True, metavar="LABEL=WORKDIR[,WORKDIR...]")
@@ -31,6 +37,8 @@ def main(argv=None) -> int:
     p.add_argument("--check", default=None, help="the label whose targets are checked (default: the first)")
     p.add_argument("--workdir", type=Path, default=Path("runs/scale_study"))
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
+                   help="combine these studies' rows instead of running checkpoints")
     args = p.parse_args(argv)
     groups = {}
     for spec in args.checkpoint:
@@ -39,8 +47,15 @@ def main(argv=None) -> int:
             raise SystemExit(f"error: --checkpoint wants LABEL=WORKDIR[,WORKDIR...], got {spec!r}")
         groups[label] = [Path(d) for d in dirs.split(",")]
     args.workdir.mkdir(parents=True, exist_ok=True)
-    sweep = scale_sweep(groups, parse_sources(args.targets), tuple(args.scales),
-                        progress=not args.no_progress)
+    if args.merge:
+        studies = [json.loads(path.read_text()) for path in args.merge]
+        labels = {k: [str(v) for v in vs] for k, vs in groups.items()}
+        sweep = merge_sweeps([x["sweep"] for x in studies], labels)
+        dirs = {label: wd for x in studies for label, wd in x["checkpoints"].items()}
+        groups = {k: [Path(d) for label in v for d in dirs[str(label)]] for k, v in groups.items()}
+    else:
+        sweep = scale_sweep(groups, parse_sources(args.targets), tuple(args.scales),
+                            progress=not args.no_progress)
     checks = check_targets(sweep, args.check or next(iter(groups)))
     (args.workdir / "scale_study.json").write_text(json.dumps(
         {"checkpoints": {k: [str(d) for d in v] for k, v in groups.items()}, "sweep": sweep,

@@ -167,3 +167,32 @@ def test_pictures_colour_depth_over_the_scene_s_own_range(embedded):
     np.testing.assert_allclose(colour_ranges(0.15 * depth), (0.15 * lo, 0.15 * hi, 0.15 * err), rtol=1e-5)
     np.testing.assert_allclose(colour_ranges(np.zeros_like(depth), 0.15 * depth), colour_ranges(0.15 * depth))
     assert colour_ranges(None, np.zeros((4, 4))) == (0.0, 5.0, ERROR_SHARE * 5.0)
+
+
+def test_the_scale_study_checks_its_targets_and_merges_seeds():
+    """jaxmvd.studies.scale on hand-made rows: ratios and gains against the checkpoint's own
+    triangulation, flatness of abs_rel over s, and two studies' seeds averaged into one label."""
+    from jaxmvd.studies.scale import check_targets, mean_rows, merge_sweeps
+
+    def rows(refined_abs_rel, refined_rmse=0.4):
+        tri = {"abs_rel": 0.2, "rmse_over_s": 0.5, "delta_1.05": 30.0, "delta_1.25": 70.0, "coverage": 99.0}
+        ref = {"abs_rel": refined_abs_rel, "rmse_over_s": refined_rmse, "delta_1.05": 29.0,
+               "delta_1.25": 75.0, "coverage": 99.0, "sigma_90": 90.0}
+        return {"triangulated": tri, "refined": ref}
+
+    def sweep(label, values):
+        return {"seq": {label: {str(s): {"seeds": [rows(v)], **mean_rows([rows(v)])}
+                                for s, v in zip((0.5, 1.0, 2.0), values)}}}
+
+    flat = check_targets(sweep("a", (0.16, 0.16, 0.1601)), "a")["seq"]
+    assert flat["flat"] and flat["all_met"]
+    assert flat["per_scale"]["1.0"]["values"]["rmse_ratio"] == pytest.approx(0.8)
+    assert flat["per_scale"]["1.0"]["values"]["delta_1.05_gain"] == pytest.approx(-1.0)
+    drifting = check_targets(sweep("a", (0.16, 0.17, 0.19)), "a")["seq"]
+    assert not drifting["flat"] and not drifting["all_met"]
+    assert not drifting["per_scale"]["2.0"]["met"]["abs_rel_ratio"]  # 0.19 / 0.2 > 0.9: missed
+
+    merged = merge_sweeps([sweep("s0", (0.16,) * 3), sweep("s1", (0.18,) * 3)], {"both": ["s0", "s1"]})
+    assert merged["seq"]["both"]["1.0"]["refined"]["abs_rel"] == pytest.approx(0.17)
+    assert merged["seq"]["both"]["1.0"]["refined_spread"]["abs_rel"] == pytest.approx(0.01)
+    assert len(merged["seq"]["both"]["1.0"]["seeds"]) == 2

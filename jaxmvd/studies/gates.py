@@ -30,7 +30,8 @@ from scipy.optimize import minimize
 from jaxmvd.data.dataset import parse_sources
 from jaxmvd.evaluation.refined import evaluate_ranges
 from jaxmvd.metrics import depth_metrics
-from jaxmvd.pipeline import keep_triangulation, triangulation_error
+from jaxmvd.pipeline import triangulation_error
+from jaxmvd.pipeline.keyframe import gate_mask
 from jaxmvd.studies.transfer import transfer_section
 from jaxmvd.train.settings import settings_from_dict
 
@@ -54,10 +55,9 @@ def gate_depth(a: dict, kind: str, k: float) -> tuple[np.ndarray, float]:
         w_ref = 1.0 / np.maximum(sigma, 1e-6) ** 2
         w = np.where(has, w_tri / (w_tri + w_ref), 0.0)
         return w * tri + (1 - w) * ref, float(w[has].mean())
-    if kind == "tri_rel":  # the pipeline's own gate
-        gated = {"tri_depth": tri, "residual": res, "sqrt_hessian": sqrt_h, "depth": ref[None]}
-        out = keep_triangulation(gated, k)
-        return out["depth"][-1], float(out["kept_triangulation"][has].mean())
+    if kind == "tri_rel":  # the pipeline's own gate (its test in float32, as the refiner runs it)
+        kept = np.asarray(gate_mask(tri, res, sqrt_h, k))
+        return np.where(kept, tri, ref), float(kept[has].mean())
     keep = {"sigma": lambda: np.abs(ref - tri) <= k * sigma, "residual": lambda: res <= k * tri,
             "tri_vs_sigma": lambda: tri_sigma <= k * sigma}[kind]()
     keep &= has
@@ -75,7 +75,7 @@ def gate_features(a: dict) -> tuple[np.ndarray, np.ndarray]:
     has = tri > 0
     t = np.where(has, tri, 1.0)  # guard: no triangulation, no ratio (those pixels keep the refined)
     # triangulation_error is at most the depth (no parallax: as large as the depth itself)
-    tri_rel = triangulation_error(tri, a["residual"], a["sqrt_hessian"]) / t
+    tri_rel = np.asarray(triangulation_error(tri, a["residual"], a["sqrt_hessian"])) / t
     sigma_rel = a["sigma"] / np.maximum(ref, 1e-3)
     change_rel = np.abs(ref - tri) / t
     # logs of ratios floored away from 0, so that every feature is finite

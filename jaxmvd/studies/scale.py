@@ -71,6 +71,24 @@ def scale_sweep(groups: dict[str, list], targets, scales=SCALES, progress: bool 
     return out
 
 
+def merge_sweeps(sweeps: list[dict], groups: dict[str, list[str]]) -> dict:
+    """One sweep of several (run apart): label -> the per-checkpoint rows of the listed labels of
+    the merged sweeps, averaged again (`mean_rows`). Every sweep must hold the same targets and s."""
+    out = {}
+    for name in sweeps[0]:
+        out[name] = {}
+        for label, parts in groups.items():
+            found = [sw[name][p] for sw in sweeps for p in parts if p in sw.get(name, {})]
+            if len(found) != len(parts):
+                raise KeyError(f"{name}: labels {parts} not all in the merged studies")
+            scales = list(found[0])
+            out[name][label] = {}
+            for s in scales:
+                rows = [row for f in found for row in f[s]["seeds"]]
+                out[name][label][s] = {"seeds": rows, **mean_rows(rows)}
+    return out
+
+
 def mean_rows(rows: list[dict]) -> dict:
     """The mean of several checkpoints' rows, each metric, and its standard deviation."""
     out = {}

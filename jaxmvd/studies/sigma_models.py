@@ -34,7 +34,8 @@ def scored_pixels(a: dict, tau: float) -> dict:
     depth = gate_depth(a, "tri_rel", tau)[0][scored]  # the pipeline's gate (tau 0: none)
     return {"depth": depth, "gt": a["gt_depth"][scored], "err": np.abs(depth - a["gt_depth"][scored]),
             "sigma": a["sigma"][scored], "residual": a["residual"][scored],
-            "e_tri": triangulation_error(a["tri_depth"], a["residual"], a["sqrt_hessian"])[scored]}
+            "e_tri": np.asarray(triangulation_error(a["tri_depth"], a["residual"],
+                                                    a["sqrt_hessian"]))[scored]}
 
 
 def fit(p: dict, model: str) -> dict:
