@@ -196,3 +196,22 @@ def test_the_scale_study_checks_its_targets_and_merges_seeds():
     assert merged["seq"]["both"]["1.0"]["refined"]["abs_rel"] == pytest.approx(0.17)
     assert merged["seq"]["both"]["1.0"]["refined_spread"]["abs_rel"] == pytest.approx(0.01)
     assert len(merged["seq"]["both"]["1.0"]["seeds"]) == 2
+
+
+def test_check_reports_baseline_to_depth_ratios_and_warns_on_too_little_parallax():
+    """`jaxmvd check`: every checked keyframe's views as baseline / scene depth; a camera that
+    barely moves is named in a warning (not a problem: the poses are right), and a wider
+    trajectory is not."""
+    from jaxmvd.data import SyntheticSequence
+    from jaxmvd.inference.checks import MIN_BASELINE_RATIO, check_sequence
+
+    creeping = check_sequence(SyntheticSequence(num_frames=12, size=(48, 64), step=0.002), num_pairs=2,
+                              size=(48, 64))
+    ratios = [r for _, _, rs in creeping.parallax.values() for r in rs]
+    assert creeping.parallax and max(ratios) < MIN_BASELINE_RATIO
+    assert len(creeping.warnings) == 1 and "parallax" in creeping.warnings[0]
+    assert all(str(k) in creeping.warnings[0] for k in creeping.parallax)
+    assert "baseline / scene depth" in creeping.format()
+    moving = check_sequence(SyntheticSequence(num_frames=12, size=(48, 64), step=0.08), num_pairs=2,
+                            size=(48, 64))
+    assert not moving.warnings and min(max(rs) for _, _, rs in moving.parallax.values()) > MIN_BASELINE_RATIO

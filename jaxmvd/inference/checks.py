@@ -35,6 +35,10 @@ FOV_RANGE_DEG = (20.0, 150.0)  # horizontal field of view
 # 0.1-10 m, as the reference); beyond, the depth scale is wrong or the scene is out of range.
 DEPTH_MEDIAN_RANGE = (0.2, 10.0)
 POOR_FIT = {"geometric": 0.05, "epipolar": 2.0}  # median error of poses that do not explain the data
+# The largest baseline of a keyframe's views over its scene depth below this: too little parallax
+# for a useful triangulation. 30 Hz offsets -2..2 at 3.4 m give 0.003-0.009 (triangulation RMSE
+# 4.3x that of views 10-20 frames away); the HoloLens sample's -2..2 give about 0.06.
+MIN_BASELINE_RATIO = 0.02
 
 
 def _transposed(pose: np.ndarray) -> np.ndarray:
@@ -86,6 +90,9 @@ class CheckReport:
     errors: dict[str, list[dict]] = field(default_factory=dict)  # hypothesis -> per pair
     median_depth: float | None = None
     problems: list[str] = field(default_factory=list)
+    # keyframe -> (scene depth in metres, its source, baseline / depth of each view)
+    parallax: dict[int, tuple[float, str, list[float]]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -107,6 +114,12 @@ class CheckReport:
                             for n in self.errors)
             lines.append(f"  {ref:>4}->{view:<5} {cells}")
         lines.append("  (" + " / ".join(keys) + ")")
+        if self.parallax:
+            lines.append("views' baseline / scene depth per keyframe (more parallax, better triangulation):")
+            for ref, (depth, source, ratios) in self.parallax.items():
+                lines.append(f"  {ref:>4}: " + ", ".join(f"{r:.3f}" for r in ratios)
+                             + f"  (scene depth {depth:.2f} m, {source})")
+        lines += [f"WARNING: {w}" for w in self.warnings]
         lines += [f"PROBLEM: {p}" for p in self.problems] or ["no problem found"]
         return "\n".join(lines)
 
@@ -134,6 +147,42 @@ def check_intrinsics_fit(K: np.ndarray, size: tuple[int, int]) -> list[str]:
         problems.append(f"fx / fy = {K[0, 0] / K[1, 1]:.2f}: non-square pixels, or fx and fy for "
                         "different image sizes")
     return problems
+
+
+def _check_parallax(report: CheckReport, seq, refs, offsets, size, prepared: dict) -> None:
+    """Each checked keyframe's views (the fixed offsets) as baseline / scene depth; a warning
+    naming the keyframes whose largest ratio is below MIN_BASELINE_RATIO. The scene depth is the
+    median GT depth, or without GT the keyframe's scale from a scale-free DIS triangulation
+    (`jaxmvd.geometry.keyframe_scale`)."""
+    from jaxmvd.data.sample import build_sample
+    from jaxmvd.geometry import keyframe_scale
+    from jaxmvd.pipeline.flow import compute_flows
+
+    low = []
+    for ref in refs:
+        try:
+            views = select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets))
+        except IndexError:
+            continue
+        depth = prepared.get(ref, (None, None, None))[2]
+        if depth is not None and (depth > 0).any():
+            scene, source = float(np.median(depth[depth > 0])), "median GT depth"
+        else:
+            sample = build_sample(seq, ref, views, size)
+            flows, valid = compute_flows(sample, "dis")
+            scene = float(keyframe_scale(flows, sample["K"], sample["rel_poses"], valid))
+            source = "triangulated"
+        centre = seq.cam_to_world[ref][:3, 3]
+        ratios = [float(np.linalg.norm(seq.cam_to_world[v][:3, 3] - centre) / scene) for v in views]
+        report.parallax[ref] = (scene, source, ratios)
+        if max(ratios) < MIN_BASELINE_RATIO:
+            low.append(ref)
+    if low:
+        report.warnings.append(
+            f"keyframe(s) {', '.join(map(str, low))}: the views' largest baseline is below "
+            f"{MIN_BASELINE_RATIO} of the scene depth, too little parallax for a useful triangulation; "
+            f"choose views farther away (--offsets, e.g. {tuple(4 * o for o in offsets)}) or "
+            "--policy adaptive")
 
 
 def _check_pairs(seq, num_pairs: int, offsets) -> list[tuple[int, int]]:
@@ -206,6 +255,7 @@ def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 3
         name = min(better_fits, key=lambda n: better_fits[n][1])
         report.problems.append(
             f"{ADVICE[name]} (it fits better on {better_fits[name][0]} of {len(pairs)} pairs)")
+    _check_parallax(report, seq, sorted({ref for ref, _ in pairs}), tuple(offsets), size, prepared)
     poor = [row[key] for row in given if not row[key] <= POOR_FIT[key]]  # (nan and inf count as poor)
     if len(poor) > len(pairs) / 2:
         report.problems.append(

@@ -36,8 +36,9 @@ def score_checkpoint(member, frames, seq, offsets, s: float, flow_cache: dict, p
     """{"triangulated", "refined"} rows (and sigma's 90 % coverage) of one checkpoint on one
     target range of the sequence `seq` (already rescaled by s)."""
     d = member.meta["data"]
-    res = run_keyframes(frames.sequence, frames, size=tuple(d["size"]), policy=d["policy"],
-                        offsets=tuple(d["offsets"]) or offsets, num_views=d["num_views"], flow=d["flow"],
+    # Views as evaluate.py chooses them by default: the catalogue's fixed offsets.
+    res = run_keyframes(frames.sequence, frames, size=tuple(d["size"]), policy="fixed",
+                        offsets=offsets, num_views=len(offsets), flow=d["flow"],
                         baseline=member.meta["baseline"], refiner=member.refiner(calibrated=False),
                         sigma_relative=member.sigma_relative, sigma_scale=member.sigma_scale,
                         opened=(seq, offsets), progress=progress, flow_cache=flow_cache)
