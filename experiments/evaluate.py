@@ -47,7 +47,9 @@ def main() -> None:
     parser.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default 12")
     parser.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
     parser.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
-    parser.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
+    parser.add_argument("--policy", default=None, choices=("fixed", "adaptive", "baseline"),
+                        help="how views are chosen; default: fixed offsets for a catalogue sequence or "
+                             "with --offsets, else baseline (from the poses)")
     parser.add_argument("--flow", default=None, choices=("gt", "dis", "raft", "raft_flip"),
                         help="flow source (default: the checkpoint's, else dis)")
     parser.add_argument("--raft-weights", type=Path, help="RAFT weights for --flow raft: an orbax folder")
@@ -71,13 +73,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
 
-    from jaxmvd.data.catalog import open_named
+    from jaxmvd.data.catalog import catalogued, open_named
     from jaxmvd.evaluation.refined import format_tables, json_summary, pool_results, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
     from jaxmvd.inference.load import EnsembleMismatch, load_members
     from jaxmvd.models import RAFT
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow, make_ensemble_refiner
+    from jaxmvd.pipeline.views import scene_depth
 
     refiner, relative, raft, sigma_scale = None, False, None, 1.0
     baseline = {"window": 7, "weighting": "inverse_residual"}
@@ -129,15 +132,22 @@ def main() -> None:
             print(f"skipped {name}: {err}")
             continue
         offsets = tuple(args.offsets) if args.offsets else default_offsets
-        margin = max(abs(o) for o in offsets) if args.policy == "fixed" else 0
+        # Views: --policy as given; else a catalogue sequence's (or --offsets') fixed offsets; else
+        # chosen from the poses (`baseline`), relative to the scene depth from the images.
+        policy = args.policy or ("fixed" if args.offsets or catalogued(name) else "baseline")
+        depth = scene_depth(seq, tuple(args.size)) if policy == "baseline" else None
+        if depth is not None:
+            print(f"{name}: views chosen from the poses, scene depth {depth:.3g}")
+        margin = max(abs(o) for o in offsets) if policy == "fixed" else 0
         try:
             keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
         except ValueError as err:
             parser.error(f"{name}: {err}")
-        res = run_keyframes(name, None, size=tuple(args.size), policy=args.policy, offsets=offsets,
+        res = run_keyframes(name, None, size=tuple(args.size), policy=policy, offsets=offsets,
                             num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
                             sigma_relative=relative, keyframes=keyframes, format=args.format,
-                            calibration=calibration, opened=(seq, default_offsets), sigma_scale=sigma_scale)
+                            calibration=calibration, opened=(seq, default_offsets), sigma_scale=sigma_scale,
+                            scene_depth=depth)
         summaries[res.name] = summarize(res)
         results.append(res)
     if not results:
@@ -146,9 +156,9 @@ def main() -> None:
         summaries["pooled"] = summarize(pool_results(results))  # every keyframe of every scene
     if failed:
         print(f"{len(failed)} scene(s) skipped: " + "; ".join(failed))
-    views = (f"{args.views} views" if args.policy == "adaptive"
+    views = (f"{args.views} views" if args.policy in ("adaptive", "baseline")
              else f"offsets {args.offsets or 'per sequence'}")
-    print(f"flow {flow}, policy {args.policy}, {views}")
+    print(f"flow {flow}, policy {args.policy or 'per sequence (catalogue: fixed; else baseline)'}, {views}")
     print(format_tables(summaries, tuple(args.size), baseline))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -61,10 +61,38 @@ def _open(args):
                       depth_intrinsics=args.depth_intrinsics, strict=args.strict)
 
 
-def _run_check(seq, offsets, strict: bool) -> bool:
+def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], float | None]:
+    """(policy, offsets, scene depth) of a command's views: --policy as given; else fixed
+    offsets where --offsets or the catalogue gives them; else views chosen from the poses
+    (`baseline`, relative to the scene depth estimated from the images and poses)."""
+    from jaxmvd.data.catalog import catalogued
+    from jaxmvd.pipeline.views import scene_depth
+
+    policy = args.policy or ("fixed" if args.offsets or catalogued(args.sequence) else "baseline")
+    offsets = tuple(args.offsets or default_offsets)
+    if policy != "baseline":
+        return policy, offsets, None
+    depth = scene_depth(seq, size)
+    print(f"views chosen from the poses (--policy baseline): baseline / scene depth near "
+          f"{_baseline_ratio():g}, scene depth {depth:.3g} (pose units) from the images and poses")
+    return policy, offsets, depth
+
+
+def _baseline_ratio() -> float:
+    from jaxmvd.geometry.frames import BASELINE_RATIO
+
+    return BASELINE_RATIO
+
+
+def _run_check(seq, offsets, strict: bool, policy: str = "fixed", scene_depth: float | None = None,
+               num_views: int = 4) -> bool:
+    from jaxmvd.geometry import select_frames
     from jaxmvd.inference.checks import check_sequence
 
-    report = check_sequence(seq, offsets=offsets)
+    def views_of(ref):
+        return select_frames(seq.cam_to_world, ref, policy, offsets, num_views, scene_depth=scene_depth)
+
+    report = check_sequence(seq, offsets=offsets, views_of=views_of)
     print(report.format())
     if report.problems and strict:
         raise SystemExit(f"stopped: {len(report.problems)} problem(s) found by the checks (--strict)")
@@ -75,7 +103,8 @@ def cmd_check(args) -> int:
     seq, default_offsets = _open(args)
     dropped = f", {len(seq.dropped_frames)} left out" if seq.dropped_frames else ""
     print(f"{seq}: {len(seq)} frames{dropped}")
-    ok = _run_check(seq, tuple(args.offsets or default_offsets), strict=False)
+    policy, offsets, depth = _views(args, seq, default_offsets, (240, 320))
+    ok = _run_check(seq, offsets, strict=False, policy=policy, scene_depth=depth, num_views=args.views)
     return 0 if ok else 1
 
 
@@ -87,11 +116,11 @@ def cmd_predict(args) -> int:
     from jaxmvd.pipeline import RaftFlow
 
     seq, default_offsets = _open(args)
-    offsets = tuple(args.offsets or default_offsets)
     print(f"{seq}: {len(seq)} frames")
     parse_keyframes(args.keyframes or "::5", len(seq))  # a bad --keyframes fails before any loading
+    policy, offsets, depth = _views(args, seq, default_offsets, tuple(args.size or (240, 320)))
     if not args.no_check:
-        if not _run_check(seq, offsets, args.strict):
+        if not _run_check(seq, offsets, args.strict, policy, depth, args.views):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
                           stacklevel=1)
     raft = None  # --raft-weights replaces the checkpoints' own RAFT, which is then not loaded
@@ -111,7 +140,8 @@ def cmd_predict(args) -> int:
     if len(predictors) > 1:
         print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}, size {size[0]}x{size[1]})")
     settings = PredictSettings(
-        keyframes=args.keyframes, policy=args.policy, offsets=offsets, num_views=args.views, size=size,
+        keyframes=args.keyframes, policy=policy, offsets=offsets, scene_depth=depth, num_views=args.views,
+        size=size,
         flow=flow, max_sigma=args.max_sigma, calibrated=not args.no_calibration, panels=not args.no_panels,
         keep_triangulation=tuple(m.triangulation_gate for m in members),
         triangulation_sigma=tuple(m.triangulation_sigma for m in members),
@@ -222,6 +252,12 @@ def cmd_prepare(args) -> int:
     return 0
 
 
+POLICIES = ("fixed", "adaptive", "baseline")
+POLICY_HELP = ("how views are chosen; default: fixed offsets for a catalogue sequence or with --offsets, "
+               "else baseline (from the poses: baseline / scene depth near a target, the scene depth "
+               "estimated from the images)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxmvd", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -233,6 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the depth's scale. Exit status 1 when a problem is found.")
     _add_sequence_arguments(p)
     p.add_argument("--offsets", type=int, nargs="+", help="view offsets of the checked pairs")
+    p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
+    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
     p.add_argument("--strict", action="store_true",
                    help="frames that lack a file or a finite pose are an error (default: left out, warned)")
     p.set_defaults(func=cmd_check)
@@ -246,8 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "ensemble (mean depth, the mixture's variance as sigma)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default ::5")
-    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive policy)")
-    p.add_argument("--policy", default="fixed", choices=("fixed", "adaptive"))
+    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
+    p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
     p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
                    help="working size (default: the checkpoint's)")

@@ -69,6 +69,16 @@ def _resolve(name_or_path) -> tuple[Path, tuple[int, ...], dict]:
     return path, DEFAULT_OFFSETS, {}
 
 
+def catalogued(name_or_path) -> bool:
+    """True for a catalogue name or a catalogue sequence's folder (which keep measured offsets)."""
+    key = str(name_or_path)
+    catalog = _catalog()
+    if key in catalog:
+        return True
+    path = Path(key).expanduser()
+    return path.is_dir() and any(p.is_dir() and p.resolve() == path.resolve() for p, _, _ in catalog.values())
+
+
 def open_named(name_or_path: str | os.PathLike, format: str = "auto",  # noqa: A002 (open_sequence's name)
                **overrides) -> tuple[Sequence, tuple[int, ...]]:
     """(Sequence, default offsets) of a catalogue name or a folder, opened with the catalogue's

@@ -149,7 +149,7 @@ def check_intrinsics_fit(K: np.ndarray, size: tuple[int, int]) -> list[str]:
     return problems
 
 
-def _check_parallax(report: CheckReport, seq, refs, offsets, size, prepared: dict) -> None:
+def _check_parallax(report: CheckReport, seq, refs, views_of, offsets, size, prepared: dict) -> None:
     """Each checked keyframe's views (the fixed offsets) as baseline / scene depth; a warning
     naming the keyframes whose largest ratio is below MIN_BASELINE_RATIO. The scene depth is the
     median GT depth, or without GT the keyframe's scale from a scale-free DIS triangulation
@@ -161,8 +161,10 @@ def _check_parallax(report: CheckReport, seq, refs, offsets, size, prepared: dic
     low = []
     for ref in refs:
         try:
-            views = select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets))
+            views = views_of(ref)
         except IndexError:
+            continue
+        if not views:
             continue
         depth = prepared.get(ref, (None, None, None))[2]
         if depth is not None and (depth > 0).any():
@@ -181,11 +183,11 @@ def _check_parallax(report: CheckReport, seq, refs, offsets, size, prepared: dic
         report.warnings.append(
             f"keyframe(s) {', '.join(map(str, low))}: the views' largest baseline is below "
             f"{MIN_BASELINE_RATIO} of the scene depth, too little parallax for a useful triangulation; "
-            f"choose views farther away (--offsets, e.g. {tuple(4 * o for o in offsets)}) or "
-            "--policy adaptive")
+            f"choose views farther away (--policy baseline, or --offsets, e.g. "
+            f"{tuple(4 * o for o in offsets)})")
 
 
-def _check_pairs(seq, num_pairs: int, offsets) -> list[tuple[int, int]]:
+def _check_pairs(seq, num_pairs: int, offsets, views_of=None) -> list[tuple[int, int]]:
     n = len(seq)
     margin = max(abs(o) for o in offsets)
     if n < 2:
@@ -193,7 +195,8 @@ def _check_pairs(seq, num_pairs: int, offsets) -> list[tuple[int, int]]:
     refs = np.linspace(min(margin, n - 1), max(n - 1 - margin, 0), num_pairs).round().astype(int)
     pairs = []
     for ref in sorted(set(refs.tolist())):
-        views = select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets))
+        views = (views_of(ref) if views_of is not None
+                 else select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets)))
         if views:
             # The farthest selected view: the most parallax, so the clearest verdict.
             pairs.append((ref, max(views, key=lambda v: abs(v - ref))))
@@ -203,12 +206,17 @@ def _check_pairs(seq, num_pairs: int, offsets) -> list[tuple[int, int]]:
 
 
 def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 320),
-                   pairs=None) -> CheckReport:
-    """Reproject `num_pairs` keyframe pairs under every pose hypothesis; check K and depth scale.
+                   pairs=None, views_of=None) -> CheckReport:
+    """Reproject `num_pairs` keyframe pairs under every pose hypothesis; check K and depth scale;
+    report the views' parallax. `views_of(ref)` -> the views a command would use (default: the
+    fixed `offsets`).
 
     Returns the report; `report.problems` is empty when the poses as given fit best, K fits the
     images and the depth has a plausible scale."""
-    pairs = pairs or _check_pairs(seq, num_pairs, tuple(offsets))
+    if views_of is None:
+        def views_of(ref):
+            return select_frames(seq.cam_to_world, ref, "fixed", tuple(offsets), len(offsets))
+    pairs = pairs or _check_pairs(seq, num_pairs, tuple(offsets), views_of)
     first = seq[pairs[0][0]]
     image_size = first.image.shape[:2]
     report = CheckReport(str(seq.root), image_size, first.K, pairs,
@@ -255,7 +263,7 @@ def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 3
         name = min(better_fits, key=lambda n: better_fits[n][1])
         report.problems.append(
             f"{ADVICE[name]} (it fits better on {better_fits[name][0]} of {len(pairs)} pairs)")
-    _check_parallax(report, seq, sorted({ref for ref, _ in pairs}), tuple(offsets), size, prepared)
+    _check_parallax(report, seq, sorted({ref for ref, _ in pairs}), views_of, tuple(offsets), size, prepared)
     poor = [row[key] for row in given if not row[key] <= POOR_FIT[key]]  # (nan and inf count as poor)
     if len(poor) > len(pairs) / 2:
         report.problems.append(

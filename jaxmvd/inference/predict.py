@@ -42,6 +42,7 @@ class PredictSettings:
     keyframes: str | None = None  # a `parse_keyframes` spec ("12", "::5", "10,20,30"); None = every 5th
     policy: str = "fixed"
     offsets: tuple[int, ...] = (-2, -1, 1, 2)
+    scene_depth: float | None = None  # the `baseline` policy's (`jaxmvd.pipeline.views.scene_depth`)
     num_views: int = 4
     size: tuple[int, int] = (240, 320)
     flow: str = "dis"
@@ -187,7 +188,8 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         log(f"{len(done)} of {len(keyframes)} keyframes already in {out_dir}: skipped")
     for k in tqdm(todo, desc=f"predict {seq.root.name}", disable=not progress):
         name = seq.names[k]
-        views = select_frames(seq.cam_to_world, k, settings.policy, settings.offsets, settings.num_views)
+        views = select_frames(seq.cam_to_world, k, settings.policy, settings.offsets, settings.num_views,
+                              scene_depth=settings.scene_depth)
         if not views:
             log(f"keyframe {name}: the {settings.policy} policy found no view; skipped")
             continue

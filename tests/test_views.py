@@ -1,0 +1,66 @@
+"""Views chosen from the poses (the `baseline` policy) and the scene depth it is relative to."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from jaxmvd.data import SyntheticSequence
+from jaxmvd.geometry import select_frames
+from jaxmvd.geometry.frames import BASELINE_BAND, BASELINE_RATIO
+from jaxmvd.pipeline.views import scene_depth
+
+SIZE = (48, 64)
+
+
+def _line(n, step):
+    """n camera-to-world poses along x, `step` apart, looking along z."""
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = step * np.arange(n)
+    return poses
+
+
+def test_the_baseline_policy_picks_views_by_baseline_over_depth_at_any_frame_rate():
+    depth = 2.0
+    target = BASELINE_RATIO * depth
+    dense = select_frames(_line(400, 0.001), 200, "baseline", num_views=4, scene_depth=depth)  # 1 mm a frame
+    assert len(dense) == 4 and 200 not in dense
+    for v in dense:
+        assert 1 / BASELINE_BAND <= abs(v - 200) * 0.001 / target <= BASELINE_BAND
+    assert sorted(dense) == dense and any(v < 200 for v in dense) and any(v > 200 for v in dense)
+    fast = select_frames(_line(50, 0.2), 25, "baseline", num_views=4, scene_depth=depth)  # 10x the target
+    assert fast == [24, 26]  # only the nearest, none in the band
+    # Scale-free: the world and the scene depth scaled alike give the same views.
+    assert select_frames(_line(400, 0.0003), 200, "baseline", scene_depth=0.3 * depth) == dense
+    at_start = select_frames(_line(400, 0.001), 0, "baseline", num_views=4, scene_depth=depth)
+    assert len(at_start) == 4 and all(v > 0 for v in at_start)  # the short side's share goes to the other
+    with pytest.raises(ValueError, match="scene depth"):
+        select_frames(_line(10, 0.01), 5, "baseline")
+
+
+def test_the_scene_depth_comes_from_the_images_and_poses_and_scales_with_the_world():
+    seq = SyntheticSequence(num_frames=24, size=SIZE, seed=2, step=0.05)
+    depth = scene_depth(seq, SIZE, probes=3)
+    gt = np.median(np.concatenate([seq[i].depth[seq[i].depth > 0] for i in (6, 12, 18)]))
+    assert 0.6 * gt < depth < 1.6 * gt
+    np.testing.assert_allclose(scene_depth(seq.rescaled(0.3), SIZE, probes=3), 0.3 * depth, rtol=1e-4)
+
+
+def test_a_static_camera_has_no_scene_depth_and_says_so():
+    seq = SyntheticSequence(num_frames=8, size=SIZE, seed=1, step=0.05)
+    seq.cam_to_world = np.repeat(seq.cam_to_world[:1], 8, axis=0)
+    with pytest.raises(ValueError, match="no parallax"):
+        scene_depth(seq, SIZE, probes=2)
+
+
+def test_commands_keep_catalogue_offsets_and_choose_views_from_the_poses_elsewhere():
+    from jaxmvd.cli import _views
+
+    seq = SyntheticSequence(num_frames=24, size=SIZE, seed=2, step=0.05)
+    catalogue = SimpleNamespace(policy=None, offsets=None, sequence="embedded")
+    assert _views(catalogue, seq, (-2, -1, 1, 2), SIZE) == ("fixed", (-2, -1, 1, 2), None)
+    given = SimpleNamespace(policy=None, offsets=[-3, 3], sequence="/somewhere/else")
+    assert _views(given, seq, (-2, -1, 1, 2), SIZE) == ("fixed", (-3, 3), None)
+    unknown = SimpleNamespace(policy=None, offsets=None, sequence="/somewhere/else")
+    policy, _, depth = _views(unknown, seq, (-2, -1, 1, 2), SIZE)
+    assert policy == "baseline" and depth > 0
