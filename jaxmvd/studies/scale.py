@@ -74,7 +74,7 @@ def scale_sweep(groups: dict[str, list], targets, scales=SCALES, progress: bool 
 
 def merge_sweeps(sweeps: list[dict], groups: dict[str, list[str]]) -> dict:
     """One sweep of several (run apart): label -> the per-checkpoint rows of the listed labels of
-    the merged sweeps, averaged again (`mean_rows`). Every sweep must hold the same targets and s."""
+    the merged sweeps, averaged again (`mean_rows`), at the scales they all hold."""
     out = {}
     for name in sweeps[0]:
         out[name] = {}
@@ -82,7 +82,7 @@ def merge_sweeps(sweeps: list[dict], groups: dict[str, list[str]]) -> dict:
             found = [sw[name][p] for sw in sweeps for p in parts if p in sw.get(name, {})]
             if len(found) != len(parts):
                 raise KeyError(f"{name}: labels {parts} not all in the merged studies")
-            scales = list(found[0])
+            scales = [s for s in found[0] if all(s in f for f in found)]
             out[name][label] = {}
             for s in scales:
                 rows = [row for f in found for row in f[s]["seeds"]]
