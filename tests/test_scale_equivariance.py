@@ -142,13 +142,16 @@ def test_the_reference_architecture_is_not_scale_equivariant(samples):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("irm", VARIANTS)
-def test_the_keyframe_predictor_is_scale_equivariant_for_every_irm_variant(samples, irm):
-    """The one jitted program from images and poses (RAFT inside) to depth and sigma."""
+@pytest.mark.parametrize("irm", ["surrogate", "solver"])
+def test_the_keyframe_predictor_is_scale_equivariant(samples, irm):
+    """The one jitted program from images and poses (RAFT inside) to depth and sigma. It runs the
+    refiner's own traced function (tested above for every IRM variant) on RAFT's flows, which see
+    the images only; two variants here (the reference's and the optimistix solver) keep the slow
+    tier's time, each program compiling for ~20 s."""
     by_scale, _ = samples
     z = jnp.zeros((1, *SIZE, 3))
     raft_model = RAFT("small")
-    raft = RaftFlow(raft_model, jit_init(raft_model, jax.random.key(0), z, z, iters=1), iters=2)
+    raft = RaftFlow(raft_model, jit_init(raft_model, jax.random.key(0), z, z, iters=1), iters=1)
     model, variables = _tiny_drn(irm)
     predict = make_keyframe_predictor(model, variables, raft, post=POST)
     _assert_equivariant({s: predict(x["images"], x["K"], x["rel_poses"]) for s, x in by_scale.items()},
