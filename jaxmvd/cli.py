@@ -66,6 +66,7 @@ def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], floa
     offsets where --offsets or the catalogue gives them; else views chosen from the poses
     (`baseline`, relative to the scene depth estimated from the images and poses)."""
     from jaxmvd.data.catalog import catalogued
+    from jaxmvd.geometry.frames import BASELINE_RATIO
     from jaxmvd.pipeline.views import scene_depth
 
     policy = args.policy or ("fixed" if args.offsets or catalogued(args.sequence) else "baseline")
@@ -74,14 +75,8 @@ def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], floa
         return policy, offsets, None
     depth = scene_depth(seq, size)
     print(f"views chosen from the poses (--policy baseline): baseline / scene depth near "
-          f"{_baseline_ratio():g}, scene depth {depth:.3g} (pose units) from the images and poses")
+          f"{BASELINE_RATIO:g}, scene depth {depth:.3g} (pose units) from the images and poses")
     return policy, offsets, depth
-
-
-def _baseline_ratio() -> float:
-    from jaxmvd.geometry.frames import BASELINE_RATIO
-
-    return BASELINE_RATIO
 
 
 def _run_check(seq, offsets, strict: bool, policy: str = "fixed", scene_depth: float | None = None,

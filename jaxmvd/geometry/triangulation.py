@@ -105,11 +105,23 @@ def collinearity_terms(
 
 
 def _view_depths(s, r):
-    """(z_k, informative) per view: the single-view least-squares depth and whether the view
-    has parallax enough to carry one (H_k > MIN_VIEW_HESSIAN)."""
+    """(H_k, z_k, informative) per view: the Hessian, the single-view least-squares depth and
+    whether the view has parallax enough to carry one (H_k > MIN_VIEW_HESSIAN)."""
     hess_k = _dot(s, s)
     informative = hess_k > MIN_VIEW_HESSIAN
-    return -_dot(s, r) / jnp.where(informative, hess_k, 1.0), informative
+    return hess_k, -_dot(s, r) / jnp.where(informative, hess_k, 1.0), informative
+
+
+def _scale_of(s, r, flow_valid):
+    """`keyframe_scale` from the collinearity terms."""
+    _, z_k, informative = _view_depths(s, r)
+    usable = informative & (z_k > 0)
+    if flow_valid is not None:
+        usable = usable & flow_valid
+    flat = lambda x: x.reshape(x.shape[:-3] + (-1,))  # noqa: E731  [..., V, H, W] -> [..., V H W]
+    median = jnp.nanmedian(jnp.where(flat(usable), flat(z_k), jnp.nan), axis=-1)
+    # Guard: no usable view (zero parallax everywhere) leaves nanmedian NaN; keep metric units.
+    return jnp.where(jnp.any(flat(usable), axis=-1), median, 1.0)
 
 
 def keyframe_scale(
@@ -121,15 +133,7 @@ def keyframe_scale(
     """The keyframe's scene scale: the median of its views' single-view depths z_k in front of
     the camera (z_k > 0, views with parallax, valid flow), [...]. Scaling the world by s scales
     it by s exactly, so a depth gate in its units is scale-free. 1 where no view has a depth."""
-    s, r = _terms(flows, intrinsics, rel_poses)
-    z_k, informative = _view_depths(s, r)
-    usable = informative & (z_k > 0)
-    if flow_valid is not None:
-        usable = usable & flow_valid
-    flat = lambda x: x.reshape(x.shape[:-3] + (-1,))  # noqa: E731  [..., V, H, W] -> [..., V H W]
-    median = jnp.nanmedian(jnp.where(flat(usable), flat(z_k), jnp.nan), axis=-1)
-    # Guard: no usable view (zero parallax everywhere) leaves nanmedian NaN; keep metric units.
-    return jnp.where(jnp.any(flat(usable), axis=-1), median, 1.0)
+    return _scale_of(*_terms(flows, intrinsics, rel_poses), flow_valid)
 
 
 def triangulate_relative(
@@ -142,10 +146,11 @@ def triangulate_relative(
     """(`triangulate` with the depth gate `relative_range` in units of the keyframe's own scale
     (`keyframe_scale`), that scale [...]): the scale-free triangulation. The world scaled by s
     gives s times the depth and residual, the same sqrt Hessian and the same valid pixels."""
-    scale = jax.lax.stop_gradient(keyframe_scale(flows, intrinsics, rel_poses, flow_valid))
+    s, r = _terms(flows, intrinsics, rel_poses)  # once, for the scale and the fusion
+    scale = jax.lax.stop_gradient(_scale_of(s, r, flow_valid))
     lo, hi = relative_range
     bound = scale[..., None, None, None]  # broadcast over (view, row, column)
-    return triangulate(flows, intrinsics, rel_poses, (lo * bound, hi * bound), flow_valid), scale
+    return _fuse(s, r, (lo * bound, hi * bound), flow_valid), scale
 
 
 def triangulate(
@@ -166,10 +171,13 @@ def triangulate(
     left out, as an out-of-range z_k is. Finite values and gradients everywhere, including zero
     parallax and pixels whose every view is invalid.
     """
+    return _fuse(*_terms(flows, intrinsics, rel_poses), depth_range, flow_valid)
+
+
+def _fuse(s, r, depth_range, flow_valid) -> Triangulation:
+    """`triangulate` from the collinearity terms (s_k, r_k)."""
     lo, hi = depth_range
-    s, r = _terms(flows, intrinsics, rel_poses)
-    hess_k = _dot(s, s)
-    z_k, informative = _view_depths(s, r)
+    hess_k, z_k, informative = _view_depths(s, r)
     valid = informative & (z_k > lo) & (z_k < hi)
     if flow_valid is not None:
         valid = valid & flow_valid

@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.data.sample import build_sample
-from jaxmvd.geometry import pose_distance
+from jaxmvd.geometry import pose_distance, triangulate_relative
 from jaxmvd.geometry.frames import MAX_VIEW_ROTATION
 from jaxmvd.pipeline.flow import compute_flows
-from jaxmvd.pipeline.keyframe import RELATIVE_DEPTH_RANGE, triangulate_keyframe
+from jaxmvd.pipeline.keyframe import RELATIVE_DEPTH_RANGE
 
 PROBES = 5
 PROBE_OFFSETS = (1, 2, 4, 8, 16, 32, 64)
@@ -30,11 +30,11 @@ MIN_VALID = 0.5  # a probe view must triangulate at least this share of the pixe
 def _probe(flows, valid, K, rel_poses):
     """(keyframe scale, median relative error, share triangulated) of one view's triangulation;
     the relative error is the gate's test, residual / (sqrt_hessian * depth)."""
-    tri, depth_range = triangulate_keyframe(flows, K, rel_poses, valid, scale_free=True)
+    tri, scale = triangulate_relative(flows, K, rel_poses, RELATIVE_DEPTH_RANGE, valid)
     has = tri.depth > 0
     rel = tri.residual / jnp.where(has & (tri.sqrt_hessian > 0), tri.sqrt_hessian * tri.depth, 1.0)
     rel = jnp.where(has & (tri.sqrt_hessian > 0), rel, jnp.nan)
-    return depth_range[0] / RELATIVE_DEPTH_RANGE[0], jnp.nanmedian(rel), jnp.mean(has)
+    return scale, jnp.nanmedian(rel), jnp.mean(has)
 
 
 def probe_depth(seq, ref: int, size=(240, 320), flow: str = "dis") -> tuple[float, int] | None:
