@@ -44,11 +44,19 @@ def _load_matrix(path: Path, shape: tuple[int, ...], what: str) -> np.ndarray:
     return values.reshape(shape)
 
 
+def _read_numbers(path: Path, what: str) -> np.ndarray:
+    """The numbers of a text file (np.loadtxt), or an error naming the file and what it holds."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file not found: {path}")
+    try:
+        return np.loadtxt(path, dtype=np.float64)
+    except ValueError as err:
+        raise ValueError(f"{path}: cannot parse {what} (whitespace-separated numbers): {err}") from None
+
+
 def _load_intrinsics(path: Path) -> np.ndarray:
     """3x3 K from a text file holding a 3x3 matrix or a 4x4 one with K top-left (ScanNet)."""
-    if not path.is_file():
-        raise FileNotFoundError(f"intrinsics file not found: {path}")
-    values = np.loadtxt(path, dtype=np.float64)
+    values = _read_numbers(path, "intrinsics")
     if values.shape == (4, 4):
         return values[:3, :3]
     if values.shape != (3, 3):
@@ -70,15 +78,28 @@ def _numbered(folder: Path, pattern: str) -> dict[int, Path]:
     with one group, the number)."""
     regex = re.compile(pattern, re.IGNORECASE)
     out = {}
-    for path in folder.iterdir() if folder.is_dir() else ():
+    for path in sorted(folder.iterdir()) if folder.is_dir() else ():
         match = regex.fullmatch(path.name)
         if match:
-            out[int(match.group(1))] = path
+            number = int(match.group(1))
+            if number in out:  # frame-0938.* beside frame-000938.*: which one is the frame?
+                raise ValueError(f"two files for frame {number}: {out[number]} and {path}; keep one")
+            out[number] = path
     return out
 
 
+def _other_suffixes(folder: Path, pattern: str) -> list[Path]:
+    """Files in `folder` that match `pattern` but for their suffix (e.g. .depth.tiff where
+    .depth.png is read): named when a part's files are missing."""
+    stem = re.sub(r"\\\.\(\?:[^)]*\)$", "", pattern)
+    regex = re.compile(stem + r"\.\w+", re.IGNORECASE)
+    plain = re.compile(pattern, re.IGNORECASE)
+    return sorted(p for p in (folder.iterdir() if folder.is_dir() else ())
+                  if regex.fullmatch(p.name) and not plain.fullmatch(p.name))
+
+
 def _leave_out(root: Path, total: int, lacking: dict[str, list[str]], missing_files: list[str], needs: str,
-               strict: bool) -> None:
+               strict: bool, hint: str = "") -> None:
     """Frames that lack a file ({frame: [parts it lacks]}, of `total`) are left out with one warning
     listing them; `strict`, or fewer than 2 frames left, makes it an error naming the files."""
     if not lacking:
@@ -87,10 +108,10 @@ def _leave_out(root: Path, total: int, lacking: dict[str, list[str]], missing_fi
     if strict or left < 2:
         why = (f"only {left} of {total} frames have all of: {needs}" if left < 2
                else f"every frame needs all of: {needs} (strict)")
-        raise FileNotFoundError(f"{root}: frame file(s) missing: {_listing(missing_files, 5)}; {why}")
+        raise FileNotFoundError(f"{root}: frame file(s) missing: {_listing(missing_files, 5)}; {why}{hint}")
     listed = [f"{name} (no {'/'.join(parts)})" for name, parts in lacking.items()]
     warnings.warn(f"{root}: left out {len(lacking)} of {total} frames that lack a file: {_listing(listed)}; "
-                  f"the others keep their names (strict=True or --strict refuses the folder instead)",
+                  f"the others keep their names (strict=True or --strict refuses the folder instead){hint}",
                   stacklevel=4)
 
 
@@ -110,9 +131,17 @@ def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]], strict: bo
         raise ValueError(f"{root}: no frames found ({', '.join(e for _, _, e in parts.values())})")
     lacking = {n: [part for part in parts if n not in found[part]] for n in numbers}
     lacking = {n: missing for n, missing in lacking.items() if missing}
+    hints = []
+    for part in {part for missing in lacking.values() for part in missing}:
+        folder, pattern, expected = parts[part]
+        others = _other_suffixes(folder, pattern)
+        if others:
+            hints.append(f"{len(others)} {part} file(s) such as {others[0]} have a suffix that is not "
+                         f"read (expected like {expected}): convert them"
+                         + (" to 16-bit PNG (millimetres)" if part == "depth" else ""))
     _leave_out(root, len(numbers), {str(n): missing for n, missing in lacking.items()},
                [f"{parts[part][0] / parts[part][2].format(n=n)}" for n, missing in lacking.items()
-                for part in missing], ", ".join(parts), strict)
+                for part in missing], ", ".join(parts), strict, "".join(f". {h}" for h in sorted(hints)))
     complete = [n for n in numbers if n not in lacking]
     steps = np.diff(numbers)
     if len(steps):
@@ -195,15 +224,16 @@ def read_7scenes(root: Path, intrinsics=None, depth_scale: float = 1000.0, stric
     )
 
 
-def read_dvmvs(root: Path, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
+def read_dvmvs(root: Path, intrinsics=None, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
     """DeepVideoMVS: images/*.png, depth/*.png (mm), K.txt, poses.txt (one flattened 4x4 per
-    line, camera-to-world, in sorted file-name order). Frames whose depth map is missing are left
-    out with a warning (an error with `strict`)."""
+    line, camera-to-world, in sorted file-name order); `intrinsics` replaces K.txt (which may
+    then be absent). Frames whose depth map is missing are left out with a warning (an error
+    with `strict`)."""
     images = sorted(
         (p for p in (root / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key
     )
     poses_path = root / "poses.txt"
-    flat = np.loadtxt(poses_path, dtype=np.float64, ndmin=2)
+    flat = np.atleast_2d(_read_numbers(poses_path, "poses"))
     if flat.shape[1] != 16:
         raise ValueError(f"{poses_path}: each line must hold 16 numbers, found {flat.shape[1]}")
     if len(flat) != len(images):
@@ -218,7 +248,13 @@ def read_dvmvs(root: Path, depth_scale: float = 1000.0, strict: bool = False) ->
                    "image, depth, pose", strict)
         keep = [i for i, d in enumerate(depth_paths) if d is not None]
         images, poses, depth_paths = [images[i] for i in keep], poses[keep], [depth_paths[i] for i in keep]
-    K = _load_intrinsics(root / "K.txt")
+    if intrinsics is not None:
+        K = np.asarray(intrinsics, np.float64)
+    elif (root / "K.txt").is_file():
+        K = _load_intrinsics(root / "K.txt")
+    else:
+        raise FileNotFoundError(f"{root / 'K.txt'} not found: write the camera's 3x3 K there, or pass "
+                                "--intrinsics FILE or --fx --fy --cx --cy")
     return Sequence(
         root, "dvmvs", [p.stem for p in images], images, poses,
         np.repeat(K[None], len(images), 0), depth_paths, depth_scale, strict=strict,
@@ -383,7 +419,7 @@ def detect_format(root: Path) -> str:
     """The layout of a sequence folder (one of FORMATS)."""
     if all((root / d).is_dir() for d in ("color", "pose", "intrinsic")):
         return "scannet"
-    if (root / "K.txt").is_file() and (root / "poses.txt").is_file() and (root / "images").is_dir():
+    if (root / "poses.txt").is_file() and (root / "images").is_dir():  # K.txt, or --intrinsics
         return "dvmvs"
     if (root / "rgb.txt").is_file() and (root / "groundtruth.txt").is_file():
         return "tum"
@@ -403,9 +439,7 @@ def load_intrinsics(source) -> np.ndarray:
     the four numbers fx fy cx cy)."""
     if isinstance(source, (str, Path)):
         path = Path(source)
-        if not path.is_file():
-            raise FileNotFoundError(f"intrinsics file not found: {path}")
-        values = np.loadtxt(path, dtype=np.float64)
+        values = _read_numbers(path, "intrinsics")
         if values.size == 4:
             source = values.ravel()
         else:
@@ -442,7 +476,7 @@ def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 
     if fmt not in readers:
         raise ValueError(f"unknown format {fmt!r}; use 'auto' or one of {FORMATS}")
     K = None if intrinsics is None else load_intrinsics(intrinsics)
-    if K is not None and fmt in ("7scenes", "tum"):
+    if K is not None and fmt in ("7scenes", "tum", "dvmvs"):
         kwargs["intrinsics"] = K  # these readers would otherwise refuse or guess
     if depth_scale is not None:
         kwargs["depth_scale"] = float(depth_scale)

@@ -65,11 +65,23 @@ def check_intrinsics(K, where: str) -> np.ndarray:
     return K
 
 
+# A complete JPEG ends with its end-of-image marker FF D9 (only padding after it). libjpeg decodes
+# a truncated file with its missing rows grey and only prints "Premature end of JPEG file", so
+# the marker is checked in the file's tail (FF D9 cannot occur inside entropy-coded data).
+JPEG_EOI, JPEG_TAIL = b"\xff\xd9", 1024
+
+
 def read_image(path: Path) -> np.ndarray:
-    """uint8 RGB [H, W, 3] from any file OpenCV reads."""
+    """uint8 RGB [H, W, 3] from any file OpenCV reads; a truncated JPEG is refused by name."""
     if not path.is_file():
         raise FileNotFoundError(f"image file not found: {path}")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    data = np.fromfile(path, dtype=np.uint8)
+    if data.size == 0:
+        raise ValueError(f"image file {path} is empty")
+    if data[:2].tobytes() == b"\xff\xd8" and JPEG_EOI not in data[-JPEG_TAIL:].tobytes():
+        raise ValueError(f"image file {path} is a truncated JPEG (no end-of-image marker): its "
+                         "missing part would decode as grey. Copy the file again from its source")
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot decode image file {path}")
     return bgr[:, :, ::-1].copy()
