@@ -74,6 +74,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from jaxmvd.data.catalog import catalogued, open_named
+    from jaxmvd.data.sample import check_working_size
     from jaxmvd.evaluation.refined import format_tables, json_summary, pool_results, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
     from jaxmvd.inference.load import EnsembleMismatch, load_members
@@ -135,20 +136,30 @@ def main() -> None:
         # Views: --policy as given; else a catalogue sequence's (or --offsets') fixed offsets; else
         # chosen from the poses (`baseline`), relative to the scene depth from the images.
         policy = args.policy or ("fixed" if args.offsets or catalogued(name) else "baseline")
-        depth = scene_depth(seq, tuple(args.size)) if policy == "baseline" else None
-        if depth is not None:
-            print(f"{name}: views chosen from the poses, scene depth {depth:.3g}")
         margin = max(abs(o) for o in offsets) if policy == "fixed" else 0
         try:
+            if not seq.has_depth:
+                raise ValueError(f"{seq.root} has no depth maps: evaluation scores against ground-truth "
+                                 "depth (`jaxmvd predict` runs without it)")
+            check_working_size(args.size, seq[0].image.shape[:2], "--size")
             keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
-        except ValueError as err:
-            parser.error(f"{name}: {err}")
-        res = run_keyframes(name, None, size=tuple(args.size), policy=policy, offsets=offsets,
-                            num_views=args.views, flow=flow, baseline=baseline, refiner=refiner, raft=raft,
-                            sigma_relative=relative, keyframes=keyframes, format=args.format,
-                            calibration=calibration, opened=(seq, default_offsets), sigma_scale=sigma_scale,
-                            scene_depth=depth)
-        summaries[res.name] = summarize(res)
+            depth = scene_depth(seq, tuple(args.size)) if policy == "baseline" else None
+            if depth is not None:
+                print(f"{name}: views chosen from the poses, scene depth {depth:.3g}")
+            res = run_keyframes(name, None, size=tuple(args.size), policy=policy, offsets=offsets,
+                                num_views=args.views, flow=flow, baseline=baseline, refiner=refiner,
+                                raft=raft,
+                                sigma_relative=relative, keyframes=keyframes, format=args.format,
+                                calibration=calibration, opened=(seq, default_offsets),
+                                sigma_scale=sigma_scale, scene_depth=depth)
+            summary = summarize(res)
+        except (IndexError, ValueError) as err:
+            if args.split is None or args.strict:
+                parser.exit(2, f"error: {name}: {err}\n")
+            failed.append(f"{name}: {err}")
+            print(f"skipped {name}: {err}")
+            continue
+        summaries[res.name] = summary
         results.append(res)
     if not results:
         parser.error("no sequence could be evaluated")

@@ -44,6 +44,23 @@ def _add_sequence_arguments(p: argparse.ArgumentParser) -> None:
                    help="'scaled' (depth registered to colour at another size) or a K file for depth")
 
 
+def _positive_metres(text: str) -> float:
+    """An argparse type: a finite number of metres > 0 (0, negative or nan would keep nothing)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a finite number of metres > 0")
+    return value
+
+
+def _check_out(out: Path) -> None:
+    """--out must be a folder (or not exist yet): refused before any work."""
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"error: --out {out} is a file, not a folder: give a folder (made if absent)")
+
+
 def _open(args):
     from jaxmvd.data.catalog import open_named
 
@@ -104,16 +121,29 @@ def cmd_check(args) -> int:
 
 
 def cmd_predict(args) -> int:
+    from jaxmvd.data.sample import check_working_size
     from jaxmvd.inference.load import EnsembleMismatch, load_members
-    from jaxmvd.inference.predict import EnsemblePredictor, Predictor, PredictSettings, predict_sequence
+    from jaxmvd.inference.predict import (
+        EnsemblePredictor,
+        Predictor,
+        PredictSettings,
+        plan_views,
+        predict_sequence,
+    )
     from jaxmvd.models import RAFT
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow
 
+    _check_out(args.out)
     seq, default_offsets = _open(args)
     print(f"{seq}: {len(seq)} frames")
-    parse_keyframes(args.keyframes or "::5", len(seq))  # a bad --keyframes fails before any loading
+    # Input that is easy to check fails before any loading: --keyframes, --size, the views.
+    keyframes = parse_keyframes(args.keyframes or "::5", len(seq))
+    image_size = seq[keyframes[0]].image.shape[:2]
+    if args.size:
+        check_working_size(args.size, image_size, "--size")
     policy, offsets, depth = _views(args, seq, default_offsets, tuple(args.size or (240, 320)))
+    plan_views(seq, keyframes, policy, offsets, args.views, depth)
     if not args.no_check:
         if not _run_check(seq, offsets, args.strict, policy, depth, args.views):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
@@ -131,7 +161,7 @@ def cmd_predict(args) -> int:
     flow = args.flow or members[0].flow
     predictors = [Predictor(member, flow) for member in members]
     predictor = predictors[0] if len(predictors) == 1 else EnsemblePredictor(predictors)
-    size = tuple(args.size or members[0].size)
+    size = tuple(args.size or members[0].size)  # the checkpoint's own size may upsample small images
     if len(predictors) > 1:
         print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}, size {size[0]}x{size[1]})")
     settings = PredictSettings(
@@ -143,8 +173,13 @@ def cmd_predict(args) -> int:
         extra={"checkpoint": str(args.checkpoint[0]) if len(args.checkpoint) == 1
                else [str(c) for c in args.checkpoint], "pose_convention": args.pose_convention,
                "sigma_scale": [m.sigma_scale for m in members]})
-    summary = predict_sequence(seq, args.out, predictor, settings,
-                               progress=not args.no_progress)
+    try:
+        summary = predict_sequence(seq, args.out, predictor, settings, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        done = len(list((args.out / "frames").glob("*.json")))
+        print(f"interrupted: {done} finished keyframe(s) kept in {args.out}; the same command continues",
+              file=sys.stderr)
+        return 130
     t = summary["timings"]
     stages = ", ".join(f"{s} {v['median_s'] * 1e3:.0f} ms" for s, v in t.items() if s != "compile_s")
     compiled = "" if t["compile_s"] is None else f"; compile {t['compile_s']:.1f} s"
@@ -288,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--raft-weights", type=Path, help="RAFT weights (orbax folder from `jaxmvd convert`)")
     p.add_argument("--raft-variant", default="large", choices=("large", "small"))
     p.add_argument("--raft-iters", type=int, default=12)
-    p.add_argument("--max-sigma", type=float,
+    p.add_argument("--max-sigma", type=_positive_metres,
                    help="drop points with predicted sigma above this (metres) from the PLY")
     p.add_argument("--no-calibration", action="store_true",
                    help="the raw predicted sigma, without the checkpoint's post-hoc scale (fitted on "

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxmvd.cli import main
-from jaxmvd.data import SyntheticSequence, open_sequence
+from jaxmvd.data import EMBEDDED_SAMPLE, SyntheticSequence, open_sequence
 
 
 @pytest.fixture(scope="module")
@@ -78,3 +78,256 @@ def test_depth_tiff_files_are_named_as_a_format_that_is_not_read(synthetic, tmp_
 
 def _json_lines(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _noisy_depth(folder, noise: float, seed: int = 0) -> None:
+    """A depth sensor's noise: every 7-Scenes depth map times (1 + noise * N(0, 1))."""
+    rng = np.random.default_rng(seed)
+    for path in sorted(folder.glob("*.depth.png")):
+        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        cv2.imwrite(str(path), np.round(d * (1 + noise * rng.standard_normal(d.shape))).astype(np.uint16))
+
+
+def test_check_flags_inverted_short_baseline_poses_the_noisy_depth_cannot_tell_apart(tmp_path):
+    from jaxmvd.inference.checks import check_sequence
+
+    # 5 mm between frames and 3 % depth noise: a wrong pose moves the reprojected depth less than
+    # the noise (geometric error 0.029 either way), while the warped colours differ 11x.
+    slow = SyntheticSequence(num_frames=24, size=(96, 128), seed=2, step=0.005)
+    folder = slow.write_7scenes(tmp_path / "s")
+    _noisy_depth(folder, 0.03)
+    assert check_sequence(open_sequence(folder)).ok
+    report = check_sequence(open_sequence(folder, pose_convention="world_to_cam"))
+    assert any("poses look inverted" in p for p in report.problems), report.problems
+
+
+def test_depth_stored_in_centimetres_is_flagged_with_the_depth_scale_to_pass(tmp_path):
+    from jaxmvd.inference.checks import check_sequence
+
+    folder = SyntheticSequence(num_frames=24, size=(96, 128), seed=2).write_7scenes(tmp_path / "s")
+    for path in sorted(folder.glob("*.depth.png")):  # millimetres -> centimetres
+        cv2.imwrite(str(path), np.round(cv2.imread(str(path), cv2.IMREAD_UNCHANGED) / 10).astype(np.uint16))
+    report = check_sequence(open_sequence(folder))
+    assert 0.2 < report.median_depth < 0.4  # a plausible tabletop on its own
+    assert any("pass --depth-scale 100 " in p for p in report.problems), report.problems
+
+
+def test_repeated_keyframes_are_used_once_and_max_sigma_must_be_a_positive_number(tmp_path, capsys):
+    from jaxmvd.data.keyframes import parse_keyframes
+
+    with pytest.warns(UserWarning, match=r"keyframe\(s\) \[3\] listed more than once"):
+        assert parse_keyframes("3,3,3,5", 10) == [3, 5]
+    for bad in ("0", "-1", "nan", "inf"):
+        with pytest.raises(SystemExit):
+            main(["predict", "embedded", "--checkpoint", str(tmp_path / "never_opened"), "--out",
+                  str(tmp_path / "o"), "--max-sigma", bad])
+        assert "give a finite number of metres > 0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_sizes_that_are_not_multiples_or_upsample_the_images_are_refused_before_any_work(tmp_path, capsys):
+    never = str(tmp_path / "never_opened")  # the checkpoint: the size is checked first
+    for size, message in ((("0", "0"), "positive multiples of 16"), (("-240", "320"), "positive multiples"),
+                          (("7", "9"), "e.g. 16x16"), (("2400", "3200"), "upsample them 10x"),
+                          (("24000", "32000"), "larger than the 240x320 images")):
+        assert main(["predict", "embedded", "--checkpoint", never, "--out", str(tmp_path / "o"),
+                     "--size", *size, "--keyframes", "100,", "--no-check"]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_program_that_needs_more_memory_than_there_is_is_refused_with_the_sizes(monkeypatch):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmvd.inference import predict
+
+    compiled = jax.jit(lambda x: jnp.cumsum(x, axis=0)).lower(jnp.zeros((256, 256))).compile()
+    predict.check_memory(compiled, "a test program")  # fits
+    monkeypatch.setattr(predict, "_available_memory", lambda: 1000)
+    with pytest.raises(ValueError, match=r"a test program needs 0\.0 GiB, and 0\.0 GiB is available: use a "
+                                         r"smaller --size"):
+        predict.check_memory(compiled, "a test program")
+
+
+def test_offsets_beyond_a_two_frame_sequence_and_an_out_that_is_a_file_are_clear_errors(tmp_path, capsys):
+    folder = SyntheticSequence(num_frames=2, size=(64, 96), seed=1).write_dvmvs(tmp_path / "two")
+    never = str(tmp_path / "never_opened")
+    for offsets in (["100"], ["-2", "-1", "1", "2"]):
+        assert main(["predict", str(folder), "--checkpoint", never, "--out", str(tmp_path / "o"),
+                     "--offsets", *offsets, "--no-check"]) == 2
+        assert "no keyframe of a sequence of 2 frames has views with offsets" in capsys.readouterr().err
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(SystemExit, match="is a file, not a folder"):
+        main(["predict", str(folder), "--checkpoint", never, "--out", str(tmp_path / "a_file")])
+
+
+def _static(num_frames=10, size=(64, 96), seed=1, frames=None):
+    """A synthetic sequence whose camera stands still at `frames` (all of them by default)."""
+    syn = SyntheticSequence(num_frames=num_frames, size=size, seed=seed)
+    frames = range(num_frames) if frames is None else frames
+    first = min(frames)
+    for i in frames:
+        syn.cam_to_world[i] = syn.cam_to_world[first]
+    return syn
+
+
+def test_evaluate_on_an_rgb_only_or_a_zero_parallax_sequence_says_why(tmp_path, capsys):
+    folder = _static().write_dvmvs(tmp_path / "static")
+    assert main(["evaluate", str(folder), "--offsets", "-1", "1", "--size", "64", "96", "--keyframes", "3",
+                 "--out", str(tmp_path / "figs")]) == 2
+    assert "no parallax between the keyframes and their views" in capsys.readouterr().err
+    shutil.rmtree(folder / "depth")
+    assert main(["evaluate", str(folder), "--offsets", "-1", "1", "--size", "64", "96"]) == 2
+    assert "has no depth maps: evaluation scores against ground-truth depth" in capsys.readouterr().err
+
+
+def test_a_corrupt_cache_shard_is_named_and_the_next_prepare_writes_it_again(tmp_path):
+    from experiments.configs import smoke
+    from jaxmvd.data.synthetic import write_dataset
+    from jaxmvd.train.prepare import PreparedCache, prepare
+    from jaxmvd.train.settings import settings_from_dict
+
+    root = tmp_path / "synth"
+    write_dataset(root, 2, 6, (32, 48), seed=0, progress=False)
+    c = smoke.get_config().to_dict()
+    c["data"].update(train=f"dataset:{root}::2", eval="", size=(32, 48))
+    d = settings_from_dict(c).data
+    directory = prepare(d.train, d, tmp_path / "cache", progress=False).directory
+    cache = PreparedCache(directory)
+    before = [cache[i]["tri_depth"] for i in range(len(cache))]
+    shard = cache.shards[1]
+    data = bytearray(shard.read_bytes())
+    start = len(data) // 10  # bytes overwritten inside the first record's chunk
+    data[start: start + 64] = np.random.default_rng(0).integers(0, 256, 64, dtype=np.uint8).tobytes()
+    shard.write_bytes(bytes(data))
+    damaged = rf"cannot be read .*damaged shard\(s\): .*{shard.name} \(its bytes changed"
+    with pytest.raises(ValueError, match=damaged):
+        for i in range(len(PreparedCache(directory))):
+            PreparedCache(directory)[i]
+    with pytest.warns(UserWarning, match=rf"1 damaged shard\(s\) deleted.*{shard.name}: its bytes changed"):
+        summary = prepare(d.train, d, tmp_path / "cache", progress=False)
+    assert summary.prepared_now == 1
+    cache = PreparedCache(directory)
+    for i, tri in enumerate(before):
+        np.testing.assert_array_equal(cache[i]["tri_depth"], tri)
+    shard.write_bytes(shard.read_bytes()[:-100])  # truncated
+    with pytest.warns(UserWarning, match=r"bytes, written as"):
+        assert prepare(d.train, d, tmp_path / "cache", progress=False).prepared_now == 1
+
+
+def _predict(workdir, sequence, out, *extra):
+    return main(["predict", str(sequence), "--checkpoint", str(workdir), "--out", str(out), "--no-progress",
+                 "--no-panels", *extra])
+
+
+def test_predict_into_a_folder_of_another_sequence_calibration_or_pose_convention_refuses_naming_it(
+        smoke_run, tmp_path, capsys):
+    workdir, _ = smoke_run
+    out = tmp_path / "out"
+    args = ("--keyframes", "152,", "--no-check")
+    assert _predict(workdir, "embedded", out, *args) == 0
+    names = open_sequence(EMBEDDED_SAMPLE).names
+    depth = np.load(out / "depth" / f"{names[152]}.npy")
+    capsys.readouterr()
+    for extra, named in ((("--fx", "200", "--fy", "200", "--cx", "160", "--cy", "120"), "the intrinsics"),
+                         (("--pose-convention", "world_to_cam"), "the poses"),
+                         (("--keep-triangulation", "0.05"), "the checkpoint")):
+        assert _predict(workdir, "embedded", out, *args, *extra) == 2
+        err = capsys.readouterr().err
+        assert "holds a run with other settings" in err and named in err, err
+    # Another scene whose frames have the embedded sample's names: its keyframe 2 is also names[152].
+    other = SyntheticSequence(num_frames=5, size=(64, 96), seed=1)
+    folder = tmp_path / "other"
+    (folder / "images").mkdir(parents=True)
+    for i, name in enumerate(names[150:155]):
+        cv2.imwrite(str(folder / "images" / f"{name}.png"), other[i].image[:, :, ::-1])
+    np.savetxt(folder / "K.txt", other.K)
+    np.savetxt(folder / "poses.txt", other.cam_to_world.reshape(5, 16))
+    assert _predict(workdir, folder, out, "--keyframes", "2,", "--offsets", "-1", "1", "--no-check") == 2
+    assert "the sequence (its folder)" in capsys.readouterr().err
+    # Nothing was overwritten; the same command still continues.
+    np.testing.assert_array_equal(np.load(out / "depth" / f"{names[152]}.npy"), depth)
+    assert _predict(workdir, "embedded", out, *args) == 0
+    assert "1 of 1 keyframes already" in capsys.readouterr().out
+
+
+def test_a_static_camera_without_gt_gets_unknown_sigma_and_no_points(smoke_run, tmp_path, capsys):
+    from plyfile import PlyData
+
+    workdir, _ = smoke_run
+    folder = _static().write_dvmvs(tmp_path / "static")
+    shutil.rmtree(folder / "depth")
+    out = tmp_path / "out"
+    assert _predict(workdir, folder, out, "--keyframes", "3,6", "--offsets", "-1", "1", "--no-check",
+                    "--max-sigma", "0.3") == 0
+    assert "nothing triangulated" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == ["00003", "00006"] and summary["point_cloud"]["points"] == 0
+    for name in summary["frames"]:
+        record = json.loads((out / "frames" / f"{name}.json").read_text())
+        assert record["sigma_unknown"] and record["triangulated_pct"] == 0 and record["kept_pct"] == 0
+        # sigma at least the depth range's width: 0.05-5 x the keyframe's scale (1 without parallax)
+        assert np.load(out / "uncertainty" / f"{name}.npy").min() >= 4.95 * 0.999
+    assert not (out / "points.ply").exists() or len(PlyData.read(out / "points.ply")["vertex"]) == 0
+
+
+def test_identical_poses_with_gt_predict_goes_on_past_them_and_check_names_them(smoke_run, tmp_path, capsys):
+    workdir, _ = smoke_run
+    folder = _static(frames=range(3, 8)).write_dvmvs(tmp_path / "paused")
+    assert main(["check", str(folder), "--offsets", "-1", "1"]) == 1
+    printed = capsys.readouterr().out
+    assert "every view has the keyframe's own camera centre" in printed
+    assert "run(s) of frames share one pose: 00003..00007 (5 frames)" in printed
+    out = tmp_path / "out"
+    assert _predict(workdir, folder, out, "--keyframes", "5,8", "--offsets", "-1", "1", "--no-check") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == ["00005", "00008"]
+    paused, moving = (json.loads((out / "frames" / f"{n}.json").read_text()) for n in summary["frames"])
+    assert set(paused["metrics"]) == {"refined_dense"} and paused["sigma_unknown"]
+    assert set(moving["metrics"]) == {"triangulated", "refined", "refined_dense"}
+    assert summary["metrics_keyframes"] == {"triangulated": 1, "refined": 1, "refined_dense": 2}
+
+
+class _SigintWhenCollected:
+    """Sends Ctrl-C to this process from inside its own __del__, as when the signal lands in a
+    garbage-collection callback (JAX's): Python's default handler then raises KeyboardInterrupt
+    inside __del__, which prints "Exception ignored" and is lost."""
+
+    def __del__(self):
+        import os
+        import signal
+
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(200_000):  # the Python-level handler runs here, inside __del__
+            pass
+
+
+def test_the_first_ctrl_c_in_predict_stops_after_the_keyframe_and_the_rerun_continues(
+        smoke_run, tmp_path, monkeypatch, capsys):
+    import gc
+
+    from jaxmvd.inference.predict import Predictor
+
+    workdir, _ = smoke_run
+    call = Predictor.__call__
+    calls = []
+
+    def interrupted_once(self, sample, flows=None):
+        out = call(self, sample, flows)
+        calls.append(1)
+        if len(calls) == 1:
+            _SigintWhenCollected()  # collected at once: Ctrl-C inside __del__
+            gc.collect()
+        return out
+
+    monkeypatch.setattr(Predictor, "__call__", interrupted_once)
+    out = tmp_path / "out"
+    args = ("--keyframes", "150,152,154", "--no-check")
+    assert _predict(workdir, "embedded", out, *args) == 130
+    assert "stopping after this keyframe" in capsys.readouterr().out
+    assert len(list((out / "frames").glob("*.json"))) == 1 and not (out / "summary.json").exists()
+    monkeypatch.setattr(Predictor, "__call__", call)
+    assert _predict(workdir, "embedded", out, *args) == 0
+    assert "1 of 3 keyframes already" in capsys.readouterr().out
+    assert len(json.loads((out / "summary.json").read_text())["frames"]) == 3

@@ -3,6 +3,7 @@ with their views, and the `--keyframes` spec every command reads alike."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,6 +103,11 @@ def parse_keyframes(spec: str, num_frames: int, margin: int = 0) -> list[int]:
         if bad:
             raise ValueError(f"--keyframes {spec}: keyframe(s) {bad} outside the sequence's "
                              f"{num_frames} frames")
+        repeated = sorted({k for k in indices if indices.count(k) > 1})
+        if repeated:  # one keyframe is one set of outputs: predicted (and scored) once
+            warnings.warn(f"--keyframes {spec}: keyframe(s) {repeated} listed more than once; each is "
+                          "used once", stacklevel=2)
+            indices = list(dict.fromkeys(indices))
         return indices
     (count,) = ints([spec])
     if count is None or count < 1:

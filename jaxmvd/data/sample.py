@@ -56,6 +56,29 @@ def depth_to_camera(depth: np.ndarray, depth_K: np.ndarray, K: np.ndarray, size)
     return out
 
 
+SIZE_MULTIPLE = 16  # the DRN's encoder halves the size four times (RAFT needs 8)
+
+
+def check_working_size(size, image_size, where: str = "") -> tuple[int, int]:
+    """(H, W) of a working size, or a ValueError saying why not: both sides positive multiples of
+    SIZE_MULTIPLE, and no larger than the images (H, W) `image_size` (upsampling adds no
+    detail, only memory and time)."""
+    height, width = (int(v) for v in size)
+    where = f"{where}: " if where else ""
+    if height <= 0 or width <= 0 or height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
+        fit = "x".join(str(max(SIZE_MULTIPLE, v // SIZE_MULTIPLE * SIZE_MULTIPLE)) for v in (height, width))
+        raise ValueError(f"{where}working size {height}x{width} (H x W): both sides must be positive "
+                         f"multiples of {SIZE_MULTIPLE} (the networks' strides), e.g. {fit}")
+    ih, iw = image_size
+    if height > ih or width > iw:
+        factor = max(height / ih, width / iw)
+        raise ValueError(f"{where}working size {height}x{width} (H x W) is larger than the {ih}x{iw} "
+                         f"images: it would upsample them {factor:.2g}x, adding memory and time but no "
+                         f"detail; use at most {ih // SIZE_MULTIPLE * SIZE_MULTIPLE} "
+                         f"{iw // SIZE_MULTIPLE * SIZE_MULTIPLE}")
+    return height, width
+
+
 def prepare_frame(frame: Frame, size) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """(image float32 [H, W, 3] in [0, 255], K at size, depth [H, W] or None) of one frame."""
     image, K = resize_image(frame.image, frame.K, size)

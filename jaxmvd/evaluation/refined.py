@@ -203,7 +203,9 @@ def summarize(res: KeyframeResults) -> dict:
     gt_valid = res.gt_depth > 0
     scored = gt_valid & (res.tri_depth > 0)
     if not scored.any():
-        raise ValueError(f"{res.name}: no keyframe pixel has both GT and a triangulated depth")
+        raise ValueError(f"{res.name}: no keyframe pixel has both GT and a triangulated depth: no "
+                         "parallax between the keyframes and their views (a static camera, copied "
+                         "poses?), or no overlap; `jaxmvd check` shows the views' baselines")
     coverage = 100.0 * scored.sum() / gt_valid.sum()
 
     def row(pred, mask, cover):

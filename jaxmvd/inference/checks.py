@@ -39,6 +39,21 @@ POOR_FIT = {"geometric": 0.05, "epipolar": 2.0}  # median error of poses that do
 # for a useful triangulation. 30 Hz offsets -2..2 at 3.4 m give 0.003-0.009 (triangulation RMSE
 # 4.3x that of views 10-20 frames away); the HoloLens sample's -2..2 give about 0.06.
 MIN_BASELINE_RATIO = 0.02
+ZERO_BASELINE = 1e-6  # baseline / scene depth: the same camera centre, up to the poses' text round-off
+DEPTH_FACTORS = (10.0, 0.1)  # depth-scale hypotheses: cm read as mm, mm read as 0.1 mm
+
+
+def repeated_poses(cam_to_world, names) -> list[str]:
+    """Runs of consecutive frames with one and the same pose, as "first..last (count)"."""
+    same = [np.array_equal(a, b) for a, b in zip(cam_to_world[:-1], cam_to_world[1:])]
+    runs, start = [], None
+    for i, s in enumerate(same + [False]):
+        if s and start is None:
+            start = i
+        elif not s and start is not None:
+            runs.append(f"{names[start]}..{names[i]} ({i - start + 1} frames)")
+            start = None
+    return runs
 
 
 def _transposed(pose: np.ndarray) -> np.ndarray:
@@ -124,6 +139,11 @@ class CheckReport:
         return "\n".join(lines)
 
 
+def _clearly_lower(a: float, b: float) -> bool:
+    """a is an error clearly (BETTER_RATIO) below b, or finite where b is not."""
+    return bool(np.isfinite(a) and (not np.isfinite(b) or a < BETTER_RATIO * b))
+
+
 def _fmt(x: float) -> str:
     return "inf" if not np.isfinite(x) else (f"{x:.3f}" if x < 1 else f"{x:.1f}")
 
@@ -179,6 +199,12 @@ def _check_parallax(report: CheckReport, seq, refs, views_of, offsets, size, pre
         report.parallax[ref] = (scene, source, ratios)
         if max(ratios) < MIN_BASELINE_RATIO:
             low.append(ref)
+    static = [ref for ref, (_, _, ratios) in report.parallax.items() if max(ratios) < ZERO_BASELINE]
+    if static:
+        report.problems.append(
+            f"keyframe(s) {', '.join(map(str, static))}: every view has the keyframe's own camera centre "
+            f"(zero baseline: a paused camera, or copied poses), so nothing can be triangulated there")
+        low = [ref for ref in low if ref not in static]
     if low:
         report.warnings.append(
             f"keyframe(s) {', '.join(map(str, low))}: the views' largest baseline is below "
@@ -203,6 +229,31 @@ def _check_pairs(seq, num_pairs: int, offsets, views_of=None) -> list[tuple[int,
     if not pairs:
         raise ValueError(f"{seq.root}: no keyframe pair with offsets {offsets} to check")
     return pairs
+
+
+def _check_depth_scale(report: CheckReport, seq, pairs, prepared, K) -> None:
+    """A problem when the depth times 10 or 0.1 (DEPTH_FACTORS) fits the poses clearly better
+    than the depth as read, on most pairs: a scene in centimetres read as millimetres looks like a
+    plausible 0.36 m tabletop on its own, but its points no longer land where the poses put them."""
+    rows = {}
+    for factor in (1.0, *DEPTH_FACTORS):
+        rows[factor] = []
+        for ref, view in pairs:
+            rel = np.linalg.inv(seq.cam_to_world[view]) @ seq.cam_to_world[ref]
+            (im_k, _, d_k), (im_v, _, d_v) = prepared[ref], prepared[view]
+            rows[factor].append({"photometric": photometric(im_k, im_v, factor * d_k, K, rel),
+                                 "geometric": geometric(factor * d_k, factor * d_v, K, rel)})
+    for factor in DEPTH_FACTORS:
+        better = sum(_clearly_lower(mine["geometric"], theirs["geometric"])
+                     or (_clearly_lower(mine["photometric"], theirs["photometric"])
+                         and not _clearly_lower(theirs["geometric"], mine["geometric"]))
+                     for mine, theirs in zip(rows[factor], rows[1.0]))
+        if better > len(pairs) / 2:
+            report.problems.append(
+                f"the depth fits the poses better {factor:g}x {'larger' if factor > 1 else 'smaller'} "
+                f"(on {better} of {len(pairs)} pairs): its unit is wrong; pass --depth-scale "
+                f"{seq.depth_scale / factor:g} (values per metre; now {seq.depth_scale:g})")
+            return
 
 
 def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 320),
@@ -250,19 +301,32 @@ def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 3
         report.errors[name] = rows
     given = report.errors["as given"]
     key = "geometric" if seq.has_depth else "epipolar"
+    # With depth, a pair prefers an alternative whose geometric error is clearly lower, or whose
+    # photometric error is clearly lower while the geometric one cannot tell them apart: at a
+    # short baseline a wrong pose moves the reprojected depth less than the sensor's noise (3 %
+    # depth noise at 5 mm per frame: 0.029 either way, photometric 1.0 against 11.0).
+    measures = ("geometric", "photometric") if seq.has_depth else ("epipolar",)
     better_fits = {}
     for name in ("inverted", "transposed R"):
-        better = 0
+        better, ratios = 0, []
         for mine, theirs in zip(report.errors[name], given):
-            a, b = mine[key], theirs[key]
-            if np.isfinite(a) and (not np.isfinite(b) or a < BETTER_RATIO * b):
+            fits = {m: _clearly_lower(mine[m], theirs[m]) for m in measures}
+            ambiguous = seq.has_depth and not _clearly_lower(theirs["geometric"], mine["geometric"])
+            if fits[measures[0]] or (ambiguous and fits["photometric"]):
                 better += 1
+            ratios.append(mine[measures[-1]] / max(theirs[measures[-1]], 1e-12))
         if better > len(pairs) / 2:
-            better_fits[name] = (better, np.nanmedian([row[key] for row in report.errors[name]]))
-    if better_fits:  # report the best-fitting alternative only
-        name = min(better_fits, key=lambda n: better_fits[n][1])
+            better_fits[name] = (better, np.nanmedian(ratios))
+    if better_fits:  # report the best-fitting alternative only: most pairs, then the lowest error
+        name = min(better_fits, key=lambda n: (-better_fits[n][0], better_fits[n][1]))
         report.problems.append(
             f"{ADVICE[name]} (it fits better on {better_fits[name][0]} of {len(pairs)} pairs)")
+    if seq.has_depth:
+        _check_depth_scale(report, seq, pairs, prepared, K)
+    runs = repeated_poses(seq.cam_to_world, seq.names)
+    if runs:
+        report.warnings.append(f"{len(runs)} run(s) of frames share one pose: {', '.join(runs[:5])}"
+                               f"{' ...' if len(runs) > 5 else ''}; views among them have no parallax")
     _check_parallax(report, seq, sorted({ref for ref, _ in pairs}), views_of, tuple(offsets), size, prepared)
     poor = [row[key] for row in given if not row[key] <= POOR_FIT[key]]  # (nan and inf count as poor)
     if len(poor) > len(pairs) / 2:

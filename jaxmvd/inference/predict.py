@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
 import statistics
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -54,10 +56,124 @@ class PredictSettings:
     extra: dict = field(default_factory=dict)  # recorded only (checkpoint, pose convention, ...)
 
 
-def _settings_key(settings: PredictSettings) -> str:
-    d = asdict(settings)
-    d.pop("extra")
-    return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
+def _digest(*parts) -> str:
+    """A short hash of arrays, strings and JSON-able values."""
+    h = hashlib.sha1()
+    for part in parts:
+        if isinstance(part, np.ndarray):
+            h.update(str((part.shape, part.dtype)).encode())
+            h.update(np.ascontiguousarray(part).tobytes())
+        else:
+            h.update(json.dumps(part, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:12]
+
+
+def weights_digest(variables) -> str:
+    """A short hash of a pytree of arrays (a checkpoint's weights)."""
+    leaves, tree = jax.tree.flatten(variables)
+    return _digest(str(tree), *(np.asarray(x) for x in leaves))
+
+
+# What a predict folder's outputs depend on, each with the words that name it to a user. A run
+# into a folder whose record differs in any of them is refused, naming what changed.
+INPUTS = {
+    "sequence": "the sequence (its folder)",
+    "format": "the layout (--format)",
+    "frames": "the sequence's frames (files added, removed or renamed)",
+    "poses": "the poses (their files, or --pose-convention)",
+    "intrinsics": "the intrinsics (their file, --intrinsics or --fx --fy --cx --cy)",
+    "depth": "the depth calibration (--depth-scale, --depth-intrinsics)",
+    "checkpoint": "the checkpoint (--checkpoint: its weights or settings)",
+}
+
+
+def run_inputs(seq, predictor, settings: PredictSettings) -> dict:
+    """{input: digest} of everything a predict folder's outputs depend on: the sequence's
+    identity, frame list, poses, calibration, the checkpoints and every setting."""
+    depth_k = getattr(seq, "depth_intrinsics", None)
+    inputs = {
+        "sequence": str(Path(seq.root).resolve()) if Path(str(seq.root)).exists() else str(seq.root),
+        "format": seq.format, "frames": _digest(list(seq.names)),
+        "poses": _digest(np.asarray(seq.cam_to_world, np.float64)),
+        "intrinsics": _digest(np.asarray(seq.intrinsics, np.float64)),
+        "depth": _digest(getattr(seq, "depth_scale", None),
+                         depth_k if isinstance(depth_k, (str, type(None))) else np.asarray(depth_k)),
+        "checkpoint": getattr(predictor, "identity", None),
+    }
+    for name, value in asdict(settings).items():
+        if name != "extra":
+            inputs[f"setting {name}"] = _digest(value)
+    return inputs
+
+
+def _check_resume(stamp: Path, inputs: dict) -> None:
+    """Refuse a folder whose recorded inputs differ, naming each that changed."""
+    if not stamp.is_file():
+        return
+    recorded = json.loads(stamp.read_text())
+    before = recorded.get("inputs")
+    if before is None:  # a folder from an older version records only a key of its settings
+        raise ValueError(f"{stamp.parent} holds a run whose inputs are not recorded ({stamp}); use "
+                         "another --out, or delete the folder")
+    changed = [INPUTS.get(k, k.replace("setting ", "--").replace("_", "-"))
+               for k in sorted(set(before) | set(inputs)) if before.get(k) != inputs.get(k)]
+    if changed:
+        raise ValueError(f"{stamp.parent} holds a run with other settings: {'; '.join(changed)} "
+                         f"changed since ({stamp}). Its outputs would mix the two; use another --out, "
+                         "or delete the folder")
+
+
+def plan_views(seq, keyframes, policy: str, offsets, num_views: int, scene_depth=None,
+               log=None) -> dict[int, list[int]]:
+    """{keyframe: views} (`select_frames`); keyframes that have no views (offsets beyond the
+    sequence, no qualifying frame) are left out, `log`ged by name with why; a ValueError when
+    none has views."""
+    planned, skipped = {}, {}
+    for k in keyframes:
+        try:
+            views = select_frames(seq.cam_to_world, k, policy, offsets, num_views, scene_depth=scene_depth)
+        except IndexError as err:
+            skipped[k] = str(err)
+            continue
+        if views:
+            planned[k] = views
+        else:
+            skipped[k] = f"keyframe {k}: the {policy} policy found no view"
+    if not planned:
+        what = f"offsets {tuple(offsets)}" if policy == "fixed" else f"the {policy} policy"
+        raise ValueError(f"{seq.root}: no keyframe of a sequence of {len(seq)} frames has views with {what} "
+                         f"({next(iter(skipped.values()))}); choose other --offsets or --keyframes")
+    if skipped and log is not None:
+        log(f"left out {len(skipped)} keyframe(s) without views: " + "; ".join(list(skipped.values())[:5]))
+    return planned
+
+
+def _available_memory() -> int | None:
+    """Bytes the default device can still allocate (an accelerator's limit, else the host's
+    MemAvailable), or None where unknown."""
+    stats = jax.devices()[0].memory_stats()
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(compiled, what: str) -> None:
+    """A ValueError when a compiled program needs more memory than the device has (XLA's own
+    count of its arguments, outputs and temporaries), instead of running out part-way."""
+    analysis = compiled.memory_analysis()
+    available = _available_memory()
+    if analysis is None or available is None:
+        return
+    needed = analysis.temp_size_in_bytes + analysis.argument_size_in_bytes + analysis.output_size_in_bytes
+    if needed > available:
+        raise ValueError(f"{what} needs {needed / 2**30:.1f} GiB, and {available / 2**30:.1f} GiB is "
+                         "available: use a smaller --size")
 
 
 # Executables by (jitted function, argument shapes): ensemble members that share a model config
@@ -69,7 +185,10 @@ def _compiled(fn, args):
     leaves, tree = jax.tree.flatten(args)
     key = (fn, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
     if key not in _EXECUTABLES:
-        _EXECUTABLES[key] = fn.lower(*args).compile()
+        compiled = fn.lower(*args).compile()
+        sizes = {tuple(np.shape(x)) for x in leaves if np.ndim(x) >= 4}
+        check_memory(compiled, f"inference at images of shape {sorted(sizes)}")
+        _EXECUTABLES[key] = compiled
     return _EXECUTABLES[key]
 
 
@@ -78,6 +197,10 @@ class Predictor:
 
     def __init__(self, member: Member, flow: str):
         self.meta, self.flow, self.raft = member.meta, flow, member.raft
+        # What its outputs depend on: the weights (RAFT's too), the meta, the inference settings.
+        self.identity = _digest(weights_digest(member.variables), member.meta,
+                                None if member.raft is None else weights_digest(member.raft.variables),
+                                {k: float(v) for k, v in member.post(calibrated=True).items()}, flow)
         self.relative = member.sigma_relative
         # The gate, the triangulation's error in sigma and the post-hoc scale fitted after them
         # (as `Member.refiner`), inside the jitted program, before any ensemble mixes members.
@@ -145,6 +268,7 @@ class EnsemblePredictor:
         if len(members) < 2:
             raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
         self.members = members
+        self.identity = _digest([m.identity for m in members])
 
     @property
     def compile_s(self) -> float | None:
@@ -167,74 +291,121 @@ class EnsemblePredictor:
         return ensemble_outputs(outs, [m.relative for m in self.members]), timings
 
 
+class _StopAfterKeyframe:
+    """While active (main thread only): the first Ctrl-C asks the keyframe loop to stop after the
+    keyframe it is on; a second one stops at once. A KeyboardInterrupt raised by Python's default
+    handler can land inside a garbage-collection callback (JAX's), where it is printed as
+    "Exception ignored" and lost, and the run went on to exit 0."""
+
+    def __init__(self, log):
+        self.log, self.requested, self._previous = log, False, None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            signal.signal(signal.SIGINT, self._previous or signal.default_int_handler)
+            raise KeyboardInterrupt
+        self.requested = True
+        self.log("\nCtrl-C: stopping after this keyframe (the finished ones are kept; Ctrl-C again "
+                 "stops at once)")
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: PredictSettings,
                      progress: bool = True, log=print) -> dict:
     """Predict every keyframe of `seq` into `out_dir` (layout in the module docstring); returns
-    the run summary (also written to OUT/summary.json)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    key = _settings_key(settings)
-    stamp = out_dir / "settings.json"
-    if stamp.is_file() and json.loads(stamp.read_text()).get("key") != key:
-        raise ValueError(f"{out_dir} holds a run with other settings ({stamp}); use another --out, "
-                         "or delete the folder")
-    stamp.write_text(json.dumps({"key": key, **asdict(settings)}, indent=2, default=list) + "\n")
+    the run summary (also written to OUT/summary.json).
 
+    A folder that holds a run of other inputs (sequence, frames, poses, calibration, checkpoint,
+    settings: `run_inputs`) is refused naming what changed; one of the same inputs continues
+    (finished keyframes are skipped). Ctrl-C stops after the current keyframe: KeyboardInterrupt."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"{out_dir} is a file, not a folder: give predict a folder (made if absent)")
     keyframes = parse_keyframes(settings.keyframes or "::5", len(seq))
+    planned = plan_views(seq, keyframes, settings.policy, settings.offsets, settings.num_views,
+                         settings.scene_depth, log)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stamp = out_dir / "settings.json"
+    inputs = run_inputs(seq, predictor, settings)
+    _check_resume(stamp, inputs)
+    stamp.write_text(json.dumps({"inputs": inputs, **asdict(settings)}, indent=2, default=list) + "\n")
+
     done, todo = [], []
-    for k in keyframes:
+    for k in planned:
         (done if (out_dir / "frames" / f"{seq.names[k]}.json").is_file() else todo).append(k)
     if done:
-        log(f"{len(done)} of {len(keyframes)} keyframes already in {out_dir}: skipped")
-    for k in tqdm(todo, desc=f"predict {seq.root.name}", disable=not progress):
-        name = seq.names[k]
-        views = select_frames(seq.cam_to_world, k, settings.policy, settings.offsets, settings.num_views,
-                              scene_depth=settings.scene_depth)
-        if not views:
-            log(f"keyframe {name}: the {settings.policy} policy found no view; skipped")
-            continue
-        t = time.perf_counter()
-        sample = build_sample(seq, k, views, settings.size)
-        timings = {"read": time.perf_counter() - t}
-        out, net_timings = predictor(sample)
-        timings.update(net_timings)
-        t = time.perf_counter()
-        depth = out["depth"][-1]  # clipped to the keyframe's depth range by the refiner
-        sigma = sigma_metres(out["log_scale"][-1], depth, predictor.relative).astype(np.float32)
-        outputs.write_depth_png(out_dir / "depth" / f"{name}.png", depth)
-        outputs.write_npy(out_dir / "depth" / f"{name}.npy", depth)
-        outputs.write_npy(out_dir / "uncertainty" / f"{name}.npy", sigma)
-        # Over --max-sigma, else the scene's own range (a 0.4 m tabletop is not one dark colour).
-        vmax = settings.max_sigma or colour_ranges(depth)[2]
-        outputs.write_colour_map(out_dir / "uncertainty" / f"{name}.png", sigma, vmax)
-        gt = sample["gt_depth"] if seq.has_depth else None
-        if settings.panels:
-            from jaxmvd.evaluation.report import keyframe_panel
-
-            keyframe_panel(out_dir / "panels" / f"{name}.png", sample["images"][0] / 255.0, out["normals"],
-                           out["tri_depth"], depth, sigma, gt, title=f"{seq.root.name} keyframe {name}")
-        timings["write"] = time.perf_counter() - t
-        record = {
-            "name": name, "index": k, "views": [seq.names[v] for v in views],
-            "timings_s": timings,
-            "triangulated_pct": float(100 * (out["tri_depth"] > 0).mean()),
-            "kept_pct": float(100 * (sigma <= settings.max_sigma).mean()) if settings.max_sigma else 100.0,
-            "irm_cost": np.asarray(out["irm_cost"]).tolist(),
-        }
-        if gt is not None and (gt > 0).any():
-            scored = (gt > 0) & (out["tri_depth"] > 0)
-            # As the evaluation: both rows on the same pixels (GT and a triangulation), plus the
-            # refined depth on every GT pixel.
-            record["metrics"] = {"triangulated": depth_metrics(out["tri_depth"], gt, scored),
-                                 "refined": depth_metrics(depth, gt, scored),
-                                 "refined_dense": depth_metrics(depth, gt)}
-        frame_json = out_dir / "frames" / f"{name}.json"
-        outputs._atomic(frame_json, lambda tmp, r=record: tmp.write_text(json.dumps(r, indent=2) + "\n"))
-    summary = summarize_run(seq, out_dir, keyframes, settings, predictor.compile_s)
+        log(f"{len(done)} of {len(planned)} keyframes already in {out_dir}: skipped")
+    with _StopAfterKeyframe(log) as stop:
+        for k in tqdm(todo, desc=f"predict {seq.root.name}", disable=not progress):
+            _predict_keyframe(seq, k, planned[k], out_dir, predictor, settings, log)
+            if stop.requested:
+                raise KeyboardInterrupt
+    summary = summarize_run(seq, out_dir, list(planned), settings, predictor.compile_s)
     ply = fuse_point_cloud(seq, out_dir, summary["frames"], settings)
     summary["point_cloud"] = ply
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _predict_keyframe(seq, k: int, views: list[int], out_dir: Path, predictor, settings: PredictSettings,
+                      log) -> None:
+    """One keyframe's files; its frames/NAME.json last (the mark of a finished keyframe)."""
+    name = seq.names[k]
+    t = time.perf_counter()
+    sample = build_sample(seq, k, views, settings.size)
+    timings = {"read": time.perf_counter() - t}
+    out, net_timings = predictor(sample)
+    timings.update(net_timings)
+    t = time.perf_counter()
+    depth = out["depth"][-1]  # clipped to the keyframe's depth range by the refiner
+    sigma = sigma_metres(out["log_scale"][-1], depth, predictor.relative).astype(np.float32)
+    unknown = bool(np.all(out["sigma_unknown"]))
+    if unknown:
+        log(f"keyframe {name}: nothing triangulated (views {[seq.names[v] for v in views]} give no "
+            "parallax: a paused camera, or copied poses?): its sigma is unknown (at least the depth "
+            "range) and it is left out of the point cloud")
+    outputs.write_depth_png(out_dir / "depth" / f"{name}.png", depth)
+    outputs.write_npy(out_dir / "depth" / f"{name}.npy", depth)
+    outputs.write_npy(out_dir / "uncertainty" / f"{name}.npy", sigma)
+    # Over --max-sigma, else the scene's own range (a 0.4 m tabletop is not one dark colour).
+    vmax = settings.max_sigma or colour_ranges(depth)[2]
+    outputs.write_colour_map(out_dir / "uncertainty" / f"{name}.png", sigma, vmax)
+    gt = sample["gt_depth"] if seq.has_depth else None
+    if settings.panels:
+        from jaxmvd.evaluation.report import keyframe_panel
+
+        keyframe_panel(out_dir / "panels" / f"{name}.png", sample["images"][0] / 255.0, out["normals"],
+                       out["tri_depth"], depth, sigma, gt, title=f"{seq.root.name} keyframe {name}")
+    timings["write"] = time.perf_counter() - t
+    kept = np.full(sigma.shape, not unknown)
+    if settings.max_sigma:
+        kept &= sigma <= settings.max_sigma
+    record = {
+        "name": name, "index": k, "views": [seq.names[v] for v in views],
+        "timings_s": timings,
+        "triangulated_pct": float(100 * (out["tri_depth"] > 0).mean()),
+        "kept_pct": float(100 * kept.mean()),
+        "sigma_unknown": unknown,
+        "irm_cost": np.asarray(out["irm_cost"]).tolist(),
+    }
+    if gt is not None and (gt > 0).any():
+        scored = (gt > 0) & (out["tri_depth"] > 0)
+        # As the evaluation: both rows on the same pixels (GT and a triangulation), plus the
+        # refined depth on every GT pixel; a keyframe with nothing triangulated has the last only.
+        record["metrics"] = {"refined_dense": depth_metrics(depth, gt)}
+        if scored.any():
+            record["metrics"].update(triangulated=depth_metrics(out["tri_depth"], gt, scored),
+                                     refined=depth_metrics(depth, gt, scored))
+    frame_json = out_dir / "frames" / f"{name}.json"
+    outputs._atomic(frame_json, lambda tmp, r=record: tmp.write_text(json.dumps(r, indent=2) + "\n"))
 
 
 def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, compile_s: float) -> dict:
@@ -253,11 +424,13 @@ def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, comp
         "coverage": {key: float(np.mean([r[key] for r in records])) if records else 0.0
                      for key in ("triangulated_pct", "kept_pct")},
     }
-    with_gt = [r for r in records if "metrics" in r]
-    if with_gt:
-        summary["metrics"] = {row: {m: float(np.mean([r["metrics"][row][m] for r in with_gt]))
+    rows = ("triangulated", "refined", "refined_dense")
+    with_gt = {row: [r["metrics"][row] for r in records if row in r.get("metrics", {})] for row in rows}
+    if any(with_gt.values()):  # each row over the keyframes that have it
+        summary["metrics"] = {row: {m: float(np.mean([x[m] for x in with_gt[row]]))
                                     for m in ("abs_rel", "rmse", "delta_1.25")}
-                              for row in ("triangulated", "refined", "refined_dense")}
+                              for row in rows if with_gt[row]}
+        summary["metrics_keyframes"] = {row: len(with_gt[row]) for row in rows}
     return summary
 
 
@@ -266,6 +439,9 @@ def fuse_point_cloud(seq, out_dir: Path, frames: list[str], settings: PredictSet
     points, colours, sigmas = [], [], []
     index = {name: i for i, name in enumerate(seq.names)}
     for name in frames:
+        record = json.loads((out_dir / "frames" / f"{name}.json").read_text())
+        if record.get("sigma_unknown"):  # nothing triangulated: no depth worth a point
+            continue
         depth = np.load(out_dir / "depth" / f"{name}.npy")
         sigma = np.load(out_dir / "uncertainty" / f"{name}.npy")
         frame = seq[index[name]]

@@ -28,6 +28,9 @@ DEPTH_RANGE = (0.1, 10.0)  # REFERENCE §2.3: triangulated depths outside it are
 # (0.1, 10) m; a 0.4 m tabletop keeps points from 2 cm and a hall's far walls stay in.
 RELATIVE_DEPTH_RANGE = (0.05, 5.0)
 STEP_KEYS = ("depth", "log_scale", "irm_cost", "irm_converged")  # outputs with a leading IRM-step axis
+# A keyframe with less than this share of its pixels triangulated (a static camera, views without
+# parallax) has nothing to refine: its sigma is "unknown" (`inference_outputs`).
+MIN_TRIANGULATED = 0.01
 
 
 def keyframe_samples(seq, pairs, size, flow: str | None = None, raft=None, progress: bool = True,
@@ -143,15 +146,27 @@ def inference_outputs(out: dict, post: dict) -> dict:
     the depth of every IRM step clipped to the keyframe's depth range (the linear head may go
     negative or huge), the triangulation gate (`keep_triangulation`, post["keep_triangulation"]
     0: off), the triangulation's error in sigma (`add_triangulation_error`,
-    post["triangulation_sigma"] 0: off), then the post-hoc sigma scale (post["sigma_scale"]).
-    The depth range is [..., 2] per keyframe; depth [K+1, ..., H, W]."""
+    post["triangulation_sigma"] 0: off), then the post-hoc sigma scale (post["sigma_scale"]); a
+    keyframe with less than MIN_TRIANGULATED of its pixels triangulated gets sigma at least the
+    depth range's width at every pixel, and `sigma_unknown` [..., H, W] says where. The depth
+    range is [..., 2] per keyframe; depth [K+1, ..., H, W]."""
     # [..., 2] -> [1, ..., 1, 1] against depth [K+1, ..., H, W]
     lo, hi = (jnp.expand_dims(out["depth_range"][..., i], (0, -2, -1)) for i in (0, 1))
     out = {**out, "depth": jnp.clip(out["depth"], lo, hi)}
     out = keep_triangulation(out, post["keep_triangulation"])
     out = add_triangulation_error(out, post["triangulation_sigma"], post["sigma_relative"])
     log_scale = out["log_scale"]
-    return {**out, "log_scale": log_scale + jnp.log(post["sigma_scale"]).astype(log_scale.dtype)}
+    log_scale = log_scale + jnp.log(post["sigma_scale"]).astype(log_scale.dtype)
+    # Where nothing was triangulated the DRN's depth is a guess from one image and its sigma was
+    # learnt where a triangulation was there to refine (a static camera got 90-99 % of its pixels
+    # "sure"): sigma says "unknown", at least the width of the depth range.
+    tri = jnp.asarray(out["tri_depth"])
+    unknown = jnp.mean(tri > 0, axis=(-2, -1), keepdims=True) < MIN_TRIANGULATED  # [..., 1, 1]
+    width = hi - lo
+    # (the clipped depth is >= lo > 0)
+    floor = jnp.where(post["sigma_relative"], jnp.log(width / out["depth"]), jnp.log(width))
+    log_scale = jnp.where(unknown[None], jnp.maximum(log_scale, floor.astype(log_scale.dtype)), log_scale)
+    return {**out, "log_scale": log_scale, "sigma_unknown": jnp.broadcast_to(unknown, tri.shape)}
 
 
 def post_settings(keep_triangulation: float = 0.0, triangulation_sigma: float = 0.0,

@@ -117,6 +117,62 @@ def _append_line(path: Path, record: dict) -> None:
         os.fsync(f.fileno())
 
 
+def _file_sha1(path: Path) -> str:
+    digest = hashlib.sha1()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _damage(directory: Path, entry: dict) -> str | None:
+    """Why an index entry's shard cannot be trusted (missing, another size or content than when
+    it was written), or None. Entries of older caches carry no size or hash: their records are read."""
+    shard = directory / "shards" / entry["shard"]
+    if not shard.is_file():
+        return "missing"
+    if "sha1" not in entry:
+        from array_record.python.array_record_module import ArrayRecordReader
+
+        try:
+            reader = ArrayRecordReader(str(shard))
+            records = reader.read_all()
+            reader.close()
+            for record in records:
+                deserialise(record)
+        except Exception as err:  # noqa: BLE001 (Riegeli and the deserialiser raise many kinds)
+            return f"unreadable ({type(err).__name__}: {err})"
+        count = entry["examples"]
+        return None if len(records) == count else f"{len(records)} records, not {count}"
+    size = shard.stat().st_size
+    if size != entry["bytes"]:
+        return f"{size} bytes, written as {entry['bytes']}"
+    if _file_sha1(shard) != entry["sha1"]:
+        return "its bytes changed since it was written"
+    return None
+
+
+def _drop_damaged(directory: Path, process_index: int, process_count: int) -> list[str]:
+    """Check this process's share of the shards; the damaged ones are deleted and their index
+    lines dropped (rewritten atomically), so that they are prepared again. Returns 'shard: why'."""
+    damaged = []
+    for index_file in sorted(directory.glob("index.*.jsonl")):
+        entries = _read_jsonl([index_file])
+        keep = []
+        for entry in entries:
+            why = _damage(directory, entry) if entry["range"] % process_count == process_index else None
+            if why is None:
+                keep.append(entry)
+                continue
+            damaged.append(f"{directory / 'shards' / entry['shard']}: {why}")
+            (directory / "shards" / entry["shard"]).unlink(missing_ok=True)
+        if len(keep) != len(entries):
+            tmp = index_file.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text("".join(json.dumps(e) + "\n" for e in keep))
+            os.replace(tmp, index_file)
+    return damaged
+
+
 def _scene_examples(index: int, frames: FrameRange, d, raft, normal_network) -> tuple[list[dict], dict]:
     """(examples, index entry) of one scene, over every offset set of the settings."""
     from jaxmvd.data.catalog import open_named
@@ -159,6 +215,10 @@ def prepare(ranges, d, out, *, raft=None, normal_network=None, strict: bool = Fa
         os.replace(tmp, manifest_file)
     index_file = directory / f"index.{process_index}.jsonl"
     skipped_file = directory / f"skipped.{process_index}.jsonl"
+    damaged = _drop_damaged(directory, process_index, process_count)
+    if damaged:
+        warnings.warn(f"{len(damaged)} damaged shard(s) deleted, to be prepared again: "
+                      + "; ".join(damaged[:5]) + (" ..." if len(damaged) > 5 else ""), stacklevel=2)
     done = {e["range"] for e in _read_jsonl(directory.glob("index.*.jsonl"))}
     done |= {e["range"] for e in _read_jsonl(directory.glob("skipped.*.jsonl"))}
     mine = [i for i in range(len(ranges)) if i % process_count == process_index and i not in done]
@@ -181,7 +241,8 @@ def prepare(ranges, d, out, *, raft=None, normal_network=None, strict: bool = Fa
             writer.write(serialise(ex))
         writer.close()
         os.replace(tmp, shard)  # the shard is complete before the index names it
-        _append_line(index_file, {**entry, "shard": shard.name, "examples": len(examples)})
+        _append_line(index_file, {**entry, "shard": shard.name, "examples": len(examples),
+                                  "bytes": shard.stat().st_size, "sha1": _file_sha1(shard)})
         keyframes_now, scenes_now = keyframes_now + len(examples), scenes_now + 1
         bar.set_postfix(keyframes=keyframes_now)
         if scenes_now == kill_after:
@@ -226,7 +287,20 @@ class PreparedCache:
         return sum(e["examples"] for e in self.entries)
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return deserialise(self.source()[i])
+        try:
+            return deserialise(self.source()[i])
+        except Exception as err:  # noqa: BLE001 (Riegeli's errors name no file: name the shard)
+            if not 0 <= i < len(self):
+                raise
+            # The shards are opened together, so the failing one need not hold record i: check each.
+            damaged = [f"{self.directory / 'shards' / e['shard']} ({why})" for e in self.entries
+                       if (why := _damage(self.directory, e)) is not None]
+            ends = np.cumsum([e["examples"] for e in self.entries])
+            n = int(np.searchsorted(ends, i, side="right"))
+            where = ", ".join(damaged) or str(self.shards[n])
+            raise ValueError(f"{self.directory}: example {i} cannot be read ({type(err).__name__}: {err}); "
+                             f"damaged shard(s): {where}. Run the same `jaxmvd prepare` (or training) again: "
+                             "it checks every shard and writes the damaged ones again") from err
 
     def summary(self) -> dict:
         return {"directory": str(self.directory), "scenes": len(self.entries), "keyframes": len(self),
