@@ -29,7 +29,7 @@ def test_the_baseline_policy_picks_views_by_baseline_over_depth_at_any_frame_rat
         assert 1 / BASELINE_BAND <= abs(v - 200) * 0.001 / target <= BASELINE_BAND
     assert sorted(dense) == dense and any(v < 200 for v in dense) and any(v > 200 for v in dense)
     fast = select_frames(_line(50, 0.2), 25, "baseline", num_views=4, scene_depth=depth)  # 10x the target
-    assert fast == [24, 26]  # only the nearest, none in the band
+    assert fast == [23, 24, 26, 27]  # none in the band: the two nearest on each side
     # Scale-free: the world and the scene depth scaled alike give the same views.
     assert select_frames(_line(400, 0.0003), 200, "baseline", scene_depth=0.3 * depth) == dense
     at_start = select_frames(_line(400, 0.001), 0, "baseline", num_views=4, scene_depth=depth)

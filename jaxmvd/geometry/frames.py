@@ -28,10 +28,10 @@ def _walk(cam_to_world: np.ndarray, ref: int, step: int, t_r: float, t_d: float)
 
 
 # The `baseline` policy: each side's views with a baseline over the scene depth near
-# BASELINE_RATIO (within a factor BASELINE_BAND; at least the nearest candidate), none rotated
+# BASELINE_RATIO (within a factor BASELINE_BAND; else the num_views // 2 nearest), none rotated
 # more than MAX_VIEW_ROTATION from the keyframe (overlap), none farther than MAX_VIEW_OFFSET
 # frames. Chosen on the sweeps of docs/results/views.md.
-BASELINE_RATIO = 0.01
+BASELINE_RATIO = 0.02
 BASELINE_BAND = 2.0
 MAX_VIEW_ROTATION = 0.5  # radians, about 29 degrees
 MAX_VIEW_OFFSET = 200
@@ -39,9 +39,10 @@ POLICIES = ("fixed", "adaptive", "baseline")
 
 
 def _by_baseline(cam_to_world: np.ndarray, ref: int, step: int, scene_depth: float, ratio: float,
-                 max_rotation: float, max_offset: int) -> list[int]:
+                 max_rotation: float, max_offset: int, need: int = 1) -> list[int]:
     """One side's frames, nearest (in log) to the target baseline / scene depth first: those
-    within BASELINE_BAND of it, or the one nearest when none is."""
+    within BASELINE_BAND of it, or the `need` nearest when none is (a fast camera: even the
+    neighbours are beyond the band)."""
     candidates = []  # (|log(ratio / target)|, index)
     index = ref + step
     while 0 <= index < len(cam_to_world) and abs(index - ref) <= max_offset:
@@ -50,12 +51,12 @@ def _by_baseline(cam_to_world: np.ndarray, ref: int, step: int, scene_depth: flo
             break
         if dist > 0:
             candidates.append((abs(np.log(dist / scene_depth / ratio)), index))
-        if dist / scene_depth > BASELINE_BAND * ratio:
+        if dist / scene_depth > BASELINE_BAND * ratio and len(candidates) >= need:
             break
         index += step
     candidates.sort()
     inside = [i for off, i in candidates if off <= np.log(BASELINE_BAND)]
-    return inside or [i for _, i in candidates[:1]]
+    return inside or [i for _, i in candidates[:need]]
 
 
 def select_frames(
@@ -87,10 +88,10 @@ def select_frames(
     policy="baseline" (scale-free; needs `scene_depth`, e.g. `jaxmvd.pipeline.views.scene_depth`):
     on each side the frames whose camera-centre distance to the keyframe over the scene depth is
     nearest (in log) to `ratio`, num_views // 2 per side (the rest from the other side where one
-    runs short), only those within a factor BASELINE_BAND of it (or the one nearest, where none
-    is), none rotated more than `max_rotation` from the keyframe or farther than `max_offset`
-    frames. A 30 Hz recording then gets views tens of frames away, a fast camera only its
-    neighbours. Ascending order; fewer than num_views where no more frames fit.
+    runs short), only those within a factor BASELINE_BAND of it (or the num_views // 2 nearest,
+    where none is), none rotated more than `max_rotation` from the keyframe or farther than
+    `max_offset` frames. A 30 Hz recording then gets views tens of frames away, a fast camera
+    its nearest neighbours. Ascending order; fewer than num_views where no more frames fit.
     """
     cam_to_world = np.asarray(cam_to_world, dtype=np.float64)
     n = len(cam_to_world)
@@ -127,8 +128,8 @@ def select_frames(
         if scene_depth is None or not np.isfinite(scene_depth) or scene_depth <= 0:
             raise ValueError(f"the baseline policy needs a scene depth > 0, got {scene_depth!r}")
         per_side = num_views // 2
-        sides = [_by_baseline(cam_to_world, ref, step, scene_depth, ratio, max_rotation, max_offset)
-                 for step in (-1, 1)]
+        sides = [_by_baseline(cam_to_world, ref, step, scene_depth, ratio, max_rotation, max_offset,
+                              max(per_side, 1)) for step in (-1, 1)]
         past, future = sides
         n_past = min(len(past), per_side)
         n_future = min(len(future), num_views - n_past)

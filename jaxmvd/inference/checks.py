@@ -38,7 +38,7 @@ POOR_FIT = {"geometric": 0.05, "epipolar": 2.0}  # median error of poses that do
 # The largest baseline of a keyframe's views over its scene depth below this: too little parallax
 # for a useful triangulation. 30 Hz offsets -2..2 at 3.4 m give 0.003-0.009 (triangulation RMSE
 # 4.3x that of views 10-20 frames away); the HoloLens sample's -2..2 give about 0.06.
-MIN_BASELINE_RATIO = 0.02
+MIN_BASELINE_RATIO = 0.01  # the lower end of the baseline policy's band (BASELINE_RATIO / BASELINE_BAND)
 ZERO_BASELINE = 1e-6  # baseline / scene depth: the same camera centre, up to the poses' text round-off
 DEPTH_FACTORS = (10.0, 0.1)  # depth-scale hypotheses: cm read as mm, mm read as 0.1 mm
 
