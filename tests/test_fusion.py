@@ -1,0 +1,125 @@
+"""TSDF fusion in JAX: the same volume and mesh as Open3D's UniformTSDFVolume (skipped without
+it), sigma weighting, scale, the memory bound, and the mesh metrics."""
+
+import numpy as np
+import pytest
+
+from jaxmvd.data import SyntheticSequence
+from jaxmvd.fusion import VolumeSpec, extract_mesh, fuse, mesh_metrics, pixel_weights, volume_spec
+
+
+@pytest.fixture(scope="module")
+def frames():
+    syn = SyntheticSequence(num_frames=6, size=(48, 64), seed=3)
+    frames = [syn[i] for i in range(6)]
+    return (np.stack([f.depth for f in frames]), syn.K, np.stack([f.cam_to_world for f in frames]),
+            np.stack([f.image for f in frames]))
+
+
+def _cube(poses, length=4.0, res=48, trunc=0.25):
+    origin = poses[0][:3, 3] + 2.0 * poses[0][:3, 2] - length / 2  # a cube 2 m in front of the first camera
+    return VolumeSpec(tuple(float(x) for x in origin), length / res, (res, res, res), trunc)
+
+
+def test_the_tsdf_and_mesh_equal_open3d_uniform_tsdf_volume(frames):
+    o3d = pytest.importorskip("open3d")
+    depths, K, poses, images = frames
+    spec = _cube(poses)
+    volume, _ = fuse(depths, K, poses, pixel_weights(depths, mode="uniform"), images, spec)
+    res, length = spec.shape[0], spec.shape[0] * spec.voxel
+    ref = o3d.pipelines.integration.UniformTSDFVolume(
+        length=length, resolution=res, sdf_trunc=spec.trunc,
+        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
+        origin=np.asarray(spec.origin, np.float64).reshape(3, 1))
+    height, width = depths.shape[1:]
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    for depth, image, pose in zip(depths, images, poses):
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(image)), o3d.geometry.Image(depth.astype(np.float32)),
+            depth_scale=1.0, depth_trunc=1e6, convert_rgb_to_intensity=False)
+        ref.integrate(rgbd, intrinsic, np.linalg.inv(pose))
+    tsdf_weight = np.asarray(ref.extract_volume_tsdf()).reshape(res, res, res, 2)
+    np.testing.assert_array_equal(volume["weight"], tsdf_weight[..., 1])
+    seen = volume["weight"] > 0
+    assert 0.05 < seen.mean() < 0.95
+    np.testing.assert_allclose(volume["tsdf"][seen], tsdf_weight[..., 0][seen], atol=1e-4)
+    colour = np.asarray(ref.extract_volume_color()).reshape(res, res, res, 3)
+    np.testing.assert_allclose(volume["colour"][seen], colour[seen], atol=1e-3)
+    vertices, faces, _ = extract_mesh(volume, spec)
+    mesh = ref.extract_triangle_mesh()
+    theirs = np.asarray(mesh.vertices)
+    assert len(faces) == len(mesh.triangles) and len(vertices) == len(theirs) > 500
+    from scipy.spatial import cKDTree
+
+    assert cKDTree(theirs).query(vertices)[0].max() < 1e-4  # the same vertices
+    metrics = mesh_metrics((vertices, faces), (theirs, np.asarray(mesh.triangles)), count=20_000)
+    assert metrics["f_score"] > 99.9 and metrics["chamfer"] < 0.2 * spec.voxel  # (the sampling's spacing)
+
+
+def _plane_views(z=2.0, size=(48, 64), n=4):
+    """Depth maps of the plane z = `z` (world) seen from n cameras along x, looking along +z."""
+    h, w = size
+    K = np.array([[60.0, 0, (w - 1) / 2], [0, 60.0, (h - 1) / 2], [0, 0, 1]])
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.linspace(-0.2, 0.2, n)
+    return np.full((n, h, w), z, np.float32), K, poses
+
+
+def _mesh_z(depths, K, poses, weights, spec):
+    volume, _ = fuse(depths, K, poses, weights, spec=spec)
+    vertices, _, _ = extract_mesh(volume, spec)
+    return float(np.median(vertices[:, 2]))
+
+
+def test_sigma_weights_follow_the_sure_depth_and_uniform_weights_average():
+    depths, K, poses = _plane_views()
+    wrong = depths.copy()
+    wrong[1::2] += 0.1  # every other view 10 cm too far, and unsure of it
+    sigma = np.where(wrong > 2.05, 0.5, 0.01).astype(np.float32)
+    spec = volume_spec(wrong, K, poses, voxel=0.02, trunc=0.2)
+    uniform = _mesh_z(wrong, K, poses, pixel_weights(wrong, sigma, "uniform"), spec)
+    weighted = _mesh_z(wrong, K, poses, pixel_weights(wrong, sigma, "sigma"), spec)
+    cut = _mesh_z(wrong, K, poses, pixel_weights(wrong, sigma, "uniform", max_sigma=0.1), spec)
+    assert abs(uniform - 2.05) < 0.01
+    assert abs(weighted - 2.0) < 0.005 and abs(cut - 2.0) < 0.005
+    unknown = pixel_weights(wrong, sigma, "sigma", unknown=np.array([True, False, False, False]))
+    assert not unknown[0].any() and unknown[1:].all()
+
+
+def test_the_default_volume_scales_with_the_world(frames):
+    depths, K, poses, images = frames
+    weights = pixel_weights(depths, mode="uniform")
+    meshes = []
+    for s in (1.0, 0.2):
+        scaled = poses.copy()
+        scaled[:, :3, 3] *= s
+        volume, spec = fuse(depths * s, K, scaled, weights, images)
+        meshes.append((extract_mesh(volume, spec)[0], spec))
+    (a, spec_a), (b, spec_b) = meshes
+    assert spec_a.shape == spec_b.shape and spec_b.voxel == pytest.approx(0.2 * spec_a.voxel, rel=1e-6)
+    # The same surface, s times: float32 round-off moves a vertex or two across a cube's corner.
+    from scipy.spatial import cKDTree
+
+    assert len(a) > 1000 and abs(len(a) - len(b)) <= 1e-3 * len(a)
+    gaps = cKDTree(0.2 * a).query(b)[0]
+    assert np.median(gaps) < 1e-4 * spec_b.voxel and np.quantile(gaps, 0.999) < 0.01 * spec_b.voxel
+
+
+def test_a_volume_too_large_for_memory_says_what_voxel_would_fit(frames):
+    depths, K, poses, _ = frames
+    with pytest.raises(ValueError, match=r"needs .* GiB, more than the 0\.0 GiB allowed: use --voxel"):
+        volume_spec(depths, K, poses, voxel=0.005, max_bytes=2**20)
+    fits = volume_spec(depths, K, poses, max_bytes=2**30)
+    assert fits.num_voxels > 0
+    with pytest.raises(ValueError, match="no keyframe has a valid depth"):
+        volume_spec(np.zeros_like(depths), K, poses)
+
+
+def test_mesh_metrics_of_a_mesh_against_itself_and_a_shifted_copy():
+    depths, K, poses = _plane_views()
+    volume, spec = fuse(depths, K, poses, pixel_weights(depths, mode="uniform"), voxel=0.02)
+    vertices, faces, _ = extract_mesh(volume, spec)
+    same = mesh_metrics((vertices, faces), (vertices, faces), count=20_000)
+    assert same["f_score"] > 99 and same["chamfer"] < 0.01
+    far = mesh_metrics((vertices + [0, 0, 0.1], faces), (vertices, faces), count=20_000)
+    assert far["precision"] < 1 and far["recall"] < 1 and far["accuracy"] == pytest.approx(0.1, abs=0.01)
