@@ -1,8 +1,9 @@
-"""The `jaxmvd` command: predict, evaluate, train, convert, check, synth, prepare.
+"""The `jaxmvd` command: predict, fuse, evaluate, train, convert, check, synth, prepare.
 
     jaxmvd check SEQUENCE                                  # poses, intrinsics, depth scale
     jaxmvd predict SEQUENCE --checkpoint runs/default --out out/   # depth, uncertainty, PLY
     jaxmvd predict SEQUENCE --checkpoint runs/s0 --checkpoint runs/s1 --out out/  # an ensemble
+    jaxmvd fuse SEQUENCE --checkpoint runs/default --out out/      # predict, then a sigma-weighted mesh
     jaxmvd evaluate --checkpoint runs/default SEQUENCE     # = python experiments/evaluate.py
     jaxmvd train --config smoke --workdir runs/smoke       # = python experiments/train.py
     jaxmvd convert --raft raft-things.pth --out weights/raft      # PyTorch -> orbax
@@ -17,6 +18,7 @@ text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs,
 from __future__ import annotations
 
 import argparse
+import json
 import runpy
 import sys
 import warnings
@@ -76,6 +78,18 @@ def _open(args):
     return open_named(args.sequence, args.format, intrinsics=intrinsics,
                       pose_convention=args.pose_convention, depth_scale=args.depth_scale,
                       depth_intrinsics=args.depth_intrinsics, strict=args.strict)
+
+
+def _add_mesh_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("the fused mesh (OUT/mesh.ply)")
+    g.add_argument("--mesh", action="store_true",
+                   help="fuse the keyframes' depth into a TSDF and write its mesh (as `jaxmvd fuse`)")
+    g.add_argument("--voxel", type=_positive_metres,
+                   help="voxel size (pose units; default 1 %% of the median depth)")
+    g.add_argument("--trunc", type=_positive_metres, help="truncation distance (default 4 voxels)")
+    g.add_argument("--weights", default="sigma", choices=("sigma", "uniform"),
+                   help="per-pixel fusion weights: 1/sigma^2 (capped) or uniform; pixels above "
+                        "--max-sigma are left out either way")
 
 
 def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], float | None]:
@@ -180,6 +194,12 @@ def cmd_predict(args) -> int:
         print(f"interrupted: {done} finished keyframe(s) kept in {args.out}; the same command continues",
               file=sys.stderr)
         return 130
+    if args.mesh:
+        from jaxmvd.inference.fusion import fuse_predictions
+
+        summary["mesh"] = fuse_predictions(seq, args.out, summary["frames"], size, weights=args.weights,
+                                           max_sigma=args.max_sigma, voxel=args.voxel, trunc=args.trunc)
+        (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     t = summary["timings"]
     stages = ", ".join(f"{s} {v['median_s'] * 1e3:.0f} ms" for s, v in t.items() if s != "compile_s")
     compiled = "" if t["compile_s"] is None else f"; compile {t['compile_s']:.1f} s"
@@ -337,7 +357,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-check", action="store_true", help="skip the checks")
     p.add_argument("--no-panels", action="store_true", help="no per-keyframe figure (faster)")
     p.add_argument("--no-progress", action="store_true")
+    _add_mesh_arguments(p)
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("fuse", help="predict, then fuse the depth maps into a mesh (= predict --mesh)",
+                       description="Everything `predict` writes, then OUT/mesh.ply: the keyframes' depth "
+                                   "maps integrated into a TSDF volume (sigma-weighted by default) and "
+                                   "meshed by marching cubes. Takes predict's arguments.",
+                       add_help=False)
+    p.set_defaults(func=None)
 
     p = sub.add_parser("convert", help="official PyTorch RAFT / reference DRN checkpoints -> orbax",
                        description="--raft PTH: princeton-vl, torchvision or the reference's raft.ckpt. "
@@ -399,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
+    if argv and argv[0] == "fuse":  # predict with the mesh on
+        argv = ["predict", "--mesh", *argv[1:]]
     if argv and argv[0] in ("train", "evaluate"):
         module = {"train": "experiments.train", "evaluate": "experiments.evaluate"}[argv[0]]
         return _forward(module, argv[1:], f"jaxmvd {argv[0]}")

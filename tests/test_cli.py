@@ -279,7 +279,7 @@ def test_console_script_help_on_every_subcommand(capsys):
                              text=True, check=True).stdout
         assert "usage" in out.lower() and len(out) > 200, sub
     # ... and every subcommand of its own has its help.
-    for sub in ("predict", "check", "convert", "prepare", "synth"):
+    for sub in ("predict", "fuse", "check", "convert", "prepare", "synth"):
         with pytest.raises(SystemExit) as exit_code:
             main([sub, "--help"])
         assert exit_code.value.code == 0

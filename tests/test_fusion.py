@@ -123,3 +123,27 @@ def test_mesh_metrics_of_a_mesh_against_itself_and_a_shifted_copy():
     assert same["f_score"] > 99 and same["chamfer"] < 0.01
     far = mesh_metrics((vertices + [0, 0, 0.1], faces), (vertices, faces), count=20_000)
     assert far["precision"] < 1 and far["recall"] < 1 and far["accuracy"] == pytest.approx(0.1, abs=0.01)
+
+
+def test_fuse_predicts_then_writes_a_coloured_mesh_where_the_depth_is(smoke_run, tmp_path, capsys):
+    import json
+
+    from jaxmvd.cli import main
+    from jaxmvd.fusion.mesh import read_mesh
+
+    workdir, _ = smoke_run
+    out = tmp_path / "out"
+    assert main(["fuse", "embedded", "--checkpoint", str(workdir), "--out", str(out), "--keyframes",
+                 "150,160,170", "--no-progress", "--no-panels", "--no-check"]) == 0
+    assert "mesh: " in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    mesh = summary["mesh"]
+    vertices, faces = read_mesh(out / "mesh.ply")
+    assert mesh["faces"] == len(faces) > 100 and mesh["weights"] == "sigma" and mesh["keyframes"] == 3
+    # The surface lies among the predicted points (the same keyframes' back-projected depth).
+    from plyfile import PlyData
+    from scipy.spatial import cKDTree
+
+    cloud = PlyData.read(str(out / "points.ply"))["vertex"]
+    points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=-1)
+    assert np.median(cKDTree(points).query(vertices)[0]) < 2 * mesh["voxel"]
