@@ -69,12 +69,19 @@ def main() -> None:
     parser.add_argument("--keep-triangulation", type=float, metavar="TAU",
                         help="keep the triangulated depth where its own relative error residual / "
                         "(sqrt_hessian * depth) is at most TAU (default: the checkpoint's; 0: off)")
+    parser.add_argument("--mesh", action="store_true",
+                        help="also fuse every row's depth into a mesh and score it against the GT depth's "
+                             "mesh (accuracy, completeness, Chamfer, precision, recall, F-score at 5 cm)")
+    parser.add_argument("--voxel", type=float, help="--mesh voxel size (default 1 %% of the median GT depth)")
+    parser.add_argument("--max-sigma", type=float,
+                        help="--mesh: the refined_cut row's cut in metres (default sigma <= 0.1 x depth)")
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
 
     from jaxmvd.data.catalog import catalogued, open_named
     from jaxmvd.data.sample import check_working_size
+    from jaxmvd.evaluation.meshes import format_mesh_table, mesh_table
     from jaxmvd.evaluation.refined import format_tables, json_summary, pool_results, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
     from jaxmvd.inference.load import EnsembleMismatch, load_members
@@ -153,6 +160,8 @@ def main() -> None:
                                 calibration=calibration, opened=(seq, default_offsets),
                                 sigma_scale=sigma_scale, scene_depth=depth)
             summary = summarize(res)
+            if args.mesh:
+                summary["mesh"] = mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma)
         except (IndexError, ValueError) as err:
             if args.split is None or args.strict:
                 parser.exit(2, f"error: {name}: {err}\n")
@@ -171,6 +180,8 @@ def main() -> None:
              else f"offsets {args.offsets or 'per sequence'}")
     print(f"flow {flow}, policy {args.policy or 'per sequence (catalogue: fixed; else baseline)'}, {views}")
     print(format_tables(summaries, tuple(args.size), baseline))
+    if args.mesh:
+        print(format_mesh_table(summaries))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(json_summary(summaries), indent=2) + "\n")

@@ -16,16 +16,24 @@ import numpy as np
 from jaxmvd.fusion.tsdf import VolumeSpec
 
 F_SCORE_THRESHOLD = 0.05  # metres (the protocol's 5 cm)
+# A voxel is meshed where its weight is that of at least one typical observation: one pixel for
+# uniform weights (any observation: Open3D's rule), one pixel of the median sigma for sigma
+# weights (`pixel_weights` scales them so). Without it a lone unsure pixel still draws a
+# surface where nothing else looked, and sigma weighting could only re-weight overlaps.
+MIN_MESH_WEIGHT = 1.0
 MESH_SAMPLES = 200_000
 
 
-def extract_mesh(volume: dict, spec: VolumeSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def extract_mesh(volume: dict, spec: VolumeSpec, min_weight: float = MIN_MESH_WEIGHT
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(vertices [V, 3] world, faces [F, 3] int32, colours [V, 3] uint8) of the TSDF's zero level
-    set, only between voxels that were observed (weight > 0); empty arrays when there is none."""
+    set, only between voxels observed with a weight of at least `min_weight` (and > 0); empty
+    arrays when there is none."""
     from skimage.measure import marching_cubes
 
     tsdf = np.asarray(volume["tsdf"], np.float32)
-    seen = np.asarray(volume["weight"]) > 0
+    weight = np.asarray(volume["weight"])
+    seen = (weight > 0) & (weight >= min_weight)
     empty = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8))
     if min(tsdf.shape) < 2 or not seen.any() or tsdf[seen].min() > 0 or tsdf[seen].max() < 0:
         return empty

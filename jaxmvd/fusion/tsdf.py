@@ -172,7 +172,8 @@ def pixel_weights(depths, sigmas=None, mode: str = "sigma", max_sigma: float | N
         if mode == "sigma":
             floor = SIGMA_FLOOR * np.where(valid, depths, 1.0)
             w = 1.0 / np.square(np.maximum(np.where(valid, sigmas, 1.0), floor))
-            w /= np.median(w[valid]) if valid.any() else 1.0  # weights near 1: float32 sums stay exact
+            # In units of a median-sigma pixel (1), the unit `extract_mesh`'s min_weight counts in.
+            w /= np.median(w[valid]) if valid.any() else 1.0
         if max_sigma is not None:
             valid &= sigmas <= max_sigma
     if unknown is not None:
