@@ -87,6 +87,9 @@ def _add_mesh_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--voxel", type=_positive_metres,
                    help="voxel size (pose units; default 1 %% of the median depth)")
     g.add_argument("--trunc", type=_positive_metres, help="truncation distance (default 4 voxels)")
+    g.add_argument("--rerun", type=Path, metavar="FILE.rrd",
+                   help="also write a Rerun recording: cameras, images, depth, sigma, the points and mesh "
+                        "(needs rerun-sdk: the viewer extra)")
     g.add_argument("--weights", default="sigma", choices=("sigma", "uniform"),
                    help="per-pixel fusion weights: 1/sigma^2 (capped) or uniform; pixels above "
                         "--max-sigma are left out either way")
@@ -149,6 +152,11 @@ def cmd_predict(args) -> int:
     from jaxmvd.pipeline import RaftFlow
 
     _check_out(args.out)
+    if args.rerun is not None:
+        import importlib.util
+
+        if importlib.util.find_spec("rerun") is None:
+            raise SystemExit("error: --rerun needs rerun-sdk: pip install 'jaxmvd[viewer]' (or rerun-sdk)")
     seq, default_offsets = _open(args)
     print(f"{seq}: {len(seq)} frames")
     # Input that is easy to check fails before any loading: --keyframes, --size, the views.
@@ -200,6 +208,11 @@ def cmd_predict(args) -> int:
         summary["mesh"] = fuse_predictions(seq, args.out, summary["frames"], size, weights=args.weights,
                                            max_sigma=args.max_sigma, voxel=args.voxel, trunc=args.trunc)
         (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.rerun is not None:
+        from jaxmvd.inference.viewer import write_recording
+
+        print(f"Rerun recording {write_recording(args.rerun, seq, args.out, summary['frames'], size)} "
+              f"(open it with `rerun {args.rerun}`)")
     t = summary["timings"]
     stages = ", ".join(f"{s} {v['median_s'] * 1e3:.0f} ms" for s, v in t.items() if s != "compile_s")
     compiled = "" if t["compile_s"] is None else f"; compile {t['compile_s']:.1f} s"

@@ -147,3 +147,25 @@ def test_fuse_predicts_then_writes_a_coloured_mesh_where_the_depth_is(smoke_run,
     cloud = PlyData.read(str(out / "points.ply"))["vertex"]
     points = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=-1)
     assert np.median(cKDTree(points).query(vertices)[0]) < 2 * mesh["voxel"]
+
+
+def test_the_rerun_recording_holds_cameras_images_depth_sigma_points_and_mesh(smoke_run, tmp_path):
+    rr = pytest.importorskip("rerun")
+    if not hasattr(rr, "chunk"):
+        pytest.skip("this rerun-sdk has no RrdReader (rerun.chunk) to read a recording back")
+    from jaxmvd.cli import main
+
+    workdir, _ = smoke_run
+    out, rrd = tmp_path / "out", tmp_path / "scan.rrd"
+    assert main(["fuse", "embedded", "--checkpoint", str(workdir), "--out", str(out), "--keyframes",
+                 "150,160", "--no-progress", "--no-panels", "--no-check", "--rerun", str(rrd)]) == 0
+    store = rr.chunk.RrdReader(str(rrd)).store()
+    paths = set(store.schema().entity_paths())
+    for entity in ("/world/camera", "/world/camera/image", "/world/camera/depth", "/world/camera/sigma",
+                   "/world/points", "/world/mesh"):
+        assert entity in paths, (entity, paths)
+    rows = {}
+    for chunk in store.stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    assert rows["/world/camera/image"] == rows["/world/camera/depth"] == 2  # one per keyframe
+    assert rows["/world/mesh"] == 1 and rows["/world/points"] == 1
