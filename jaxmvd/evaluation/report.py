@@ -145,3 +145,47 @@ def keyframe_panel(path: Path, image, normals, tri_depth, depth, sigma, gt_depth
     _draw_row(fig, axes[0], panels)
     fig.suptitle(title, fontsize=10)
     return _save(fig, path)
+
+
+def mesh_figure(path: Path, vertices, faces, colours, cam_to_world, K, size, scale: int = 2) -> Path:
+    """A picture of a mesh seen from a camera (cam_to_world [4, 4], K [3, 3] for `size` (H, W)),
+    `scale` times that size: points sampled on its faces (by area, several per pixel) splatted
+    through a z-buffer, left in the faces' fused colours, right shaded by the angle of their
+    normals to the view."""
+    import matplotlib.pyplot as plt
+
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces)
+    height, width = size[0] * scale, size[1] * scale
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    rng = np.random.default_rng(0)
+    count = 8 * height * width
+    pick = rng.choice(len(faces), size=count, p=area / area.sum()) if area.sum() > 0 else np.zeros(0, int)
+    r1, r2 = np.sqrt(rng.random(len(pick))), rng.random(len(pick))
+    points = ((1 - r1)[:, None] * tri[pick, 0] + (r1 * (1 - r2))[:, None] * tri[pick, 1]
+              + (r1 * r2)[:, None] * tri[pick, 2])
+    face_rgb = np.asarray(colours, np.float64)[faces].mean(axis=1) / 255.0
+    world_to_cam = np.linalg.inv(cam_to_world)
+    cam = points @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    normal = (cross[pick] / np.maximum(area[pick, None], 1e-12)) @ world_to_cam[:3, :3].T
+    z = cam[:, 2]
+    safe = np.where(z > 1e-6, z, 1.0)  # guard: points behind the camera are dropped below
+    u = np.floor((cam[:, 0] / safe * K[0, 0] + K[0, 2]) * scale).astype(np.int64)
+    v = np.floor((cam[:, 1] / safe * K[1, 1] + K[1, 2]) * scale).astype(np.int64)
+    ok = (z > 1e-6) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    pixel, depth = (v * width + u)[ok], z[ok]
+    order = np.lexsort((depth, pixel))  # by pixel, nearest first
+    first = order[np.r_[True, np.diff(pixel[order]) != 0]] if len(order) else order
+    rgb = np.ones((height * width, 3))
+    rgb[pixel[first]] = face_rgb[pick[ok][first]]
+    ray = cam[ok][first] / np.linalg.norm(cam[ok][first], axis=1, keepdims=True)
+    grey = np.ones(height * width)
+    grey[pixel[first]] = 0.15 + 0.85 * np.abs(np.sum(ray * normal[ok][first], axis=1))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 12 * size[0] / size[1] / 2 + 0.5))
+    axes[0].imshow(rgb.reshape(height, width, 3))
+    axes[1].imshow(grey.reshape(height, width), cmap="gray", vmin=0, vmax=1)
+    for ax, title in zip(axes, ("fused colour", "shaded")):
+        ax.set_title(f"mesh ({len(faces)} faces), {title}")
+        ax.axis("off")
+    return _save(fig, path)

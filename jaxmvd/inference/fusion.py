@@ -1,6 +1,7 @@
 """A predict folder's depth maps fused into a mesh (`jaxmvd predict --mesh`, `jaxmvd fuse`).
 
     OUT/mesh.ply      the fused TSDF's surface (binary PLY, vertex colours, triangles)
+    OUT/mesh.png      a picture of it from behind the first keyframe
     OUT/summary.json  gains "mesh": voxel, truncation, weights, volume, vertices, faces, seconds
 """
 
@@ -46,6 +47,13 @@ def fuse_predictions(seq, out_dir: Path, frames: list[str], size, *, weights: st
     vertices, faces, colours = extract_mesh(volume, spec)
     mesh_s = time.perf_counter() - t
     path = write_mesh(out_dir / "mesh.ply", vertices, faces, colours)
+    if len(faces):
+        from jaxmvd.evaluation.report import mesh_figure
+
+        # Seen from behind the first keyframe, pulled back by a third of the median depth.
+        view = np.array(poses[0], np.float64)
+        view[:3, 3] -= view[:3, 2] * (np.median(depths[depths > 0]) / 3)
+        mesh_figure(out_dir / "mesh.png", vertices, faces, colours, view, Ks[0], size)
     nx, ny, nz = spec.shape
     log(f"mesh: {len(vertices)} vertices, {len(faces)} faces in {path} (voxel {spec.voxel:.3g}, truncation "
         f"{spec.trunc:.3g}, {nx}x{ny}x{nz} voxels, {weights} weights; {integrate_s:.1f} s to integrate "

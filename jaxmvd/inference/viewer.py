@@ -52,8 +52,8 @@ def write_recording(path: Path, seq, out_dir: Path, frames: list[str], size) -> 
         rec.log("world/camera", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]))
         rec.log("world/camera", rr.Pinhole(image_from_camera=K, width=size[1], height=size[0]))
         rec.log("world/camera/image", rr.Image(np.clip(np.round(image), 0, 255).astype(np.uint8)))
-        rec.log("world/camera/depth", rr.DepthImage(np.where(np.isfinite(depth), depth, 0.0).astype(np.float32),
-                                                    meter=1.0))
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
         finite = sigma[np.isfinite(sigma)]
         vmax = float(np.percentile(finite, 98)) if finite.size else 1.0
         rec.log("world/camera/sigma", rr.Image(_colour_map(sigma, vmax)))
