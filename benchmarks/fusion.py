@@ -6,9 +6,9 @@ The main job's held-out keyframes (the embedded sample's frames 150-199, every 5
 their GT depth maps (the cost does not depend on the values), fused at --voxel into the volume
 `jaxmvd.fusion.volume_spec` bounds them with: jaxmvd's jitted scan (compile apart), then
 scikit-image's marching cubes; in the same run Open3D's CPU integration of the same maps
-(ScalableTSDFVolume, the one its tutorials use, and UniformTSDFVolume over a cube of the volume's
-largest side) and its mesh extraction. Medians over --repeats; peak = XLA's planned temporaries
-and arguments of the fusion program, and the process's peak RSS.
+(UniformTSDFVolume, a cube of the volume's largest side: it has no box) and its mesh
+extraction. Medians over --repeats; peak = XLA's planned temporaries and arguments of the fusion
+program, and the process's peak RSS.
 """
 
 from __future__ import annotations
@@ -75,7 +75,8 @@ def main() -> None:
     print(f"{n} keyframes at {size[0]}x{size[1]}, voxel {args.voxel} m: {nx}x{ny}x{nz} = "
           f"{spec.num_voxels / 1e6:.1f} M voxels; {len(faces)} faces")
     print(f"jaxmvd: integration {1e3 * integrate_s / n:.1f} ms per keyframe ({integrate_s:.2f} s for {n}; "
-          f"compile {compile_s:.1f} s), meshing {mesh_s:.2f} s, planned XLA memory {planned / 2**20:.0f} MiB")
+          f"compile {compile_s:.1f} s), meshing {mesh_s:.2f} s, planned XLA memory {planned / 2**20:.0f} "
+          f"MiB, peak RSS so far {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10:.0f} MiB")
 
     try:
         import open3d as o3d
@@ -89,10 +90,9 @@ def main() -> None:
         depth_scale=1.0, depth_trunc=1e6, convert_rgb_to_intensity=False)
         for image, depth in zip(images, depths)]
     side = max(nx, ny, nz)
+    # (Open3D 0.20's ScalableTSDFVolume integrated these float depth maps into an empty mesh here,
+    # so only the dense volume is compared.)
     volumes = {
-        "ScalableTSDFVolume": lambda: o3d.pipelines.integration.ScalableTSDFVolume(
-            voxel_length=args.voxel, sdf_trunc=spec.trunc,
-            color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8),
         f"UniformTSDFVolume ({side}^3)": lambda: o3d.pipelines.integration.UniformTSDFVolume(
             length=side * args.voxel, resolution=side, sdf_trunc=spec.trunc,
             color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8,
