@@ -169,3 +169,21 @@ def test_the_rerun_recording_holds_cameras_images_depth_sigma_points_and_mesh(sm
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     assert rows["/world/camera/image"] == rows["/world/camera/depth"] == 2  # one per keyframe
     assert rows["/world/mesh"] == 1 and rows["/world/points"] == 1
+
+
+def test_evaluate_mesh_scores_each_row_against_the_gt_mesh_in_the_json(tmp_path, capsys):
+    import json
+
+    from jaxmvd.cli import main
+
+    folder = SyntheticSequence(num_frames=12, size=(64, 96), seed=4, step=0.08).write_dvmvs(tmp_path / "seq")
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", str(folder), "--offsets", "-2", "-1", "1", "2", "--size", "64", "96",
+                 "--keyframes", "4", "--mesh", "--json", str(out), "--out", str(tmp_path / "figs")]) == 0
+    assert "| triangulated |" in capsys.readouterr().out
+    entry = json.loads(out.read_text())["seq"]
+    assert set(entry["mesh"]) == {"triangulated", "baseline"}  # no checkpoint: no refined rows
+    for row in entry["mesh"].values():
+        assert set(row) == {"accuracy", "completeness", "chamfer", "precision", "recall", "f_score"}
+        assert 0 < row["f_score"] <= 100 and row["chamfer"] < 0.5
+    assert entry["mesh_reference"]["faces"] > 0

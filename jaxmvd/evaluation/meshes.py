@@ -26,9 +26,9 @@ def keyframe_cameras(seq, keyframes, size) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | None = None,
-               count: int = 200_000) -> dict:
-    """{row: metrics} of one sequence's `KeyframeResults` (refined rows only where it has a
-    refinement), plus "reference": the GT mesh's voxel, truncation and size."""
+               count: int = 200_000) -> tuple[dict, dict]:
+    """({row: metrics}, reference) of one sequence's `KeyframeResults` (refined rows only where
+    it has a refinement); reference: the GT mesh's voxel, truncation, volume, faces and the cut."""
     Ks, poses = keyframe_cameras(seq, res.keyframes, size)
     colours = np.asarray(res.image, np.float32) * 255.0
     gt = np.asarray(res.gt_depth, np.float32)
@@ -52,9 +52,9 @@ def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | No
         mesh = extract_mesh(fuse(np.asarray(depth, np.float32), Ks, poses, w, colours, spec)[0], spec)
         out[row] = mesh_metrics(mesh[:2], ref[:2], count=count)
     cut = f"sigma <= {max_sigma:g}" if max_sigma is not None else f"sigma <= {MESH_RELATIVE_CUT:g} x depth"
-    out["reference"] = {"voxel": spec.voxel, "trunc": spec.trunc, "shape": list(spec.shape),
-                        "faces": int(len(ref[1])), "cut": cut}
-    return out
+    reference = {"voxel": spec.voxel, "trunc": spec.trunc, "shape": list(spec.shape),
+                 "faces": int(len(ref[1])), "cut": cut}
+    return out, reference
 
 
 def format_mesh_table(summaries: dict) -> str:
