@@ -63,9 +63,9 @@ def extract_mesh(volume: dict, spec: VolumeSpec, min_weight: float = MIN_MESH_WE
 def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray,
                colours: np.ndarray | None = None) -> Path:
     """A binary PLY triangle mesh (vertex colours when given)."""
-    from plyfile import PlyData, PlyElement
+    import os
 
-    from jaxmvd.inference.outputs import _atomic
+    from plyfile import PlyData, PlyElement
 
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
     if colours is not None:
@@ -80,7 +80,12 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray,
     face["vertex_indices"] = faces
     data = PlyData([PlyElement.describe(vertex, "vertex"), PlyElement.describe(face, "face")], text=False,
                    byte_order="<")
-    return _atomic(Path(path), lambda tmp: data.write(str(tmp)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    data.write(str(tmp))
+    os.replace(tmp, path)  # a killed run never leaves half a mesh
+    return path
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
