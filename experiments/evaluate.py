@@ -58,7 +58,8 @@ def main() -> None:
                         "fx,fy,cx,cy at the full image size (default: the layout's or catalogue's)")
     parser.add_argument("--depth-intrinsics", help="the depth maps' K: a file, fx,fy,cx,cy, or "
                         "'scaled' (depth registered to colour at another size)")
-    parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
+    parser.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
+                        help="working size (default 240 320; a --size larger than the images is refused)")
     parser.add_argument("--strict", action="store_true",
                         help="frames that lack a file or a finite pose are an error (default: left out)")
     parser.add_argument("--split", help="the arguments are dataset roots: score every scene of this split "
@@ -78,6 +79,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
+    explicit_size, args.size = args.size is not None, tuple(args.size or (240, 320))
 
     from jaxmvd.data.catalog import catalogued, open_named
     from jaxmvd.data.sample import check_working_size
@@ -148,7 +150,8 @@ def main() -> None:
             if not seq.has_depth:
                 raise ValueError(f"{seq.root} has no depth maps: evaluation scores against ground-truth "
                                  "depth (`jaxmvd predict` runs without it)")
-            check_working_size(args.size, seq[0].image.shape[:2], "--size")
+            if explicit_size:  # (the default 240x320 upsamples smaller images, as it always has)
+                check_working_size(args.size, seq[0].image.shape[:2], "--size")
             keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
             depth = scene_depth(seq, tuple(args.size)) if policy == "baseline" else None
             if depth is not None:
