@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxmvd.geometry.host import transform, unproject
+
 # Bytes a voxel costs while integrating: tsdf, weight and colour (5 float32) held, the scan's
 # copy of them, and the projection's per-voxel temporaries (measured by XLA at 64^3: see
 # `integration_bytes`); the default limit keeps a room at 2 cm within a few GiB.
@@ -97,11 +99,8 @@ def _per_frame(K, n: int) -> np.ndarray:
 
 def _backproject(depth, K, cam_to_world, valid, stride: int = 4) -> np.ndarray:
     """World points [M, 3] of every `stride`-th valid pixel (for the bounds)."""
-    v, u = np.nonzero(valid[::stride, ::stride])
-    v, u = v * stride, u * stride
-    z = depth[v, u]
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
-    return cam @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+    points = unproject(depth, K)[::stride, ::stride][valid[::stride, ::stride]]
+    return transform(points, cam_to_world)
 
 
 def empty_volume(spec: VolumeSpec) -> dict:
