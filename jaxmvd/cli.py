@@ -1,9 +1,11 @@
-"""The `jaxmvd` command: predict, fuse, evaluate, train, convert, check, synth, prepare.
+"""The `jaxmvd` command: predict, fuse, adapt, evaluate, train, convert, check, synth, prepare.
 
     jaxmvd check SEQUENCE                                  # poses, intrinsics, depth scale
     jaxmvd predict SEQUENCE --checkpoint runs/default --out out/   # depth, uncertainty, PLY
     jaxmvd predict SEQUENCE --checkpoint runs/s0 --checkpoint runs/s1 --out out/  # an ensemble
     jaxmvd fuse SEQUENCE --checkpoint runs/default --out out/      # predict, then a sigma-weighted mesh
+    jaxmvd adapt SEQUENCE --checkpoint runs/default --workdir runs/mine  # fine-tune on it, no depth
+    jaxmvd predict SEQUENCE --checkpoint runs/default --out out/ --adapt  # adapt, then predict
     jaxmvd evaluate --checkpoint runs/default SEQUENCE     # = python experiments/evaluate.py
     jaxmvd train --config smoke --workdir runs/smoke       # = python experiments/train.py
     jaxmvd convert --raft raft-things.pth --out weights/raft      # PyTorch -> orbax
@@ -170,6 +172,8 @@ def cmd_predict(args) -> int:
         if not _run_check(seq, offsets, args.strict, policy, depth, args.views):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
                           stacklevel=1)
+    if args.adapt is not None:
+        args.checkpoint = [_adapt_for_predict(args, seq, policy, offsets, depth, keyframes)]
     raft = None  # --raft-weights replaces the checkpoints' own RAFT, which is then not loaded
     if args.raft_weights is not None:
         raft = RaftFlow(RAFT(args.raft_variant), load_orbax_variables(args.raft_weights, args.raft_variant),
@@ -223,6 +227,77 @@ def cmd_predict(args) -> int:
         print("vs GT: " + "; ".join(f"{row} abs_rel {m[row]['abs_rel']:.3f} rmse {m[row]['rmse']:.3f} "
                                     f"d<1.25 {m[row]['delta_1.25']:.1f}" for row in m))
     return 0
+
+
+def _adapt_settings(args, steps: int):
+    from jaxmvd.train.adapt import AdaptSettings
+
+    crop = tuple(args.crop) if args.crop and all(args.crop) else None  # 0 0: whole keyframes
+    return AdaptSettings(steps=steps, batch_size=args.batch_size, crop=crop,
+                         learning_rate=args.lr, seed=args.seed, self_label=args.self_label,
+                         photometric=args.photometric, smoothness=args.smoothness, tau=args.tau,
+                         calibrate_every=args.calibrate_every, progress=not args.no_progress,
+                         kill_at_step=args.kill_at_step)
+
+
+def _adapt_for_predict(args, seq, policy, offsets, depth, keyframes) -> Path:
+    """predict --adapt: the one checkpoint adapted into OUT/adapted on predict's own keyframes and
+    views; returns the adapted run's folder."""
+    from jaxmvd.inference.predict import plan_views
+    from jaxmvd.train.adapt import adapt_checkpoint
+
+    if len(args.checkpoint) != 1:
+        raise SystemExit("error: --adapt adapts one checkpoint; give one --checkpoint")
+    planned = plan_views(seq, keyframes, policy, offsets, args.views, depth)
+    workdir = args.out / "adapted"
+    adapt_checkpoint(seq, planned, args.checkpoint[0], workdir, _adapt_settings(args, args.adapt),
+                     size=args.size, flow=args.flow)
+    return workdir
+
+
+def cmd_adapt(args) -> int:
+    from jaxmvd.data.sample import check_working_size
+    from jaxmvd.inference.predict import plan_views
+    from jaxmvd.train.adapt import adapt_checkpoint
+
+    _check_out(args.workdir)
+    seq, default_offsets = _open(args)
+    print(f"{seq}: {len(seq)} frames (images and poses only: no depth file is read)")
+    keyframes = parse_keyframes(args.keyframes or "::5", len(seq))
+    if args.size:
+        check_working_size(args.size, seq[keyframes[0]].image.shape[:2], "--size")
+    policy, offsets, depth = _views(args, seq, default_offsets, tuple(args.size or (240, 320)))
+    planned = plan_views(seq, keyframes, policy, offsets, args.views, depth)
+    summary = adapt_checkpoint(seq, planned, args.checkpoint, args.workdir, _adapt_settings(args, args.steps),
+                               size=args.size, flow=args.flow)
+    t = summary["timings"]
+    print(f"adapted run in {args.workdir} ({summary['keyframes']} keyframes, {summary['steps']} steps, "
+          f"{t['train_s']:.0f} s); use it as --checkpoint {args.workdir}")
+    return 0
+
+
+def _add_adapt_arguments(p: argparse.ArgumentParser, steps: bool) -> None:
+    g = p.add_argument_group("self-supervised adaptation (images and poses only)")
+    if steps:
+        g.add_argument("--steps", type=int, default=300, help="fine-tuning steps (default 300; more continue "
+                                                             "a finished adaptation)")
+    g.add_argument("--batch-size", type=int, default=4)
+    g.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"), default=(128, 160),
+                   help="random keyframe windows per example (default 128 160; 0 0: whole keyframes)")
+    g.add_argument("--lr", type=float, default=1e-4, help="Adam's learning rate (constant)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--self-label", type=float, default=1.0, metavar="W",
+                   help="weight of the triangulation's confident pixels as labels (0: off)")
+    g.add_argument("--photometric", type=float, default=1.0, metavar="W",
+                   help="weight of the views' SSIM + L1 reprojection (0: off)")
+    g.add_argument("--smoothness", type=float, default=1e-3, metavar="W",
+                   help="weight of the edge-aware smoothness (0: off)")
+    g.add_argument("--tau", type=float, help="self-labels: relative error at most this (default: the "
+                                             "checkpoint's triangulation gate, else 0.2)")
+    g.add_argument("--calibrate-every", type=int, default=5, metavar="N",
+                   help="every N-th keyframe is held out to refit sigma's scale on its self-labels "
+                        "(0: keep the checkpoint's scale)")
+    g.add_argument("--kill-at-step", type=int, default=-1, help=argparse.SUPPRESS)  # tests of resumption
 
 
 def cmd_convert(args) -> int:
@@ -371,7 +446,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-panels", action="store_true", help="no per-keyframe figure (faster)")
     p.add_argument("--no-progress", action="store_true")
     _add_mesh_arguments(p)
+    p.add_argument("--adapt", type=int, nargs="?", const=300, metavar="STEPS",
+                   help="first adapt the checkpoint to this sequence without its depth (`jaxmvd adapt`, "
+                        "STEPS default 300) into OUT/adapted, then predict with it")
+    _add_adapt_arguments(p, steps=False)
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("adapt", help="fine-tune a checkpoint on a sequence's own images and poses (no depth)",
+                       description="Self-supervised adaptation of a run's DRN to one posed sequence: the "
+                                   "triangulation's confident pixels as labels, the views' photometric "
+                                   "reprojection and edge-aware smoothness. No depth file is read. Writes a "
+                                   "run folder that --checkpoint accepts; an interrupted run resumes.")
+    _add_sequence_arguments(p)
+    p.add_argument("--checkpoint", type=Path, required=True, help="the run to adapt (a training WORKDIR)")
+    p.add_argument("--workdir", type=Path, required=True, help="the adapted run's folder")
+    p.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default ::5 (as predict)")
+    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
+    p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
+    p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
+                   help="working size (default: the checkpoint's)")
+    p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
+    p.add_argument("--strict", action="store_true",
+                   help="frames that lack a file or a finite pose are an error")
+    p.add_argument("--no-progress", action="store_true")
+    _add_adapt_arguments(p, steps=True)
+    p.set_defaults(func=cmd_adapt)
 
     p = sub.add_parser("fuse", help="predict, then fuse the depth maps into a mesh (= predict --mesh)",
                        description="Everything `predict` writes, then OUT/mesh.ply: the keyframes' depth "

@@ -275,6 +275,13 @@ class Sequence:
         """This sequence in a world scaled by s (`RescaledSequence`)."""
         return RescaledSequence(self, s)
 
+    def images_only(self) -> Sequence:
+        """The same frames without depth maps: no depth file is ever opened (`images_only`)."""
+        seq = Sequence(self.root, self.format, self.names, self.image_paths, self.cam_to_world,
+                       self.intrinsics, None)
+        seq.dropped_frames = self.dropped_frames
+        return seq
+
     @staticmethod
     def _check_size(shape, expected, path):
         shape = tuple(shape)
@@ -319,5 +326,37 @@ class RescaledSequence:
     def rescaled(self, s: float) -> RescaledSequence:
         return RescaledSequence(self.sequence, self.scale * float(s))
 
+    def images_only(self) -> RescaledSequence:
+        return RescaledSequence(images_only(self.sequence), self.scale)
+
     def __repr__(self) -> str:
         return f"RescaledSequence({self.sequence!r}, s={self.scale:g})"
+
+
+class _WithoutDepth:
+    """A sequence-like object whose frames carry no depth (for sequences that make their depth
+    in memory, e.g. `SyntheticSequence`, rather than read it from files)."""
+
+    has_depth = False
+
+    def __init__(self, seq):
+        self.sequence = seq
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def __getattr__(self, name):
+        return getattr(self.sequence, name)
+
+    def __getitem__(self, index: int) -> Frame:
+        frame = self.sequence[index]
+        return Frame(image=frame.image, depth=None, cam_to_world=frame.cam_to_world, K=frame.K,
+                     name=frame.name)
+
+
+def images_only(seq):
+    """`seq` with its images and poses only: what self-supervised adaptation may see. A `Sequence`
+    (or a rescaled one) never opens a depth file; anything else has its frames' depth dropped."""
+    if hasattr(seq, "images_only"):
+        return seq.images_only()
+    return _WithoutDepth(seq)

@@ -222,14 +222,21 @@ def _refine_fn(model, normal_source: str, normal_network):
         image = images[:, 0] / 255.0
         normals = keyframe_normals(normal_source, image, tri.depth, K, gt_depth, normal_network)
         x = drn_inputs({"images": images}, tri, normals)
-        out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
-        out = {"tri_depth": tri.depth, "residual": tri.residual, "sqrt_hessian": tri.sqrt_hessian,
-               "normals": normals, "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
-               "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"],
-               "log_correction": out["log_correction"], "depth_range": depth_range}
-        return inference_outputs(out, post)
+        return refine_inputs(model, variables, x, depth_range, post)
 
     return refine
+
+
+def refine_inputs(model, variables, x: dict, depth_range, post: dict) -> dict:
+    """The DRN (evaluation mode) on `drn_inputs` x of a batch, then `inference_outputs`: the
+    second half of a refiner, for inputs triangulated elsewhere (e.g. cached). Traceable."""
+    out = model.apply(variables, x["image"], x["normals"], x["tri_depth"], x["confidence"])
+    conf = x["confidence"]
+    out = {"tri_depth": x["tri_depth"][..., 0], "residual": conf[..., 0], "sqrt_hessian": conf[..., 1],
+           "normals": x["normals"], "depth": out["depth"][..., 0], "log_scale": out["log_scale"][..., 0],
+           "irm_cost": out["irm_cost"], "irm_converged": out["irm_converged"],
+           "log_correction": out["log_correction"], "depth_range": depth_range}
+    return inference_outputs(out, post)
 
 
 def ensemble_outputs(outs: list[dict], relative: list[bool]) -> dict[str, Any]:
