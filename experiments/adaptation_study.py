@@ -1,0 +1,75 @@
+"""Self-supervised adaptation, leave one source out (docs/results/adaptation.md).
+
+    python experiments/adaptation_study.py --out runs/adaptation --cases hr_same rh_same
+
+Cases (`--cases`, default all): the HoloLens-trained run adapted on RedKitchen frames 400-499
+and scored there (`hr_same`: the transductive use, depth never read) or adapted on RedKitchen
+0-379 (`hr_other`); the RedKitchen-trained run adapted on HoloLens 150-199 (`rh_same`) or
+0-139 (`rh_other`). `--seeds` repeats each case (the runs trained with that seed, the adaptation
+too); `--steps`, `--losses` (e.g. `photometric` alone) make the ablation. The source runs are
+the transfer study's (`--runs`, default runs/transfer_scalefree). Prints a table; JSON in
+OUT/adaptation.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from jaxmvd.studies.adaptation import METRICS, Case, row, run_case, unadapted
+from jaxmvd.train.adapt import AdaptSettings
+
+SOURCES = {"h": "transfer_hololens_seed{seed}", "r": "transfer_7scenes_seed{seed}"}
+CASES = {  # name: (source, adapted on, scored on)
+    "hr_same": ("h", "7scenes_redkitchen:400:500", "7scenes_redkitchen:400:500"),
+    "hr_other": ("h", "7scenes_redkitchen:0:380:4", "7scenes_redkitchen:400:500"),
+    "rh_same": ("r", "hololens_dvmvs:150:200", "hololens_dvmvs:150:200"),
+    "rh_other": ("r", "hololens_dvmvs:0:140:2", "hololens_dvmvs:150:200"),
+}
+LOSSES = ("self_label", "photometric", "smoothness")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/adaptation"))
+    p.add_argument("--runs", type=Path, default=Path("runs/transfer_scalefree"))
+    p.add_argument("--cases", nargs="+", choices=sorted(CASES), default=sorted(CASES))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--steps", type=int, nargs="+", default=[300])
+    p.add_argument("--losses", nargs="+", choices=LOSSES, default=list(LOSSES),
+                   help="the losses on (the others' weights 0)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    off = {k: 0.0 for k in LOSSES if k not in args.losses}
+    tag = "all" if not off else "+".join(args.losses)
+    path = args.out / "adaptation.json"
+    results = json.loads(path.read_text()) if path.is_file() else {}
+    for name in args.cases:
+        key, adapt_on, score_on = CASES[name]
+        for seed in args.seeds:
+            source = str(args.runs / SOURCES[key].format(seed=seed))
+            base = unadapted(source, score_on, args.out, f"{key}{seed}_{score_on.replace(':', '_')}",
+                             not args.no_progress)
+            for steps in args.steps:
+                case = Case(f"{name}_s{seed}_{steps}_{tag}", source, adapt_on, score_on,
+                            AdaptSettings(steps=steps, seed=seed, **off))
+                r = run_case(case, args.out, not args.no_progress)
+                (scored,) = r["scores"].values()
+                (before,) = base.values()
+                results[case.name] = {"case": name, "seed": seed, "steps": steps, "losses": tag,
+                                      "unadapted": row(before), "adapted": row(scored),
+                                      "adapt": {k: r["adapt"][k] for k in ("keyframes", "held_out",
+                                                                          "self_labelled_pct", "calibration",
+                                                                          "timings")}}
+                path.write_text(json.dumps(results, indent=2) + "\n")
+                a, u = results[case.name]["adapted"], results[case.name]["unadapted"]
+                cells = " ".join(f"{m} {a[f'triangulated.{m}']:.3f}/{u[f'refined.{m}']:.3f}/"
+                                 f"{a[f'refined.{m}']:.3f}" for m in METRICS)
+                print(f"{case.name}: tri/unadapted/adapted {cells}; sigma90 {u['sigma.coverage_90']:.1f} -> "
+                      f"{a['sigma.coverage_90']:.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
