@@ -294,9 +294,9 @@ def _add_adapt_arguments(p: argparse.ArgumentParser, steps: bool) -> None:
                    help="weight of the edge-aware smoothness (0: off)")
     g.add_argument("--tau", type=float, help="self-labels: relative error at most this (default: the "
                                              "checkpoint's triangulation gate, else 0.2)")
-    g.add_argument("--calibrate-every", type=int, default=5, metavar="N",
-                   help="every N-th keyframe is held out to refit sigma's scale on its self-labels "
-                        "(0: keep the checkpoint's scale)")
+    g.add_argument("--calibrate-every", type=int, default=0, metavar="N",
+                   help="hold every N-th keyframe out to refit sigma's scale on its self-labels (default "
+                        "0: keep the checkpoint's scale; the refit is overconfident, see the docs)")
     g.add_argument("--kill-at-step", type=int, default=-1, help=argparse.SUPPRESS)  # tests of resumption
 
 

@@ -70,7 +70,7 @@ def warp_views(depth, views, K, rel_poses, corner):
     points = backproject(depth, crop_intrinsics(K, corner))  # [H, W, 3]
 
     def one(view, pose):
-        uv, in_front = project(transform_points(pose, points), K)
+        uv, in_front = project(transform_points(pose[None, None], points), K)
         warped, inside = sample_bilinear(view, uv)
         return warped, inside & in_front
 

@@ -6,16 +6,18 @@ the sequence's own keyframes (the views `predict` would use) with three losses, 
 `AdaptSettings` (0: off):
 
 - self-labels: the triangulated depth where its own first-order relative error is at most tau
-  (the triangulation gate's test), through the run's own Laplace loss (every IRM step);
+  (the triangulation gate's test): the L1 of the run's error (relative or absolute) at every
+  IRM step, weighted as the run's loss weighs them; sigma is not trained on them;
 - photometric: the views warped into the keyframe by the refined depth and the known poses,
   SSIM + L1, the per-pixel minimum over views with Monodepth2's auto-mask
-  (`jaxmvd.losses.reprojection_loss`), every IRM step weighted as the Laplace loss weighs them;
+  (`jaxmvd.losses.reprojection_loss`), every IRM step weighted alike;
 - smoothness: edge-aware smoothness of mean-normalised inverse depth.
 
+BatchNorm keeps the source's statistics (batches of crops of one room re-estimated them badly).
 The sequence is opened without its depth maps (`jaxmvd.data.sequence.images_only`): no depth
-file is read. Sigma's post-hoc scale is refitted without ground truth on keyframes held out
-from the fine-tuning (every `calibrate_every`-th): the NLL-optimal scale of the refined depth,
-the triangulation gate off, against the self-labels there.
+file is read. Sigma keeps the source's post-hoc scale by default: labels that share the
+triangulation's errors cannot tell how wrong a depth is (a refit on held-out keyframes'
+self-labels, `calibrate_every`, made it overconfident; docs/results/adaptation.md).
 
 The result is a normal run folder (WORKDIR/checkpoints with the source's meta plus an "adapted"
 entry, metrics.jsonl, TensorBoard, loss_adapt.png, adapt.json) that `predict`, `evaluate` and
@@ -65,7 +67,16 @@ class AdaptSettings:
     photometric: float = 1.0  # weight of the photometric reprojection loss
     smoothness: float = 1e-3  # weight of the edge-aware smoothness
     tau: float | None = None  # the self-labels' relative-error test; None: the checkpoint's gate
-    calibrate_every: int = 5  # every n-th keyframe is held out to refit sigma's scale; 0: keep the source's
+    # The self-labels train the depth alone (L1 of the run's error) unless this: then sigma too,
+    # through the run's Laplace loss (it learns the labels' disagreement, overconfident).
+    self_label_sigma: bool = False
+    # BatchNorm: "frozen" (the source's running statistics, in training as in evaluation) or
+    # "batch" (statistics of each batch, running averages updated, as in training).
+    batch_norm: str = "frozen"
+    # Every n-th keyframe held out to refit sigma's scale on its self-labels; 0: keep the source's
+    # scale (the default: self-labels share the triangulation's errors, and a refit on them made
+    # sigma overconfident, docs/results/adaptation.md).
+    calibrate_every: int = 0
     checkpoint_every: int = 100
     keep_checkpoints: int = 2
     progress: bool = True
@@ -81,6 +92,8 @@ class AdaptSettings:
             raise ValueError(f"loss weights must be finite and >= 0, one of them > 0; got {weights}")
         if not 0.0 < self.learning_rate < float("inf"):
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.batch_norm not in ("frozen", "batch"):
+            raise ValueError(f"batch_norm must be 'frozen' or 'batch', got {self.batch_norm!r}")
         if self.tau is not None and not 0.0 < self.tau < float("inf"):
             raise ValueError(f"tau must be a relative error > 0, got {self.tau}")
 
@@ -203,9 +216,14 @@ def adapt_loss_fn(model, loss: str, error: str, s: AdaptSettings):
     sum of the three losses (a sum over the batch, as the DRN's), each also a metric."""
 
     def loss_fn(params, batch_stats, batch):
-        out, updates = model.apply({"params": params, "batch_stats": batch_stats}, batch["image"],
-                                   batch["normals"], batch["tri_depth"], batch["confidence"], train=True,
-                                   mutable=["batch_stats"])
+        variables = {"params": params, "batch_stats": batch_stats}
+        x = (batch["image"], batch["normals"], batch["tri_depth"], batch["confidence"])
+        if s.batch_norm == "frozen":
+            # The source's BatchNorm statistics, not a batch of crops of one room's: with them
+            # re-estimated, the smoke test's refined RMSE tripled whatever the losses were.
+            out, updates = model.apply(variables, *x, train=False), {"batch_stats": batch_stats}
+        else:
+            out, updates = model.apply(variables, *x, train=True, mutable=["batch_stats"])
         depth = out["depth"][..., 0]  # [K+1, B, h, w]
         lo, hi = (batch["depth_range"][None, :, i, None, None] for i in (0, 1))
         # The warp needs a depth in front of the camera: the refiner's clip (the linear head may
@@ -214,7 +232,11 @@ def adapt_loss_fn(model, loss: str, error: str, s: AdaptSettings):
         weights = iteration_weights(depth.shape[0])
         metrics, total = {}, 0.0
         if s.self_label:
-            labelled, _ = refinement_loss(out["depth"], out["log_scale"], batch["labels"], kind=loss,
+            # The depth only (L1 of the run's error): sigma learnt on labels that share the
+            # triangulation's errors learns their disagreement with it, not the depth's error (a
+            # first study run's 90 % interval covered 16 % of RedKitchen's pixels).
+            kind = loss if s.self_label_sigma else "l1"
+            labelled, _ = refinement_loss(out["depth"], out["log_scale"], batch["labels"], kind=kind,
                                           error=error)
             metrics["self_label_loss"] = labelled
             total = total + s.self_label * labelled
