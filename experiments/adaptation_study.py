@@ -6,7 +6,7 @@ Cases (`--cases`, default all): the HoloLens-trained run adapted on RedKitchen f
 and scored there (`hr_same`: the transductive use, depth never read) or adapted on RedKitchen
 0-379 (`hr_other`); the RedKitchen-trained run adapted on HoloLens 150-199 (`rh_same`) or
 0-139 (`rh_other`). `--seeds` repeats each case (the runs trained with that seed, the adaptation
-too); `--steps`, `--losses` (e.g. `photometric` alone) make the ablation. The source runs are
+too); `--steps`, `--losses` (e.g. `photometric` alone) and `--lr` make the ablation. The source runs are
 the transfer study's (`--runs`, default runs/transfer_scalefree). Prints a table; JSON in
 OUT/adaptation.json.
 """
@@ -39,11 +39,13 @@ def main() -> None:
     p.add_argument("--steps", type=int, nargs="+", default=[300])
     p.add_argument("--losses", nargs="+", choices=LOSSES, default=list(LOSSES),
                    help="the losses on (the others' weights 0)")
+    p.add_argument("--lr", type=float, default=AdaptSettings.learning_rate, help="Adam's learning rate")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     off = {k: 0.0 for k in LOSSES if k not in args.losses}
-    tag = "all" if not off else "+".join(args.losses)
+    tag = ("all" if not off else "+".join(args.losses)) + (
+        "" if args.lr == AdaptSettings.learning_rate else f"_lr{args.lr:g}")
     path = args.out / "adaptation.json"
     results = json.loads(path.read_text()) if path.is_file() else {}
     for name in args.cases:
@@ -54,11 +56,11 @@ def main() -> None:
                              not args.no_progress)
             for steps in args.steps:
                 case = Case(f"{name}_s{seed}_{steps}_{tag}", source, adapt_on, score_on,
-                            AdaptSettings(steps=steps, seed=seed, **off))
+                            AdaptSettings(steps=steps, seed=seed, learning_rate=args.lr, **off))
                 r = run_case(case, args.out, not args.no_progress)
                 (scored,) = r["scores"].values()
                 (before,) = base.values()
-                results[case.name] = {"case": name, "seed": seed, "steps": steps, "losses": tag,
+                results[case.name] = {"case": name, "seed": seed, "steps": steps, "losses": tag, "lr": args.lr,
                                       "unadapted": row(before), "adapted": row(scored),
                                       "adapt": {k: r["adapt"][k] for k in ("keyframes", "held_out",
                                                                           "self_labelled_pct", "calibration",

@@ -213,7 +213,7 @@ def test_predict_with_adapt_is_one_command(smoke_run, tmp_path, capsys):
                  "40:60:5", "--adapt", "2", "--crop", "32", "48", "--batch-size", "2", "--no-progress",
                  "--no-panels", "--no-check"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == ["00042", "00047", "00052", "00057"]
+    assert summary["frames"] == ["00043", "00048", "00053", "00058"]  # names: file numbers
     meta = Checkpointer(out / "adapted" / "checkpoints").restore_meta()
     assert meta["adapted"]["sequence"].endswith("hololens_dvmvs")
     assert meta["adapted"]["settings"]["steps"] == 2
