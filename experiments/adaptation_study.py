@@ -60,7 +60,8 @@ def main() -> None:
                 r = run_case(case, args.out, not args.no_progress)
                 (scored,) = r["scores"].values()
                 (before,) = base.values()
-                results[case.name] = {"case": name, "seed": seed, "steps": steps, "losses": tag, "lr": args.lr,
+                results[case.name] = {"case": name, "seed": seed, "steps": steps, "losses": tag,
+                                      "lr": args.lr,
                                       "unadapted": row(before), "adapted": row(scored),
                                       "adapt": {k: r["adapt"][k] for k in ("keyframes", "held_out",
                                                                           "self_labelled_pct", "calibration",
