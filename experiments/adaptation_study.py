@@ -5,7 +5,8 @@
 Cases (`--cases`, default all): the HoloLens-trained run adapted on RedKitchen frames 400-499
 and scored there (`hr_same`: the transductive use, depth never read) or adapted on RedKitchen
 0-379 (`hr_other`); the RedKitchen-trained run adapted on HoloLens 150-199 (`rh_same`) or
-0-139 (`rh_other`). `--seeds` repeats each case (the runs trained with that seed, the adaptation
+0-139 (`rh_other`); the main job's run adapted on RedKitchen 400-499 in a world scaled by 0.2, a
+close-range scene (`main_r02`). `--seeds` repeats each case (the runs trained with that seed, the adaptation
 too); `--steps`, `--losses` (e.g. `photometric` alone) and `--lr` make the ablation. The source runs are
 the transfer study's (`--runs`, default runs/transfer_scalefree). Prints a table; JSON in
 OUT/adaptation.json.
@@ -26,7 +27,10 @@ CASES = {  # name: (source, adapted on, scored on)
     "hr_other": ("h", "7scenes_redkitchen:0:380:4", "7scenes_redkitchen:400:500"),
     "rh_same": ("r", "hololens_dvmvs:150:200", "hololens_dvmvs:150:200"),
     "rh_other": ("r", "hololens_dvmvs:0:140:2", "hololens_dvmvs:150:200"),
+    # the main job's run (--main) on RedKitchen in a world scaled by 0.2: a close-range scene
+    "main_r02": ("main", "7scenes_redkitchen:400:500", "7scenes_redkitchen:400:500"),
 }
+SCALES = {"main_r02": 0.2}
 LOSSES = ("self_label", "photometric", "smoothness")
 
 
@@ -34,6 +38,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/adaptation"))
     p.add_argument("--runs", type=Path, default=Path("runs/transfer_scalefree"))
+    p.add_argument("--main", type=Path, default=Path("runs/default"), help="the main job's run (main_r02)")
     p.add_argument("--cases", nargs="+", choices=sorted(CASES), default=sorted(CASES))
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--steps", type=int, nargs="+", default=[300])
@@ -51,12 +56,14 @@ def main() -> None:
     for name in args.cases:
         key, adapt_on, score_on = CASES[name]
         for seed in args.seeds:
-            source = str(args.runs / SOURCES[key].format(seed=seed))
-            base = unadapted(source, score_on, args.out, f"{key}{seed}_{score_on.replace(':', '_')}",
-                             not args.no_progress)
+            scale = SCALES.get(name, 1.0)
+            source = str(args.main if key == "main" else args.runs / SOURCES[key].format(seed=seed))
+            suffix = "" if scale == 1.0 else f"_x{scale:g}"
+            base = unadapted(source, score_on, args.out, f"{key}{seed}_{score_on.replace(':', '_')}{suffix}",
+                             scale, not args.no_progress)
             for steps in args.steps:
                 case = Case(f"{name}_s{seed}_{steps}_{tag}", source, adapt_on, score_on,
-                            AdaptSettings(steps=steps, seed=seed, learning_rate=args.lr, **off))
+                            AdaptSettings(steps=steps, seed=seed, learning_rate=args.lr, **off), scale)
                 r = run_case(case, args.out, not args.no_progress)
                 (scored,) = r["scores"].values()
                 (before,) = base.values()

@@ -130,6 +130,7 @@ def _refined_rmse(workdir, seq, planned):
     return float(np.sqrt(np.mean(np.square(np.concatenate(errors)))))
 
 
+@pytest.mark.slow
 def test_adapt_lowers_its_loss_and_moves_refined_depth_toward_gt_it_never_read(smoke_run, tmp_path):
     workdir, _ = smoke_run
     seq = SyntheticSequence(num_frames=24, size=SIZE, seed=11)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from jaxmvd.data.catalog import open_named
 from jaxmvd.data.keyframes import parse_ranges, select_keyframes
-from jaxmvd.evaluation.refined import evaluate_ranges, json_summary
+from jaxmvd.evaluation.refined import json_summary, run_keyframes, summarize
 from jaxmvd.inference.load import load_members
 from jaxmvd.train.adapt import AdaptSettings, adapt_checkpoint
 
@@ -30,28 +30,36 @@ class Case:
     adapt_on: str  # "SEQ:START:STOP[:STRIDE]": the keyframes adapted on (views from that range)
     score_on: str  # "SEQ:START:STOP": the frames scored (GT)
     settings: AdaptSettings = field(default_factory=AdaptSettings)
+    scale: float = 1.0  # the target's world scaled by this (`Sequence.rescaled`): a closer scene
 
 
-def planned_views(spec: str) -> tuple[object, dict[int, list[int]]]:
-    """(sequence, {keyframe: views}) of a frame range, views by the catalogue's fixed offsets
-    inside the range, as the evaluation chooses them."""
+def _opened(spec: str, scale: float = 1.0):
     (frames,) = parse_ranges(spec)
     seq, offsets = open_named(frames.sequence)
+    return frames, (seq if scale == 1.0 else seq.rescaled(scale)), offsets
+
+
+def planned_views(spec: str, scale: float = 1.0) -> tuple[object, dict[int, list[int]]]:
+    """(sequence, {keyframe: views}) of a frame range, views by the catalogue's fixed offsets
+    inside the range, as the evaluation chooses them; the world scaled by `scale`."""
+    frames, seq, offsets = _opened(spec, scale)
     pairs = select_keyframes(seq.cam_to_world, frames, "fixed", offsets, 4, str(seq.root))
     return seq, {int(k): [int(v) for v in views] for k, views in pairs}
 
 
-def score(workdir: Path, spec: str, progress: bool = True) -> dict:
-    """The evaluation's summary (`json_summary`) of the run `workdir` on the frame range `spec`."""
+def score(workdir: Path, spec: str, scale: float = 1.0, progress: bool = True) -> dict:
+    """The evaluation's summary (`json_summary`) of the run `workdir` on the frame range `spec`
+    (the world scaled by `scale`): the catalogue's offsets, the run's calibrated sigma."""
     (member,) = load_members([workdir])
     d = member.meta["data"]
-    summaries, _ = evaluate_ranges(member.refiner(calibrated=False), parse_ranges(spec),
-                                   size=tuple(d["size"]),
-                                   policy="fixed", offsets=(), num_views=4, flow=member.flow,
-                                   baseline=member.meta["baseline"], raft=member.raft,
-                                   sigma_relative=member.sigma_relative, progress=progress,
-                                   sigma_scale=member.sigma_scale)
-    return json_summary(summaries)
+    frames, seq, offsets = _opened(spec, scale)
+    res = run_keyframes(frames.sequence, frames, size=tuple(d["size"]), policy="fixed", offsets=offsets,
+                        num_views=len(offsets), flow=member.flow, baseline=member.meta["baseline"],
+                        refiner=member.refiner(calibrated=False), raft=member.raft,
+                        sigma_relative=member.sigma_relative, sigma_scale=member.sigma_scale,
+                        opened=(seq, offsets), progress=progress)
+    name = f"{res.name}[{frames.start}:{frames.stop}]" + ("" if scale == 1.0 else f" x{scale:g}")
+    return json_summary({name: summarize(res)})
 
 
 def run_case(case: Case, out: Path, progress: bool = True) -> dict:
@@ -60,23 +68,24 @@ def run_case(case: Case, out: Path, progress: bool = True) -> dict:
     scores = workdir / "scores.json"
     if scores.is_file():
         return json.loads(scores.read_text())
-    seq, planned = planned_views(case.adapt_on)
+    seq, planned = planned_views(case.adapt_on, case.scale)
     t = time.perf_counter()
     summary = adapt_checkpoint(seq, planned, Path(case.source), workdir,
                                replace(case.settings, progress=progress))
     adapt_s = time.perf_counter() - t
     result = {"case": {**asdict(case), "settings": asdict(case.settings)}, "adapt": summary,
-              "adapt_wall_s": adapt_s, "scores": score(workdir, case.score_on, progress)}
+              "adapt_wall_s": adapt_s, "scores": score(workdir, case.score_on, case.scale, progress)}
     scores.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
-def unadapted(source: str, spec: str, out: Path, name: str, progress: bool = True) -> dict:
+def unadapted(source: str, spec: str, out: Path, name: str, scale: float = 1.0,
+              progress: bool = True) -> dict:
     """The source run's scores on `spec` (cached in OUT/unadapted_NAME.json)."""
     path = out / f"unadapted_{name}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    result = score(Path(source), spec, progress)
+    result = score(Path(source), spec, scale, progress)
     path.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
