@@ -45,12 +45,15 @@ def main() -> None:
     p.add_argument("--losses", nargs="+", choices=LOSSES, default=list(LOSSES),
                    help="the losses on (the others' weights 0)")
     p.add_argument("--lr", type=float, default=AdaptSettings.learning_rate, help="Adam's learning rate")
+    p.add_argument("--calibrate-every", type=int, default=0,
+                   help="refit sigma's scale on every N-th keyframe's self-labels (0: the source's)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     off = {k: 0.0 for k in LOSSES if k not in args.losses}
     tag = ("all" if not off else "+".join(args.losses)) + (
-        "" if args.lr == AdaptSettings.learning_rate else f"_lr{args.lr:g}")
+        "" if args.lr == AdaptSettings.learning_rate else f"_lr{args.lr:g}") + (
+        f"_cal{args.calibrate_every}" if args.calibrate_every else "")
     path = args.out / "adaptation.json"
     results = json.loads(path.read_text()) if path.is_file() else {}
     for name in args.cases:
@@ -63,7 +66,8 @@ def main() -> None:
                              scale, not args.no_progress)
             for steps in args.steps:
                 case = Case(f"{name}_s{seed}_{steps}_{tag}", source, adapt_on, score_on,
-                            AdaptSettings(steps=steps, seed=seed, learning_rate=args.lr, **off), scale)
+                            AdaptSettings(steps=steps, seed=seed, learning_rate=args.lr,
+                                          calibrate_every=args.calibrate_every, **off), scale)
                 r = run_case(case, args.out, not args.no_progress)
                 (scored,) = r["scores"].values()
                 (before,) = base.values()
