@@ -14,6 +14,8 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from jaxmvd.data.catalog import open_named
 from jaxmvd.data.keyframes import parse_ranges, select_keyframes
 from jaxmvd.evaluation.refined import json_summary, run_keyframes, summarize
@@ -47,9 +49,9 @@ def planned_views(spec: str, scale: float = 1.0) -> tuple[object, dict[int, list
     return seq, {int(k): [int(v) for v in views] for k, views in pairs}
 
 
-def score(workdir: Path, spec: str, scale: float = 1.0, progress: bool = True) -> dict:
-    """The evaluation's summary (`json_summary`) of the run `workdir` on the frame range `spec`
-    (the world scaled by `scale`): the catalogue's offsets, the run's calibrated sigma."""
+def _results(workdir: Path, spec: str, scale: float, progress: bool):
+    """(frame range, KeyframeResults) of the run `workdir` on `spec`: the catalogue's offsets, the
+    run's calibrated sigma, the world scaled by `scale`."""
     (member,) = load_members([workdir])
     d = member.meta["data"]
     frames, seq, offsets = _opened(spec, scale)
@@ -58,6 +60,35 @@ def score(workdir: Path, spec: str, scale: float = 1.0, progress: bool = True) -
                         refiner=member.refiner(calibrated=False), raft=member.raft,
                         sigma_relative=member.sigma_relative, sigma_scale=member.sigma_scale,
                         opened=(seq, offsets), progress=progress)
+    return frames, res
+
+
+def error_split(workdirs: dict[str, Path], spec: str, scale: float = 1.0, progress: bool = True) -> dict:
+    """Where the refined depth's error is: RMSE and abs_rel of the triangulated and of each run's
+    refined depth on the scored pixels the gate kept (refined = triangulated there) and on the
+    others, and their share of the squared error. Needs runs with the gate on."""
+    out = {}
+    for name, workdir in workdirs.items():
+        _, res = _results(Path(workdir), spec, scale, progress)
+        gt, tri, refined = res.gt_depth, res.tri_depth, res.depth[:, -1]
+        scored = (gt > 0) & (tri > 0)
+        kept = res.extra["kept_triangulation"] & scored
+        rows = {}
+        for part, mask in (("kept", kept), ("rest", scored & ~kept)):
+            for row, pred in (("triangulated", tri), ("refined", refined)):
+                e = (pred - gt)[mask]
+                rows[f"{part}.{row}.rmse"] = float(np.sqrt(np.mean(e ** 2)))
+                rows[f"{part}.{row}.abs_rel"] = float(np.mean(np.abs(e) / gt[mask]))
+                rows[f"{part}.{row}.sq_share"] = float(np.sum(e ** 2) / np.sum(((pred - gt)[scored]) ** 2))
+            rows[f"{part}.pixels_pct"] = float(100 * mask.sum() / scored.sum())
+        out[name] = rows
+    return out
+
+
+def score(workdir: Path, spec: str, scale: float = 1.0, progress: bool = True) -> dict:
+    """The evaluation's summary (`json_summary`) of the run `workdir` on the frame range `spec`
+    (the world scaled by `scale`): the catalogue's offsets, the run's calibrated sigma."""
+    frames, res = _results(Path(workdir), spec, scale, progress)
     name = f"{res.name}[{frames.start}:{frames.stop}]" + ("" if scale == 1.0 else f" x{scale:g}")
     return json_summary({name: summarize(res)})
 
