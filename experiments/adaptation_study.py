@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from jaxmvd.studies.adaptation import METRICS, Case, row, run_case, unadapted
+from jaxmvd.studies.adaptation import METRICS, Case, markdown, row, run_case, unadapted
 from jaxmvd.train.adapt import AdaptSettings
 
 SOURCES = {"h": "transfer_hololens_seed{seed}", "r": "transfer_7scenes_seed{seed}"}
@@ -78,6 +78,7 @@ def main() -> None:
                                                                           "self_labelled_pct", "calibration",
                                                                           "timings")}}
                 path.write_text(json.dumps(results, indent=2) + "\n")
+                (args.out / "adaptation.md").write_text(markdown(results) + "\n")
                 a, u = results[case.name]["adapted"], results[case.name]["unadapted"]
                 cells = " ".join(f"{m} {a[f'triangulated.{m}']:.3f}/{u[f'refined.{m}']:.3f}/"
                                  f"{a[f'refined.{m}']:.3f}" for m in METRICS)

@@ -127,3 +127,26 @@ def row(summary: dict) -> dict:
     out["sigma.coverage_90"] = summary["uncertainty"]["calibration"]["coverage"]["90"]
     out["sigma.scale"] = summary["uncertainty"]["calibration"]["sigma_scale"]
     return out
+
+
+def markdown(results: dict) -> str:
+    """One row per case (`adaptation.json`'s entries): the triangulation, the unadapted and the
+    adapted run, each metric as value (ratio to the triangulation's, or points above it)."""
+    lines = ["| case | seed | steps | losses | depth | RMSE | abs_rel | δ<1.05 | δ<1.25 | σ 90 % covers |",
+             "|---" * 10 + "|"]
+    for r in results.values():
+        tri = r["adapted"]
+        for label, row in (("triangulated", None), ("unadapted", r["unadapted"]), ("adapted", r["adapted"])):
+            cells = []
+            for m in METRICS:
+                t = tri[f"triangulated.{m}"]
+                if row is None:
+                    cells.append(f"{t:.1f}" if m.startswith("delta") else f"{t:.3f}")
+                    continue
+                v = row[f"refined.{m}"]
+                delta = m.startswith("delta")
+                cells.append(f"{v:.1f} ({v - t:+.1f})" if delta else f"{v:.3f} ({v / t:.3f}x)")
+            cover = "" if row is None else f"{row['sigma.coverage_90']:.1f}"
+            lines.append(f"| {r['case']} | {r['seed']} | {r['steps']} | {r['losses']} | {label} | "
+                         + " | ".join(cells) + f" | {cover} |")
+    return "\n".join(lines)
