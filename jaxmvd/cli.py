@@ -236,6 +236,7 @@ def _adapt_settings(args, steps: int):
     return AdaptSettings(steps=steps, batch_size=args.batch_size, crop=crop,
                          learning_rate=args.lr, seed=args.seed, self_label=args.self_label,
                          photometric=args.photometric, smoothness=args.smoothness, tau=args.tau,
+                         self_label_sigma=args.self_label_sigma,
                          calibrate_every=args.calibrate_every, progress=not args.no_progress,
                          kill_at_step=args.kill_at_step)
 
@@ -294,6 +295,9 @@ def _add_adapt_arguments(p: argparse.ArgumentParser, steps: bool) -> None:
                    help="weight of the edge-aware smoothness (0: off)")
     g.add_argument("--tau", type=float, help="self-labels: relative error at most this (default: the "
                                              "checkpoint's triangulation gate, else 0.2)")
+    g.add_argument("--self-label-sigma", action="store_true",
+                   help="the self-labels train sigma too, through the checkpoint's Laplace loss (default: "
+                        "the depth only; sigma then learns the labels' agreement, overconfident)")
     g.add_argument("--calibrate-every", type=int, default=0, metavar="N",
                    help="hold every N-th keyframe out to refit sigma's scale on its self-labels (default "
                         "0: keep the checkpoint's scale; the refit is overconfident, see the docs)")
