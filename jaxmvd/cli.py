@@ -287,12 +287,13 @@ def _add_adapt_arguments(p: argparse.ArgumentParser, steps: bool) -> None:
                    help="random keyframe windows per example (default 128 160; 0 0: whole keyframes)")
     g.add_argument("--lr", type=float, default=1e-4, help="Adam's learning rate (constant)")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--self-label", type=float, default=1.0, metavar="W",
-                   help="weight of the triangulation's confident pixels as labels (0: off)")
+    g.add_argument("--self-label", type=float, default=0.0, metavar="W",
+                   help="weight of the triangulation's confident pixels as labels (default 0: off; "
+                        "beside the photometric loss they made the depth worse where measured)")
     g.add_argument("--photometric", type=float, default=1.0, metavar="W",
                    help="weight of the views' SSIM + L1 reprojection (0: off)")
-    g.add_argument("--smoothness", type=float, default=1e-3, metavar="W",
-                   help="weight of the edge-aware smoothness (0: off)")
+    g.add_argument("--smoothness", type=float, default=0.0, metavar="W",
+                   help="weight of the edge-aware smoothness (default 0: off; Monodepth2 uses 1e-3)")
     g.add_argument("--tau", type=float, help="self-labels: relative error at most this (default: the "
                                              "checkpoint's triangulation gate, else 0.2)")
     g.add_argument("--self-label-sigma", action="store_true",

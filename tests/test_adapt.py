@@ -81,7 +81,7 @@ def test_a_static_view_is_masked_out_and_every_gradient_stays_finite(sample):
 def test_adapt_never_reads_depth(smoke_run, synthetic, tmp_path, monkeypatch):
     workdir, _ = smoke_run
     folder = synthetic.write_dvmvs(tmp_path / "seq")
-    settings = AdaptSettings(steps=2, calibrate_every=3, **TINY)
+    settings = AdaptSettings(steps=2, calibrate_every=3, self_label=1.0, smoothness=1e-3, **TINY)  # all three
     keyframes = [3, 6, 9, 12]
     runs = {}
     seq = open_sequence(folder)
@@ -157,7 +157,7 @@ def test_a_sequence_without_parallax_or_confident_pixels_says_why(smoke_run, tmp
     seq = SyntheticSequence(num_frames=8, size=SIZE, seed=1)
     with pytest.raises(ValueError, match="no triangulated pixel passes the self-label test.*--self-label 0"):
         adapt_checkpoint(seq, _planned(seq, [3, 4], (-1, 1)), workdir, tmp_path / "tau",
-                         AdaptSettings(steps=1, tau=1e-12, **TINY), log=lambda *_: None)
+                         AdaptSettings(steps=1, tau=1e-12, self_label=1.0, **TINY), log=lambda *_: None)
 
 
 def test_another_sequence_into_the_same_workdir_is_refused(smoke_run, synthetic, tmp_path):

@@ -3,7 +3,7 @@
 A user's sequence is another room and usually another sensor, and it rarely has ground truth;
 its images and poses still say a lot about its depth. The DRN of a trained run is fine-tuned on
 the sequence's own keyframes (the views `predict` would use) with three losses, each weighted in
-`AdaptSettings` (0: off):
+`AdaptSettings` (0: off; the photometric loss alone by default, the best measured):
 
 - self-labels: the triangulated depth where its own first-order relative error is at most tau
   (the triangulation gate's test): the L1 of the run's error (relative or absolute) at every
@@ -63,9 +63,11 @@ class AdaptSettings:
     crop: tuple[int, int] | None = (128, 160)
     learning_rate: float = 1e-4  # Adam, constant (so that more --steps continue a finished run)
     seed: int = 0
-    self_label: float = 1.0  # weight of the self-label Laplace loss
+    # The loss weights. The photometric loss alone is the default: with the self-labels beside it
+    # the adapted depth was worse on both sources (docs/results/adaptation.md).
+    self_label: float = 0.0  # weight of the self-labels' L1 (Monodepth2-like runs: off)
     photometric: float = 1.0  # weight of the photometric reprojection loss
-    smoothness: float = 1e-3  # weight of the edge-aware smoothness
+    smoothness: float = 0.0  # weight of the edge-aware smoothness (Monodepth2: 1e-3)
     tau: float | None = None  # the self-labels' relative-error test; None: the checkpoint's gate
     # The self-labels train the depth alone (L1 of the run's error) unless this: then sigma too,
     # through the run's Laplace loss (it learns the labels' disagreement, overconfident).
