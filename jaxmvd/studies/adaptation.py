@@ -150,3 +150,32 @@ def markdown(results: dict) -> str:
             lines.append(f"| {r['case']} | {r['seed']} | {r['steps']} | {r['losses']} | {label} | "
                          + " | ".join(cells) + f" | {cover} |")
     return "\n".join(lines)
+
+
+def figure(results: dict, path, tag: str = "photometric") -> None:
+    """Bars per case and seed of the `tag` runs: RMSE over the triangulation's and δ<1.25 points
+    above it, unadapted against adapted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [(k, r) for k, r in results.items() if k.endswith(f"_300_{tag}")]
+    labels = [f"{r['case']}\nseed {r['seed']}" for _, r in runs]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    x = np.arange(len(runs))
+    for ax, (metric, title) in zip(axes, (("rmse", "RMSE / the triangulation's"),
+                                          ("delta_1.25", "δ<1.25 minus the triangulation's (points)"))):
+        for i, (label, which) in enumerate((("unadapted", "unadapted"), ("adapted", "adapted"))):
+            t = [r["adapted"][f"triangulated.{metric}"] for _, r in runs]
+            v = [r[which][f"refined.{metric}"] for _, r in runs]
+            y = np.divide(v, t) if metric == "rmse" else np.subtract(v, t)
+            ax.bar(x + (i - 0.5) * 0.38, y, 0.38, label=label)
+        ax.axhline(1.0 if metric == "rmse" else 0.0, color="k", lw=0.8)
+        ax.set_xticks(x, labels, fontsize=8)
+        ax.set_title(title, fontsize=10)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("jaxmvd adapt (photometric loss, 300 steps): the source run before and after", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
