@@ -401,6 +401,17 @@ POLICY_HELP = ("how views are chosen; default: fixed offsets for a catalogue seq
                "estimated from the images)")
 
 
+def _add_keyframe_arguments(p: argparse.ArgumentParser, keyframes_default: str) -> None:
+    """The keyframes, their views, the working size and the flow: predict's and adapt's alike."""
+    p.add_argument("--keyframes", help=KEYFRAMES_HELP + keyframes_default)
+    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
+    p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
+    p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
+                   help="working size (default: the checkpoint's)")
+    p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxmvd", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -426,13 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a training WORKDIR (or `jaxmvd convert` output); repeated: the checkpoints' deep "
                         "ensemble (mean depth, the mixture's variance as sigma)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default ::5")
-    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
-    p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
-    p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
-    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
-                   help="working size (default: the checkpoint's)")
-    p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
+    _add_keyframe_arguments(p, "; default ::5")
     p.add_argument("--raft-weights", type=Path, help="RAFT weights (orbax folder from `jaxmvd convert`)")
     p.add_argument("--raft-variant", default="large", choices=("large", "small"))
     p.add_argument("--raft-iters", type=int, default=12)
@@ -465,13 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sequence_arguments(p)
     p.add_argument("--checkpoint", type=Path, required=True, help="the run to adapt (a training WORKDIR)")
     p.add_argument("--workdir", type=Path, required=True, help="the adapted run's folder")
-    p.add_argument("--keyframes", help=KEYFRAMES_HELP + "; default ::5 (as predict)")
-    p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
-    p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
-    p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
-    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
-                   help="working size (default: the checkpoint's)")
-    p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
+    _add_keyframe_arguments(p, "; default ::5 (as predict)")
     p.add_argument("--strict", action="store_true",
                    help="frames that lack a file or a finite pose are an error")
     p.add_argument("--no-progress", action="store_true")

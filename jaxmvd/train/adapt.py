@@ -42,6 +42,8 @@ from tqdm.auto import tqdm
 from jaxmvd.checkpoint import Checkpointer, drn_model, resolve_path, write_calibration
 from jaxmvd.data.sample import build_sample
 from jaxmvd.data.sequence import images_only
+from jaxmvd.inference.load import load_members
+from jaxmvd.inference.predict import _digest, weights_digest
 from jaxmvd.losses import iteration_weights, refinement_loss, reprojection_loss, smoothness_loss
 from jaxmvd.metrics.uncertainty import fit_sigma_scale, laplace_coverage, laplace_nll
 from jaxmvd.pipeline import compute_flows, keyframe_normals, post_settings, triangulate_keyframe
@@ -100,16 +102,8 @@ class AdaptSettings:
             raise ValueError(f"tau must be a relative error > 0, got {self.tau}")
 
 
-def _digest(*parts) -> str:
-    from jaxmvd.inference.predict import _digest as digest
-
-    return digest(*parts)
-
-
 def _record(seq, planned: dict, source: Path, member, size, flow: str, s: AdaptSettings) -> dict:
     """What an adaptation's result depends on; a WORKDIR holding another is refused."""
-    from jaxmvd.inference.predict import weights_digest
-
     settings = {k: v for k, v in asdict(s).items()
                 if k not in ("steps", "progress", "kill_at_step", "checkpoint_every", "keep_checkpoints")}
     return {"sequence": str(seq.root), "frames": _digest(list(seq.names)),
@@ -325,8 +319,6 @@ def adapt_checkpoint(seq, planned: dict[int, list[int]], source: Path, workdir: 
     """Fine-tune the DRN of the run `source` on `seq`'s keyframes {keyframe: views} without
     reading depth; write the run folder `workdir` (module docstring) and return its summary
     (also WORKDIR/adapt.json). `size` and `flow` default to the checkpoint's."""
-    from jaxmvd.inference.load import load_members
-
     source, workdir = Path(source), Path(workdir)
     member = load_members([source])[0]
     size = tuple(size or member.size)
