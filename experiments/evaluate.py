@@ -164,8 +164,8 @@ def main() -> None:
                                 sigma_scale=sigma_scale, scene_depth=depth)
             summary = summarize(res)
             if args.mesh:
-                mesh, reference = mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma)
-                summary.update(mesh=mesh, mesh_reference=reference)
+                mesh, whole, reference = mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma)
+                summary.update(mesh=mesh, mesh_whole=whole, mesh_reference=reference)
         except (IndexError, ValueError) as err:
             if args.split is None or args.strict:
                 parser.exit(2, f"error: {name}: {err}\n")

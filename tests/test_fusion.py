@@ -123,6 +123,35 @@ def test_mesh_metrics_of_a_mesh_against_itself_and_a_shifted_copy():
     assert same["f_score"] > 99 and same["chamfer"] < 0.01
     far = mesh_metrics((vertices + [0, 0, 0.1], faces), (vertices, faces), count=20_000)
     assert far["precision"] < 1 and far["recall"] < 1 and far["accuracy"] == pytest.approx(0.1, abs=0.01)
+    # The protocol's cap: a copy 3 m away scores 1 m, not 3 m.
+    gone = mesh_metrics((vertices + [0, 0, 3.0], faces), (vertices, faces), count=5_000)
+    assert gone["accuracy"] == gone["completeness"] == 1.0
+    assert mesh_metrics((vertices + [0, 0, 3.0], faces), (vertices, faces), count=5_000,
+                        max_distance=None)["accuracy"] == pytest.approx(3.0, abs=0.01)
+
+
+def test_predicted_surface_where_the_reference_never_looked_is_left_out_of_accuracy_only():
+    from jaxmvd.fusion import observed_points
+
+    depths, K, poses = _plane_views()
+    holed = depths.copy()
+    holed[:, :, :32] = 0  # the reference's depth has a hole over the left half of every view
+    spec = volume_spec(depths, K, poses, voxel=0.02)
+    ref_volume, _ = fuse(holed, K, poses, pixel_weights(holed, mode="uniform"), spec=spec)
+    ref = extract_mesh(ref_volume, spec)[:2]
+    whole = extract_mesh(fuse(depths, K, poses, pixel_weights(depths, mode="uniform"), spec=spec)[0], spec)[:2]
+    # The predicted plane is right everywhere: only the part the reference saw may be scored.
+    seen = observed_points(whole[0], ref_volume["weight"], spec)
+    assert 0.2 < seen.mean() < 0.8
+    assert not observed_points(np.array([[1e3, 0.0, 0.0]]), ref_volume["weight"], spec).any()
+    culled = mesh_metrics(whole, ref, count=20_000, observed=(ref_volume["weight"], spec))
+    plain = mesh_metrics(whole, ref, count=20_000, max_distance=None)
+    assert culled["precision"] > 97 and plain["precision"] < 80  # the hole's true surface is not an error
+    assert culled["recall"] == pytest.approx(plain["recall"])  # completeness uses every predicted point
+    # A wrong surface in space the reference saw as free still counts.
+    wrong = mesh_metrics((whole[0] - [0, 0, 0.3], whole[1]), ref, count=20_000,
+                         observed=(ref_volume["weight"], spec))
+    assert wrong["precision"] < 5
 
 
 def test_fuse_predicts_then_writes_a_coloured_mesh_where_the_depth_is(smoke_run, tmp_path, capsys):
@@ -186,4 +215,5 @@ def test_evaluate_mesh_scores_each_row_against_the_gt_mesh_in_the_json(tmp_path,
     for row in entry["mesh"].values():
         assert set(row) == {"accuracy", "completeness", "chamfer", "precision", "recall", "f_score"}
         assert 0 < row["f_score"] <= 100 and row["chamfer"] < 0.5
-    assert entry["mesh_reference"]["faces"] > 0
+    assert entry["mesh_reference"]["faces"] > 0 and 0 < entry["mesh_reference"]["observed"] <= 1
+    assert set(entry["mesh_whole"]) == set(entry["mesh"])

@@ -1,7 +1,9 @@
 """Mesh metrics of an evaluation (`experiments/evaluate.py --mesh`): every depth row of a
 sequence's keyframes fused into a mesh and scored against the fusion of the GT depth maps at the
 same keyframes, bounds and voxel size (`jaxmvd.fusion.mesh.mesh_metrics`: accuracy, completeness,
-Chamfer, precision, recall, F-score at 5 cm).
+Chamfer, precision, recall, F-score at 5 cm, TransformerFusion's protocol: distances capped at
+1 m, predicted points where the GT depth never looked left out of accuracy and precision).
+`mesh_whole` holds the same rows scored on every predicted point with no cap.
 
 Rows: `triangulated`, `baseline` (the classical filter), `refined_uniform`, `refined_sigma`
 (weights 1 / sigma^2, capped) and `refined_cut` (uniform, pixels with sigma above the cut left
@@ -26,14 +28,16 @@ def keyframe_cameras(seq, keyframes, size) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | None = None,
-               count: int = 200_000) -> tuple[dict, dict]:
-    """({row: metrics}, reference) of one sequence's `KeyframeResults` (refined rows only where
-    it has a refinement); reference: the GT mesh's voxel, truncation, volume, faces and the cut."""
+               count: int = 200_000) -> tuple[dict, dict, dict]:
+    """({row: metrics}, {row: metrics of the whole mesh}, reference) of one sequence's
+    `KeyframeResults` (refined rows only where it has a refinement); reference: the GT mesh's
+    voxel, truncation, volume, faces, the share of its volume observed and the cut."""
     Ks, poses = keyframe_cameras(seq, res.keyframes, size)
     colours = np.asarray(res.image, np.float32) * 255.0
     gt = np.asarray(res.gt_depth, np.float32)
     spec = volume_spec(gt, Ks, poses, voxel=voxel)
-    ref = extract_mesh(fuse(gt, Ks, poses, pixel_weights(gt, mode="uniform"), colours, spec)[0], spec)
+    ref_volume = fuse(gt, Ks, poses, pixel_weights(gt, mode="uniform"), colours, spec)[0]
+    ref = extract_mesh(ref_volume, spec)
     if len(ref[1]) == 0:
         raise ValueError(f"{res.name}: the GT depth maps fuse to no surface")
     def ones_of(depth):
@@ -47,14 +51,16 @@ def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | No
         rows["refined_uniform"] = (refined, ones_of(refined))
         rows["refined_sigma"] = (refined, pixel_weights(refined, sigma, "sigma"))
         rows["refined_cut"] = (refined, np.where(keep, ones_of(refined), 0.0))
-    out = {}
+    out, whole = {}, {}
     for row, (depth, w) in rows.items():
         mesh = extract_mesh(fuse(np.asarray(depth, np.float32), Ks, poses, w, colours, spec)[0], spec)
-        out[row] = mesh_metrics(mesh[:2], ref[:2], count=count)
+        out[row] = mesh_metrics(mesh[:2], ref[:2], count=count, observed=(ref_volume["weight"], spec))
+        whole[row] = mesh_metrics(mesh[:2], ref[:2], count=count, max_distance=None)
     cut = f"sigma <= {max_sigma:g}" if max_sigma is not None else f"sigma <= {MESH_RELATIVE_CUT:g} x depth"
     reference = {"voxel": spec.voxel, "trunc": spec.trunc, "shape": list(spec.shape),
-                 "faces": int(len(ref[1])), "cut": cut}
-    return out, reference
+                 "faces": int(len(ref[1])), "observed": float(np.mean(ref_volume["weight"] > 0)),
+                 "cut": cut}
+    return out, whole, reference
 
 
 def format_mesh_table(summaries: dict) -> str:

@@ -4,7 +4,12 @@ Metrics follow the protocol of TransformerFusion / NeuralRecon / SimpleRecon: po
 uniformly (by area) on both meshes; accuracy = mean distance from the predicted mesh's points to
 the reference, completeness = mean distance from the reference's points to the prediction,
 Chamfer = their mean; precision / recall = % of points within the threshold (5 cm) of the other
-mesh, F-score their harmonic mean.
+mesh, F-score their harmonic mean. As TransformerFusion's evaluation (the script SimpleRecon
+uses), distances are capped at 1 m and, given the reference's volume, the predicted points that
+lie where the reference never looked (`observed_points`: not every one of the 8 voxel centres
+around the point observed, free or near a surface, by a reference depth map) are left out of
+accuracy and precision: a prediction is not penalised for surface the reference could not see
+(holes in the GT depth, space behind its surfaces, outside its views).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ F_SCORE_THRESHOLD = 0.05  # metres (the protocol's 5 cm)
 # surface where nothing else looked, and sigma weighting could only re-weight overlaps.
 MIN_MESH_WEIGHT = 1.0
 MESH_SAMPLES = 200_000
+MAX_DISTANCE = 1.0  # metres: the protocol's cap on each point's distance
 
 
 def extract_mesh(volume: dict, spec: VolumeSpec, min_weight: float = MIN_MESH_WEIGHT
@@ -117,11 +123,29 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int = MESH_SA
     return (1 - s)[:, None] * a + (s * (1 - r2))[:, None] * b + (s * r2)[:, None] * c
 
 
+def observed_points(points: np.ndarray, weight: np.ndarray, spec: VolumeSpec) -> np.ndarray:
+    """[M] True where a point [M, 3] lies among 8 voxel centres that were all observed (weight > 0)
+    in a volume `weight` [nx, ny, nz] of `spec`; False outside the volume (TransformerFusion's
+    visibility: its trilinear interpolation of the observed mask is 1)."""
+    grid = (np.asarray(points, np.float64) - np.asarray(spec.origin)) / spec.voxel - 0.5
+    low = np.floor(grid).astype(np.int64)
+    seen = np.asarray(weight) > 0
+    shape = np.asarray(seen.shape)
+    ok = np.all((low >= 0) & (low + 1 < shape), axis=1)
+    for corner in np.ndindex(2, 2, 2):
+        index = np.clip(low + corner, 0, shape - 1)
+        ok &= seen[index[:, 0], index[:, 1], index[:, 2]]
+    return ok
+
+
 def mesh_metrics(pred: tuple[np.ndarray, np.ndarray], ref: tuple[np.ndarray, np.ndarray],
-                 threshold: float = F_SCORE_THRESHOLD, count: int = MESH_SAMPLES, seed: int = 0) -> dict:
+                 threshold: float = F_SCORE_THRESHOLD, count: int = MESH_SAMPLES, seed: int = 0,
+                 observed=None, max_distance: float | None = MAX_DISTANCE) -> dict:
     """Accuracy, completeness, Chamfer (metres), precision, recall, F-score (%) of a predicted
-    mesh (vertices, faces) against a reference one (module docstring). A mesh with no surface
-    scores infinite distances and 0 %."""
+    mesh (vertices, faces) against a reference one (module docstring). `observed`: (weight, spec)
+    of the reference's volume, to leave out predicted points where it never looked (when every
+    one is there, all are kept, as the protocol); `max_distance` caps each distance (None: no
+    cap). A mesh with no surface scores the cap (or infinity) and 0 %."""
     from scipy.spatial import cKDTree
 
     p = sample_surface(*pred, count, seed)
@@ -129,10 +153,16 @@ def mesh_metrics(pred: tuple[np.ndarray, np.ndarray], ref: tuple[np.ndarray, np.
     if len(r) == 0:
         raise ValueError("the reference mesh has no surface")
     if len(p) == 0:
-        return {"accuracy": float("inf"), "completeness": float("inf"), "chamfer": float("inf"),
+        worst = float("inf") if max_distance is None else float(max_distance)
+        return {"accuracy": worst, "completeness": worst, "chamfer": worst,
                 "precision": 0.0, "recall": 0.0, "f_score": 0.0}
-    to_ref, _ = cKDTree(r).query(p)
     to_pred, _ = cKDTree(p).query(r)
+    if observed is not None:
+        keep = observed_points(p, *observed)
+        p = p[keep] if keep.any() else p
+    to_ref, _ = cKDTree(r).query(p)
+    if max_distance is not None:
+        to_ref, to_pred = np.minimum(to_ref, max_distance), np.minimum(to_pred, max_distance)
     precision = 100.0 * float(np.mean(to_ref < threshold))
     recall = 100.0 * float(np.mean(to_pred < threshold))
     f_score = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
