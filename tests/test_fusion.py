@@ -139,7 +139,8 @@ def test_predicted_surface_where_the_reference_never_looked_is_left_out_of_accur
     spec = volume_spec(depths, K, poses, voxel=0.02)
     ref_volume, _ = fuse(holed, K, poses, pixel_weights(holed, mode="uniform"), spec=spec)
     ref = extract_mesh(ref_volume, spec)[:2]
-    whole = extract_mesh(fuse(depths, K, poses, pixel_weights(depths, mode="uniform"), spec=spec)[0], spec)[:2]
+    full = fuse(depths, K, poses, pixel_weights(depths, mode="uniform"), spec=spec)[0]
+    whole = extract_mesh(full, spec)[:2]
     # The predicted plane is right everywhere: only the part the reference saw may be scored.
     seen = observed_points(whole[0], ref_volume["weight"], spec)
     assert 0.2 < seen.mean() < 0.8
