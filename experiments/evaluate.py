@@ -73,6 +73,9 @@ def main() -> None:
     parser.add_argument("--mesh", action="store_true",
                         help="also fuse every row's depth into a mesh and score it against the GT depth's "
                              "mesh (accuracy, completeness, Chamfer, precision, recall, F-score at 5 cm)")
+    parser.add_argument("--mesh-thresholds", type=float, nargs="+", metavar="T",
+                        help="--mesh: also score the sigma-weighted volume meshed where its weight is at "
+                             "least T median-sigma pixels, for each T (default only 1)")
     parser.add_argument("--voxel", type=float, help="--mesh voxel size (default 1 %% of the median GT depth)")
     parser.add_argument("--max-sigma", type=float,
                         help="--mesh: the refined_cut row's cut in metres (default sigma <= 0.1 x depth)")
@@ -164,8 +167,8 @@ def main() -> None:
                                 sigma_scale=sigma_scale, scene_depth=depth)
             summary = summarize(res)
             if args.mesh:
-                mesh, whole, reference = mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma)
-                summary.update(mesh=mesh, mesh_whole=whole, mesh_reference=reference)
+                summary.update(mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma,
+                                          thresholds=args.mesh_thresholds or ()))
         except (IndexError, ValueError) as err:
             if args.split is None or args.strict:
                 parser.exit(2, f"error: {name}: {err}\n")

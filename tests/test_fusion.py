@@ -218,3 +218,26 @@ def test_evaluate_mesh_scores_each_row_against_the_gt_mesh_in_the_json(tmp_path,
         assert 0 < row["f_score"] <= 100 and row["chamfer"] < 0.5
     assert entry["mesh_reference"]["faces"] > 0 and 0 < entry["mesh_reference"]["observed"] <= 1
     assert set(entry["mesh_whole"]) == set(entry["mesh"])
+    assert "mesh_sigma_thresholds" not in entry  # (no refined rows, no sigma volume)
+
+
+def test_mesh_table_scores_the_sigma_volume_at_each_meshing_threshold():
+    from types import SimpleNamespace
+
+    from jaxmvd.evaluation.meshes import MESH_ROWS, mesh_table
+
+    syn = SyntheticSequence(num_frames=6, size=(48, 64), seed=3)
+    keyframes = [1, 3, 5]
+    gt = np.stack([syn[k].depth for k in keyframes]).astype(np.float32)
+    rng = np.random.default_rng(0)
+    noisy = gt * (1 + 0.02 * rng.standard_normal(gt.shape)).astype(np.float32)
+    sigma = np.where(rng.random(gt.shape) < 0.5, 0.01, 0.2).astype(np.float32) * gt
+    res = SimpleNamespace(name="syn", keyframes=keyframes, gt_depth=gt, tri_depth=noisy, baseline=noisy,
+                          depth=noisy[:, None], sigma=sigma,
+                          image=np.stack([syn[k].image for k in keyframes]) / 255.0)
+    entries = mesh_table(res, syn, (48, 64), count=5_000, thresholds=(0.1, 1.0))
+    assert tuple(entries["mesh"]) == MESH_ROWS
+    sweep = entries["mesh_sigma_thresholds"]
+    assert set(sweep) == {"0.1", "1"}
+    assert sweep["1"]["protocol"] == entries["mesh"]["refined_sigma"]  # the row is threshold 1
+    assert sweep["1"]["whole"] == entries["mesh_whole"]["refined_sigma"]

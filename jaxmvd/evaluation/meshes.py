@@ -28,10 +28,13 @@ def keyframe_cameras(seq, keyframes, size) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | None = None,
-               count: int = 200_000) -> tuple[dict, dict, dict]:
-    """({row: metrics}, {row: metrics of the whole mesh}, reference) of one sequence's
-    `KeyframeResults` (refined rows only where it has a refinement); reference: the GT mesh's
-    voxel, truncation, volume, faces, the share of its volume observed and the cut."""
+               count: int = 200_000, thresholds=()) -> dict:
+    """The mesh entries of one sequence's `KeyframeResults` for its summary (refined rows only
+    where it has a refinement): `mesh` {row: metrics}, `mesh_whole` {row: metrics of the whole
+    mesh}, `mesh_reference` (the GT mesh's voxel, truncation, volume, faces, the share of its
+    volume observed, the cut) and, given `thresholds`, `mesh_sigma_thresholds` {t: {"protocol",
+    "whole"}}: the sigma-weighted volume meshed where its weight is at least t median-sigma
+    pixels (`extract_mesh`'s min_weight; the refined_sigma row is t = MIN_MESH_WEIGHT)."""
     Ks, poses = keyframe_cameras(seq, res.keyframes, size)
     colours = np.asarray(res.image, np.float32) * 255.0
     gt = np.asarray(res.gt_depth, np.float32)
@@ -51,16 +54,27 @@ def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | No
         rows["refined_uniform"] = (refined, ones_of(refined))
         rows["refined_sigma"] = (refined, pixel_weights(refined, sigma, "sigma"))
         rows["refined_cut"] = (refined, np.where(keep, ones_of(refined), 0.0))
-    out, whole = {}, {}
+    observed = (ref_volume["weight"], spec)
+
+    def scores(mesh):
+        return (mesh_metrics(mesh[:2], ref[:2], count=count, observed=observed),
+                mesh_metrics(mesh[:2], ref[:2], count=count, max_distance=None))
+
+    out, whole, volumes = {}, {}, {}
     for row, (depth, w) in rows.items():
-        mesh = extract_mesh(fuse(np.asarray(depth, np.float32), Ks, poses, w, colours, spec)[0], spec)
-        out[row] = mesh_metrics(mesh[:2], ref[:2], count=count, observed=(ref_volume["weight"], spec))
-        whole[row] = mesh_metrics(mesh[:2], ref[:2], count=count, max_distance=None)
+        volumes[row] = fuse(np.asarray(depth, np.float32), Ks, poses, w, colours, spec)[0]
+        out[row], whole[row] = scores(extract_mesh(volumes[row], spec))
     cut = f"sigma <= {max_sigma:g}" if max_sigma is not None else f"sigma <= {MESH_RELATIVE_CUT:g} x depth"
     reference = {"voxel": spec.voxel, "trunc": spec.trunc, "shape": list(spec.shape),
                  "faces": int(len(ref[1])), "observed": float(np.mean(ref_volume["weight"] > 0)),
                  "cut": cut}
-    return out, whole, reference
+    entries = {"mesh": out, "mesh_whole": whole, "mesh_reference": reference}
+    if thresholds and "refined_sigma" in volumes:
+        entries["mesh_sigma_thresholds"] = {
+            f"{t:g}": dict(zip(("protocol", "whole"),
+                               scores(extract_mesh(volumes["refined_sigma"], spec, min_weight=t))))
+            for t in thresholds}
+    return entries
 
 
 def format_mesh_table(summaries: dict) -> str:
