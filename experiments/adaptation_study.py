@@ -32,6 +32,9 @@ CASES = {  # name: (source, adapted on, scored on)
 }
 SCALES = {"main_r02": 0.2}
 LOSSES = ("self_label", "photometric", "smoothness")
+# A loss that is on gets its weight in the combination the study measures (self-labels 1,
+# photometric 1, smoothness 1e-3, Monodepth2's); not the defaults, which leave two of them off.
+ON = {"self_label": 1.0, "photometric": 1.0, "smoothness": 1e-3}
 
 
 def main() -> None:
@@ -50,8 +53,8 @@ def main() -> None:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    off = {k: 0.0 for k in LOSSES if k not in args.losses}
-    tag = ("all" if not off else "+".join(args.losses)) + (
+    weights = {k: (ON[k] if k in args.losses else 0.0) for k in LOSSES}
+    tag = ("all" if len(set(args.losses)) == len(LOSSES) else "+".join(args.losses)) + (
         "" if args.lr == AdaptSettings.learning_rate else f"_lr{args.lr:g}") + (
         f"_cal{args.calibrate_every}" if args.calibrate_every else "")
     path = args.out / "adaptation.json"
@@ -67,7 +70,7 @@ def main() -> None:
             for steps in args.steps:
                 case = Case(f"{name}_s{seed}_{steps}_{tag}", source, adapt_on, score_on,
                             AdaptSettings(steps=steps, seed=seed, learning_rate=args.lr,
-                                          calibrate_every=args.calibrate_every, **off), scale)
+                                          calibrate_every=args.calibrate_every, **weights), scale)
                 r = run_case(case, args.out, not args.no_progress)
                 (scored,) = r["scores"].values()
                 (before,) = base.values()
