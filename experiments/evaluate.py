@@ -50,6 +50,9 @@ def main() -> None:
     parser.add_argument("--policy", default=None, choices=("fixed", "adaptive", "baseline"),
                         help="how views are chosen; default: fixed offsets for a catalogue sequence or "
                              "with --offsets, else baseline (from the poses)")
+    parser.add_argument("--baseline-ratio", type=float, default=None, metavar="R",
+                        help="--policy baseline: target camera distance over the scene depth (default "
+                             "jaxmvd.geometry.frames.BASELINE_RATIO)")
     parser.add_argument("--flow", default=None, choices=("gt", "dis", "raft", "raft_flip"),
                         help="flow source (default: the checkpoint's, else dis)")
     parser.add_argument("--raft-weights", type=Path, help="RAFT weights for --flow raft: an orbax folder")
@@ -89,6 +92,7 @@ def main() -> None:
     from jaxmvd.evaluation.meshes import format_mesh_table, mesh_table
     from jaxmvd.evaluation.refined import format_tables, json_summary, pool_results, run_keyframes, summarize
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
+    from jaxmvd.geometry.frames import BASELINE_RATIO
     from jaxmvd.inference.load import EnsembleMismatch, load_members
     from jaxmvd.models import RAFT
     from jaxmvd.models.raft import load_orbax_variables
@@ -164,7 +168,8 @@ def main() -> None:
                                 raft=raft,
                                 sigma_relative=relative, keyframes=keyframes, format=args.format,
                                 calibration=calibration, opened=(seq, default_offsets),
-                                sigma_scale=sigma_scale, scene_depth=depth)
+                                sigma_scale=sigma_scale, scene_depth=depth,
+                                baseline_ratio=args.baseline_ratio or BASELINE_RATIO)
             summary = summarize(res)
             if args.mesh:
                 summary.update(mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma,

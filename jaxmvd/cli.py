@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import runpy
 import sys
 import warnings
@@ -29,6 +30,7 @@ from pathlib import Path
 from jaxmvd.data.keyframes import KEYFRAMES_HELP, parse_keyframes
 from jaxmvd.data.readers import FORMATS
 from jaxmvd.data.sequence import POSE_CONVENTIONS
+from jaxmvd.geometry.frames import BASELINE_RATIO
 
 
 def _add_sequence_arguments(p: argparse.ArgumentParser) -> None:
@@ -100,9 +102,9 @@ def _add_mesh_arguments(p: argparse.ArgumentParser) -> None:
 def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], float | None]:
     """(policy, offsets, scene depth) of a command's views: --policy as given; else fixed
     offsets where --offsets or the catalogue gives them; else views chosen from the poses
-    (`baseline`, relative to the scene depth estimated from the images and poses)."""
+    (`baseline`, relative to the scene depth estimated from the images and poses, at
+    --baseline-ratio)."""
     from jaxmvd.data.catalog import catalogued
-    from jaxmvd.geometry.frames import BASELINE_RATIO
     from jaxmvd.pipeline.views import scene_depth
 
     policy = args.policy or ("fixed" if args.offsets or catalogued(args.sequence) else "baseline")
@@ -111,17 +113,18 @@ def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], floa
         return policy, offsets, None
     depth = scene_depth(seq, size)
     print(f"views chosen from the poses (--policy baseline): baseline / scene depth near "
-          f"{BASELINE_RATIO:g}, scene depth {depth:.3g} (pose units) from the images and poses")
+          f"{args.baseline_ratio:g}, scene depth {depth:.3g} (pose units) from the images and poses")
     return policy, offsets, depth
 
 
 def _run_check(seq, offsets, strict: bool, policy: str = "fixed", scene_depth: float | None = None,
-               num_views: int = 4) -> bool:
+               num_views: int = 4, ratio: float = BASELINE_RATIO) -> bool:
     from jaxmvd.geometry import select_frames
     from jaxmvd.inference.checks import check_sequence
 
     def views_of(ref):
-        return select_frames(seq.cam_to_world, ref, policy, offsets, num_views, scene_depth=scene_depth)
+        return select_frames(seq.cam_to_world, ref, policy, offsets, num_views, scene_depth=scene_depth,
+                             ratio=ratio)
 
     report = check_sequence(seq, offsets=offsets, views_of=views_of)
     print(report.format())
@@ -135,7 +138,8 @@ def cmd_check(args) -> int:
     dropped = f", {len(seq.dropped_frames)} left out" if seq.dropped_frames else ""
     print(f"{seq}: {len(seq)} frames{dropped}")
     policy, offsets, depth = _views(args, seq, default_offsets, (240, 320))
-    ok = _run_check(seq, offsets, strict=False, policy=policy, scene_depth=depth, num_views=args.views)
+    ok = _run_check(seq, offsets, strict=False, policy=policy, scene_depth=depth, num_views=args.views,
+                    ratio=args.baseline_ratio)
     return 0 if ok else 1
 
 
@@ -167,9 +171,9 @@ def cmd_predict(args) -> int:
     if args.size:
         check_working_size(args.size, image_size, "--size")
     policy, offsets, depth = _views(args, seq, default_offsets, tuple(args.size or (240, 320)))
-    plan_views(seq, keyframes, policy, offsets, args.views, depth)
+    plan_views(seq, keyframes, policy, offsets, args.views, depth, ratio=args.baseline_ratio)
     if not args.no_check:
-        if not _run_check(seq, offsets, args.strict, policy, depth, args.views):
+        if not _run_check(seq, offsets, args.strict, policy, depth, args.views, args.baseline_ratio):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",
                           stacklevel=1)
     if args.adapt is not None:
@@ -191,8 +195,8 @@ def cmd_predict(args) -> int:
     if len(predictors) > 1:
         print(f"deep ensemble of {len(predictors)} checkpoints (flow {flow}, size {size[0]}x{size[1]})")
     settings = PredictSettings(
-        keyframes=args.keyframes, policy=policy, offsets=offsets, scene_depth=depth, num_views=args.views,
-        size=size,
+        keyframes=args.keyframes, policy=policy, offsets=offsets, scene_depth=depth,
+        baseline_ratio=args.baseline_ratio, num_views=args.views, size=size,
         flow=flow, max_sigma=args.max_sigma, calibrated=not args.no_calibration, panels=not args.no_panels,
         keep_triangulation=tuple(m.triangulation_gate for m in members),
         triangulation_sigma=tuple(m.triangulation_sigma for m in members),
@@ -249,7 +253,7 @@ def _adapt_for_predict(args, seq, policy, offsets, depth, keyframes) -> Path:
 
     if len(args.checkpoint) != 1:
         raise SystemExit("error: --adapt adapts one checkpoint; give one --checkpoint")
-    planned = plan_views(seq, keyframes, policy, offsets, args.views, depth)
+    planned = plan_views(seq, keyframes, policy, offsets, args.views, depth, ratio=args.baseline_ratio)
     workdir = args.out / "adapted"
     adapt_checkpoint(seq, planned, args.checkpoint[0], workdir, _adapt_settings(args, args.adapt),
                      size=args.size, flow=args.flow)
@@ -268,7 +272,7 @@ def cmd_adapt(args) -> int:
     if args.size:
         check_working_size(args.size, seq[keyframes[0]].image.shape[:2], "--size")
     policy, offsets, depth = _views(args, seq, default_offsets, tuple(args.size or (240, 320)))
-    planned = plan_views(seq, keyframes, policy, offsets, args.views, depth)
+    planned = plan_views(seq, keyframes, policy, offsets, args.views, depth, ratio=args.baseline_ratio)
     summary = adapt_checkpoint(seq, planned, args.checkpoint, args.workdir, _adapt_settings(args, args.steps),
                                size=args.size, flow=args.flow)
     t = summary["timings"]
@@ -401,12 +405,26 @@ POLICY_HELP = ("how views are chosen; default: fixed offsets for a catalogue seq
                "estimated from the images)")
 
 
+def _positive_ratio(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"a baseline ratio must be finite and > 0, got {text}")
+    return value
+
+
+def _add_ratio_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--baseline-ratio", type=_positive_ratio, default=BASELINE_RATIO, metavar="R",
+                   help=f"baseline policy: the views' target camera distance over the scene depth "
+                        f"(default {BASELINE_RATIO:g}, measured with DIS flow at 240x320)")
+
+
 def _add_keyframe_arguments(p: argparse.ArgumentParser, keyframes_default: str) -> None:
     """The keyframes, their views, the working size and the flow: predict's and adapt's alike."""
     p.add_argument("--keyframes", help=KEYFRAMES_HELP + keyframes_default)
     p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
     p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
     p.add_argument("--offsets", type=int, nargs="+", help="fixed-policy offsets (default: per sequence)")
+    _add_ratio_argument(p)
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
                    help="working size (default: the checkpoint's)")
     p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
@@ -425,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offsets", type=int, nargs="+", help="view offsets of the checked pairs")
     p.add_argument("--policy", default=None, choices=POLICIES, help=POLICY_HELP)
     p.add_argument("--views", type=int, default=4, help="views per keyframe (adaptive and baseline policies)")
+    _add_ratio_argument(p)
     p.add_argument("--strict", action="store_true",
                    help="frames that lack a file or a finite pose are an error (default: left out, warned)")
     p.set_defaults(func=cmd_check)

@@ -61,6 +61,29 @@ def test_commands_keep_catalogue_offsets_and_choose_views_from_the_poses_elsewhe
     assert _views(catalogue, seq, (-2, -1, 1, 2), SIZE) == ("fixed", (-2, -1, 1, 2), None)
     given = SimpleNamespace(policy=None, offsets=[-3, 3], sequence="/somewhere/else")
     assert _views(given, seq, (-2, -1, 1, 2), SIZE) == ("fixed", (-3, 3), None)
-    unknown = SimpleNamespace(policy=None, offsets=None, sequence="/somewhere/else")
+    unknown = SimpleNamespace(policy=None, offsets=None, sequence="/somewhere/else",
+                              baseline_ratio=BASELINE_RATIO)
     policy, _, depth = _views(unknown, seq, (-2, -1, 1, 2), SIZE)
     assert policy == "baseline" and depth > 0
+
+
+def test_the_baseline_ratio_is_an_option_of_predict_check_and_adapt(tmp_path, capsys, monkeypatch):
+    from jaxmvd.cli import build_parser, main
+    from jaxmvd.inference.predict import plan_views
+
+    for command in (["check", "seq"], ["predict", "seq", "--checkpoint", "c", "--out", "o"],
+                    ["adapt", "seq", "--checkpoint", "c", "--workdir", "w"]):
+        assert build_parser().parse_args(command).baseline_ratio == BASELINE_RATIO
+        assert build_parser().parse_args(command + ["--baseline-ratio", "0.05"]).baseline_ratio == 0.05
+        for bad in ("0", "-0.01", "nan"):
+            with pytest.raises(SystemExit):
+                build_parser().parse_args(command + ["--baseline-ratio", bad])
+    assert "must be finite and > 0" in capsys.readouterr().err
+    seq = SyntheticSequence(num_frames=40, size=SIZE, seed=2, step=0.01)
+    near = plan_views(seq, [20], "baseline", (), 4, 2.0)[20]
+    far = plan_views(seq, [20], "baseline", (), 4, 2.0, ratio=0.06)[20]
+    assert max(abs(v - 20) for v in far) > 2 * max(abs(v - 20) for v in near)
+    folder = seq.write_dvmvs(tmp_path / "seq")
+    monkeypatch.setattr("jaxmvd.pipeline.views.scene_depth", lambda *a, **k: 2.0)  # (tested above)
+    assert main(["check", str(folder), "--baseline-ratio", "0.06"]) in (0, 1)
+    assert "near 0.06" in capsys.readouterr().out

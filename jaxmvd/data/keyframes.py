@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jaxmvd.geometry import select_frames
+from jaxmvd.geometry.frames import BASELINE_RATIO
 
 
 @dataclass(frozen=True)
@@ -24,9 +25,10 @@ class FrameRange:
 
 
 def select_keyframes(cam_to_world: np.ndarray, frames: FrameRange, policy: str, offsets, num_views: int,
-                     name: str, scene_depth: float | None = None) -> list[tuple[int, list[int]]]:
+                     name: str, scene_depth: float | None = None,
+                     ratio: float = BASELINE_RATIO) -> list[tuple[int, list[int]]]:
     """(keyframe, views) pairs of a range; views from `select_frames` within the range only
-    (`scene_depth`: the `baseline` policy's)."""
+    (`scene_depth`, `ratio`: the `baseline` policy's)."""
     n = len(cam_to_world)
     stop = n if frames.stop < 0 else min(frames.stop, n)
     start = max(frames.start, 0)
@@ -36,7 +38,7 @@ def select_keyframes(cam_to_world: np.ndarray, frames: FrameRange, policy: str, 
     margin = max(abs(o) for o in offsets) if policy == "fixed" else 0
     pairs = []
     for ref in range(margin, len(local) - margin, frames.stride):
-        views = select_frames(local, ref, policy, offsets, num_views, scene_depth=scene_depth)
+        views = select_frames(local, ref, policy, offsets, num_views, scene_depth=scene_depth, ratio=ratio)
         if views:
             pairs.append((start + ref, [start + v for v in views]))
     if not pairs:

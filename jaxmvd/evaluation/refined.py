@@ -23,6 +23,7 @@ import numpy as np
 from jaxmvd.data.catalog import open_named
 from jaxmvd.data.keyframes import FrameRange, select_keyframes
 from jaxmvd.geometry import select_frames
+from jaxmvd.geometry.frames import BASELINE_RATIO
 from jaxmvd.metrics import (
     COVERAGE_LEVELS,
     depth_metrics,
@@ -73,7 +74,8 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                   keyframes=None, format: str = "auto", calibration: dict | None = None,  # noqa: A002
                   progress: bool = True, opened: tuple | None = None,
                   sigma_scale: float = 1.0, scale_free: bool = False,
-                  flow_cache: dict | None = None, scene_depth: float | None = None) -> KeyframeResults:
+                  flow_cache: dict | None = None, scene_depth: float | None = None,
+                  baseline_ratio: float = BASELINE_RATIO) -> KeyframeResults:
     """Triangulate (and refine, with `refiner` from `jaxmvd.pipeline.make_refiner`) the
     keyframes of a sequence: every keyframe of a frame range (views from the same range), or the
     listed `keyframes` (views from the whole sequence). `baseline` = {"window", "weighting"};
@@ -81,20 +83,22 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
     (Sequence, default offsets) that `open_named` already returned for them, not opened again;
     `sigma_scale`: the checkpoint's post-hoc factor for sigma (`fit_calibration`); `scale_free`:
     without a refiner, triangulate with the scale-free depth gate (a refiner has its own);
-    `flow_cache`: see `jaxmvd.pipeline.keyframe.keyframe_samples`; `scene_depth`: the
-    `baseline` policy's (`jaxmvd.pipeline.views.scene_depth`)."""
+    `flow_cache`: see `jaxmvd.pipeline.keyframe.keyframe_samples`; `scene_depth`, `baseline_ratio`:
+    the `baseline` policy's (`jaxmvd.pipeline.views.scene_depth`)."""
     seq, default_offsets = opened or open_named(sequence, format, **(calibration or {}))
     path = seq.root
     offsets = tuple(offsets) if offsets else default_offsets
     if keyframes is None:
         frames = frames or FrameRange(str(path))
-        pairs = select_keyframes(seq.cam_to_world, frames, policy, offsets, num_views, str(path), scene_depth)
+        pairs = select_keyframes(seq.cam_to_world, frames, policy, offsets, num_views, str(path), scene_depth,
+                                 baseline_ratio)
     else:
         pairs = []
         for k in keyframes:
             if not 0 <= k < len(seq):
                 raise IndexError(f"{path}: keyframe {k} outside the sequence's {len(seq)} frames")
-            views = select_frames(seq.cam_to_world, k, policy, offsets, num_views, scene_depth=scene_depth)
+            views = select_frames(seq.cam_to_world, k, policy, offsets, num_views, scene_depth=scene_depth,
+                                  ratio=baseline_ratio)
             if not views:
                 raise ValueError(f"{path}: the {policy} policy found no view for keyframe {k}")
             pairs.append((k, views))

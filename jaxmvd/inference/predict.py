@@ -32,6 +32,7 @@ from jaxmvd.data import build_sample, prepare_frame
 from jaxmvd.data.keyframes import parse_keyframes
 from jaxmvd.evaluation.report import colour_ranges
 from jaxmvd.geometry import select_frames
+from jaxmvd.geometry.frames import BASELINE_RATIO
 from jaxmvd.inference import outputs
 from jaxmvd.inference.load import Member
 from jaxmvd.metrics import depth_metrics
@@ -45,6 +46,7 @@ class PredictSettings:
     policy: str = "fixed"
     offsets: tuple[int, ...] = (-2, -1, 1, 2)
     scene_depth: float | None = None  # the `baseline` policy's (`jaxmvd.pipeline.views.scene_depth`)
+    baseline_ratio: float = BASELINE_RATIO  # the `baseline` policy's target baseline / scene depth
     num_views: int = 4
     size: tuple[int, int] = (240, 320)
     flow: str = "dis"
@@ -124,14 +126,15 @@ def _check_resume(stamp: Path, inputs: dict) -> None:
 
 
 def plan_views(seq, keyframes, policy: str, offsets, num_views: int, scene_depth=None,
-               log=None) -> dict[int, list[int]]:
+               log=None, ratio: float = BASELINE_RATIO) -> dict[int, list[int]]:
     """{keyframe: views} (`select_frames`); keyframes that have no views (offsets beyond the
     sequence, no qualifying frame) are left out, `log`ged by name with why; a ValueError when
     none has views."""
     planned, skipped = {}, {}
     for k in keyframes:
         try:
-            views = select_frames(seq.cam_to_world, k, policy, offsets, num_views, scene_depth=scene_depth)
+            views = select_frames(seq.cam_to_world, k, policy, offsets, num_views, scene_depth=scene_depth,
+                                  ratio=ratio)
         except IndexError as err:
             skipped[k] = str(err)
             continue
@@ -331,7 +334,7 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         raise ValueError(f"{out_dir} is a file, not a folder: give predict a folder (made if absent)")
     keyframes = parse_keyframes(settings.keyframes or "::5", len(seq))
     planned = plan_views(seq, keyframes, settings.policy, settings.offsets, settings.num_views,
-                         settings.scene_depth, log)
+                         settings.scene_depth, log, settings.baseline_ratio)
     out_dir.mkdir(parents=True, exist_ok=True)
     stamp = out_dir / "settings.json"
     inputs = run_inputs(seq, predictor, settings)
