@@ -80,6 +80,8 @@ def main() -> None:
                                       "adapt": {k: r["adapt"][k] for k in ("keyframes", "held_out",
                                                                           "self_labelled_pct", "calibration",
                                                                           "timings")}}
+                # Merged into the file as it is now: another study writing it meanwhile keeps its rows.
+                results = {**(json.loads(path.read_text()) if path.is_file() else {}), **results}
                 path.write_text(json.dumps(results, indent=2) + "\n")
                 (args.out / "adaptation.md").write_text(markdown(results) + "\n")
                 a, u = results[case.name]["adapted"], results[case.name]["unadapted"]
