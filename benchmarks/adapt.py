@@ -3,7 +3,7 @@
     python benchmarks/adapt.py --checkpoint runs/default [--steps 300] [--workdir /tmp/adapt_bench]
 
 The embedded sample's keyframes 2, 6, ..., 198 (50; views -2 -1 1 2) adapted from CHECKPOINT
-with the default settings (batch 4 of 128x160 crops, the three losses): wall seconds of the
+with the default settings (batch 4 of 128x160 crops, the photometric loss): wall seconds of the
 input preparation (DIS flow, triangulation, normals), of the whole fine-tuning (compile included)
 and per step (the median after the first), and the process's peak RSS. The workdir is emptied
 first.
