@@ -20,13 +20,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from views_study import SIZE, every_nth  # noqa: E402
+from views_study import SIZE, rmse_on_gt, study_cases, triangulated  # noqa: E402
 
-from jaxmvd.data import SyntheticSequence, build_sample  # noqa: E402
-from jaxmvd.data.catalog import open_named  # noqa: E402
 from jaxmvd.geometry import select_frames  # noqa: E402
-from jaxmvd.metrics import depth_metrics  # noqa: E402
-from jaxmvd.pipeline import compute_flows, triangulate_sample  # noqa: E402
 from jaxmvd.pipeline.views import scene_depth  # noqa: E402
 
 RATIOS = (0.007, 0.01, 0.014, 0.02, 0.028, 0.04)
@@ -37,15 +33,13 @@ def stats(seq, refs, depth, ratio) -> dict:
     rows = []
     for ref in refs:
         views = select_frames(seq.cam_to_world, ref, "baseline", scene_depth=depth, ratio=ratio)
-        sample = build_sample(seq, ref, views, SIZE)
-        flows, valid = compute_flows(sample, "dis")
-        tri = triangulate_sample(sample, flows, valid, scale_free=True)
+        sample, tri = triangulated(seq, ref, views)
         d, res, sh = (np.asarray(x) for x in (tri.depth, tri.residual, tri.sqrt_hessian))
         has = (d > 0) & (sh > 0)
         rel = np.where(has, res / np.where(has, sh * d, 1), np.nan)
-        scored = (sample["gt_depth"] > 0) & (d > 0)
-        rmse = depth_metrics(d, sample["gt_depth"], scored)["rmse"] if scored.any() else np.nan
         gt = sample["gt_depth"]
+        rmse = rmse_on_gt(d, gt)
+        scored = (gt > 0) & (d > 0)
         absrel = np.nanmedian(np.where(scored, np.abs(d - gt) / np.where(scored, gt, 1), np.nan))
         rows.append(dict(rmse=rmse, share=float(has.mean()), med_rel=float(np.nanmedian(rel)),
                          p90_rel=float(np.nanpercentile(rel, 90)),
@@ -59,15 +53,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/views_criteria.json"))
     args = p.parse_args(argv)
-    holo, _ = open_named("embedded")
-    kitchen, _ = open_named("7scenes_redkitchen")
-    kitchen4 = every_nth(kitchen, 4)
-    dense = SyntheticSequence(num_frames=160, size=SIZE, seed=3, step=0.005)
-    spread = lambda n, m, k=9: sorted({int(x) for x in np.linspace(m, n - 1 - m, k)})  # noqa: E731
-    cases = {"hololens": (holo, list(range(35, 170, 15))), "redkitchen": (kitchen, spread(len(kitchen), 40)),
-             "redkitchen4": (kitchen4, spread(len(kitchen4), 32)), "dense": (dense, list(range(40, 121, 10)))}
+    # (the JSON's keys, as first written)
+    keys = {"hololens": "hololens", "redkitchen": "redkitchen", "redkitchen_every4": "redkitchen4",
+            "synthetic_dense": "dense"}
     out = {}
-    for name, (seq, refs) in cases.items():
+    for (_, short), (seq, refs) in study_cases().items():
+        name = keys[short]
         t, depth = time.time(), scene_depth(seq, SIZE)
         out[name] = {str(r): stats(seq, refs, depth, r) for r in RATIOS}
         for r, v in out[name].items():

@@ -26,19 +26,30 @@ RATIOS = (0.01, 0.015, 0.02, 0.03)
 SIZE = (240, 320)
 
 
-def triangulation_rmse(seq, refs, views_of) -> float:
-    """Mean over keyframes of the triangulation's RMSE on pixels with GT and a triangulated depth."""
+def triangulated(seq, ref: int, views):
+    """(sample, triangulation) of keyframe `ref` from `views`: DIS flow, the scale-free gate."""
     from jaxmvd.data import build_sample
-    from jaxmvd.metrics import depth_metrics
     from jaxmvd.pipeline import compute_flows, triangulate_sample
 
+    sample = build_sample(seq, ref, views, SIZE)
+    flows, valid = compute_flows(sample, "dis")
+    return sample, triangulate_sample(sample, flows, valid, scale_free=True)
+
+
+def rmse_on_gt(depth, gt) -> float:
+    """RMSE of `depth` on the pixels with GT and a depth (NaN where there are none)."""
+    from jaxmvd.metrics import depth_metrics
+
+    scored = (gt > 0) & (depth > 0)
+    return depth_metrics(depth, gt, scored)["rmse"] if scored.any() else np.nan
+
+
+def triangulation_rmse(seq, refs, views_of) -> float:
+    """Mean over keyframes of the triangulation's RMSE on pixels with GT and a triangulated depth."""
     out = []
     for ref in refs:
-        sample = build_sample(seq, ref, views_of(ref), SIZE)
-        flows, valid = compute_flows(sample, "dis")
-        tri = np.asarray(triangulate_sample(sample, flows, valid, scale_free=True).depth)
-        scored = (sample["gt_depth"] > 0) & (tri > 0)
-        out.append(depth_metrics(tri, sample["gt_depth"], scored)["rmse"] if scored.any() else np.nan)
+        sample, tri = triangulated(seq, ref, views_of(ref))
+        out.append(rmse_on_gt(np.asarray(tri.depth), sample["gt_depth"]))
     return float(np.nanmean(out))
 
 
@@ -77,24 +88,30 @@ def study(name, seq, refs) -> dict:
     return out
 
 
-def main(argv=None) -> int:
+def study_cases() -> dict:
+    """{(title, short name): (sequence, keyframes)} of the study's four sequences."""
     from jaxmvd.data import SyntheticSequence
     from jaxmvd.data.catalog import open_named
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("runs/views_study.json"))
-    args = p.parse_args(argv)
     holo, _ = open_named("embedded")
     kitchen, _ = open_named("7scenes_redkitchen")
     kitchen4 = every_nth(kitchen, 4)
     dense = SyntheticSequence(num_frames=160, size=SIZE, seed=3, step=0.005)
-    spread = lambda n, m, k=9: sorted({int(x) for x in np.linspace(m, n - 1 - m, k)})  # noqa: E731
-    results = {
-        "hololens (embedded)": study("hololens", holo, list(range(35, 170, 15))),
-        "redkitchen": study("redkitchen", kitchen, spread(len(kitchen), 40)),
-        "redkitchen, every 4th file": study("redkitchen_every4", kitchen4, spread(len(kitchen4), 32)),
-        "procedural, 5 mm a frame": study("synthetic_dense", dense, list(range(40, 121, 10))),
-    }
+
+    def spread(n, margin, k=9):
+        return sorted({int(x) for x in np.linspace(margin, n - 1 - margin, k)})
+
+    return {("hololens (embedded)", "hololens"): (holo, list(range(35, 170, 15))),
+            ("redkitchen", "redkitchen"): (kitchen, spread(len(kitchen), 40)),
+            ("redkitchen, every 4th file", "redkitchen_every4"): (kitchen4, spread(len(kitchen4), 32)),
+            ("procedural, 5 mm a frame", "synthetic_dense"): (dense, list(range(40, 121, 10)))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/views_study.json"))
+    args = p.parse_args(argv)
+    results = {title: study(name, seq, refs) for (title, name), (seq, refs) in study_cases().items()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from jaxmvd.data import prepare_frame
-from jaxmvd.fusion import extract_mesh, fuse, mesh_metrics, pixel_weights, volume_spec
+from jaxmvd.fusion import extract_mesh, fuse, pixel_weights, volume_spec
+from jaxmvd.fusion.mesh import scores_of, surface_distances
 
 MESH_ROWS = ("triangulated", "baseline", "refined_uniform", "refined_sigma", "refined_cut")
 MESH_RELATIVE_CUT = 0.1  # the default cut: sigma above 10 % of the depth
@@ -56,23 +57,24 @@ def mesh_table(res, seq, size, voxel: float | None = None, max_sigma: float | No
         rows["refined_cut"] = (refined, np.where(keep, ones_of(refined), 0.0))
     observed = (ref_volume["weight"], spec)
 
-    def scores(mesh):
-        return (mesh_metrics(mesh[:2], ref[:2], count=count, observed=observed),
-                mesh_metrics(mesh[:2], ref[:2], count=count, max_distance=None))
+    def scores(mesh):  # (protocol, whole mesh) from one sampling
+        distances = surface_distances(mesh[:2], ref[:2], count)
+        return scores_of(distances, observed=observed), scores_of(distances, max_distance=None)
 
-    out, whole, volumes = {}, {}, {}
+    out, whole, sigma_volume = {}, {}, None
     for row, (depth, w) in rows.items():
-        volumes[row] = fuse(np.asarray(depth, np.float32), Ks, poses, w, colours, spec)[0]
-        out[row], whole[row] = scores(extract_mesh(volumes[row], spec))
+        volume = fuse(np.asarray(depth, np.float32), Ks, poses, w, colours, spec)[0]
+        out[row], whole[row] = scores(extract_mesh(volume, spec))
+        if row == "refined_sigma":
+            sigma_volume = volume  # (the thresholds below re-mesh it; the other volumes go)
     cut = f"sigma <= {max_sigma:g}" if max_sigma is not None else f"sigma <= {MESH_RELATIVE_CUT:g} x depth"
     reference = {"voxel": spec.voxel, "trunc": spec.trunc, "shape": list(spec.shape),
                  "faces": int(len(ref[1])), "observed": float(np.mean(ref_volume["weight"] > 0)),
                  "cut": cut}
     entries = {"mesh": out, "mesh_whole": whole, "mesh_reference": reference}
-    if thresholds and "refined_sigma" in volumes:
+    if thresholds and sigma_volume is not None:
         entries["mesh_sigma_thresholds"] = {
-            f"{t:g}": dict(zip(("protocol", "whole"),
-                               scores(extract_mesh(volumes["refined_sigma"], spec, min_weight=t))))
+            f"{t:g}": dict(zip(("protocol", "whole"), scores(extract_mesh(sigma_volume, spec, min_weight=t))))
             for t in thresholds}
     return entries
 

@@ -146,6 +146,13 @@ def mesh_metrics(pred: tuple[np.ndarray, np.ndarray], ref: tuple[np.ndarray, np.
     of the reference's volume, to leave out predicted points where it never looked (when every
     one is there, all are kept, as the protocol); `max_distance` caps each distance (None: no
     cap). A mesh with no surface scores the cap (or infinity) and 0 %."""
+    return scores_of(surface_distances(pred, ref, count, seed), threshold, observed, max_distance)
+
+
+def surface_distances(pred, ref, count: int = MESH_SAMPLES, seed: int = 0):
+    """(predicted points [M, 3], each one's distance to the reference, each reference point's to
+    the prediction) of points sampled on both meshes; M = 0 when the prediction has no surface.
+    One sampling and one pair of KD-tree queries serve every scoring (`scores_of`)."""
     from scipy.spatial import cKDTree
 
     p = sample_surface(*pred, count, seed)
@@ -153,14 +160,21 @@ def mesh_metrics(pred: tuple[np.ndarray, np.ndarray], ref: tuple[np.ndarray, np.
     if len(r) == 0:
         raise ValueError("the reference mesh has no surface")
     if len(p) == 0:
+        return p, np.zeros(0), np.zeros(0)
+    return p, cKDTree(r).query(p)[0], cKDTree(p).query(r)[0]
+
+
+def scores_of(distances, threshold: float = F_SCORE_THRESHOLD, observed=None,
+              max_distance: float | None = MAX_DISTANCE) -> dict:
+    """`mesh_metrics` of `surface_distances`' output (the same arguments)."""
+    p, to_ref, to_pred = distances
+    if len(p) == 0:
         worst = float("inf") if max_distance is None else float(max_distance)
         return {"accuracy": worst, "completeness": worst, "chamfer": worst,
                 "precision": 0.0, "recall": 0.0, "f_score": 0.0}
-    to_pred, _ = cKDTree(p).query(r)
     if observed is not None:
         keep = observed_points(p, *observed)
-        p = p[keep] if keep.any() else p
-    to_ref, _ = cKDTree(r).query(p)
+        to_ref = to_ref[keep] if keep.any() else to_ref
     if max_distance is not None:
         to_ref, to_pred = np.minimum(to_ref, max_distance), np.minimum(to_pred, max_distance)
     precision = 100.0 * float(np.mean(to_ref < threshold))
