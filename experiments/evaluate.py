@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from jaxmvd.data import FORMATS
@@ -83,14 +84,24 @@ def main() -> None:
     parser.add_argument("--max-sigma", type=float,
                         help="--mesh: the refined_cut row's cut in metres (default sigma <= 0.1 x depth)")
     parser.add_argument("--json", type=Path, help="write the summary here")
+    parser.add_argument("--save-maps", type=Path, metavar="DIR",
+                        help="also write each sequence's keyframe maps (image, GT, triangulated, refined, "
+                             "sigma, K, poses) to DIR/NAME.npz, e.g. for experiments/fusion_weights.py")
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
     explicit_size, args.size = args.size is not None, tuple(args.size or (240, 320))
 
     from jaxmvd.data.catalog import catalogued, open_named
     from jaxmvd.data.sample import check_working_size
-    from jaxmvd.evaluation.meshes import format_mesh_table, mesh_table
-    from jaxmvd.evaluation.refined import format_tables, json_summary, pool_results, run_keyframes, summarize
+    from jaxmvd.evaluation.meshes import format_mesh_table, keyframe_cameras, mesh_table
+    from jaxmvd.evaluation.refined import (
+        format_tables,
+        json_summary,
+        pool_results,
+        run_keyframes,
+        save_maps,
+        summarize,
+    )
     from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
     from jaxmvd.geometry.frames import BASELINE_RATIO
     from jaxmvd.inference.load import EnsembleMismatch, load_members
@@ -171,6 +182,11 @@ def main() -> None:
                                 sigma_scale=sigma_scale, scene_depth=depth,
                                 baseline_ratio=args.baseline_ratio or BASELINE_RATIO)
             summary = summarize(res)
+            if args.save_maps:
+                args.save_maps.mkdir(parents=True, exist_ok=True)
+                cameras = keyframe_cameras(seq, res.keyframes, args.size)
+                stem = re.sub(r"[^A-Za-z0-9._-]+", "_", res.name)  # a name may be a relative path
+                save_maps(res, args.save_maps / f"{stem}.npz", *cameras)
             if args.mesh:
                 summary.update(mesh_table(res, seq, tuple(args.size), args.voxel, args.max_sigma,
                                           thresholds=args.mesh_thresholds or ()))

@@ -136,6 +136,19 @@ def run_keyframes(sequence: str, frames: FrameRange | None, *, size, policy: str
                            extra={k: v for k, v in extra.items() if v is not None}, sigma_scale=sigma_scale)
 
 
+def save_maps(res: KeyframeResults, path, K: np.ndarray, cam_to_world: np.ndarray) -> None:
+    """Write one sequence's evaluated keyframes as an .npz (keyframes, image, gt, tri, refined
+    (the last IRM step), sigma (metres, scaled), K [N, 3, 3] at the working size, cam_to_world),
+    so that fusion or any other study can reuse the maps without running the network again."""
+    arrays = {"keyframes": np.asarray(res.keyframes), "image": np.asarray(res.image, np.float32),
+              "gt": np.asarray(res.gt_depth, np.float32), "tri": np.asarray(res.tri_depth, np.float32),
+              "K": np.asarray(K, np.float32), "cam_to_world": np.asarray(cam_to_world, np.float64)}
+    if res.depth is not None:
+        arrays.update(refined=np.asarray(res.depth[:, -1], np.float32),
+                      sigma=np.asarray(res.sigma, np.float32))
+    np.savez_compressed(path, **arrays)
+
+
 def evaluate_ranges(refiner, ranges, *, size, policy: str, offsets, num_views: int, flow: str, baseline: dict,
                     raft=None, sigma_relative: bool = False, progress: bool = True, sigma_scale: float = 1.0):
     """(summaries {name: summary}, results) of a refiner (`jaxmvd.pipeline.make_refiner`) on frame
