@@ -209,7 +209,11 @@ def test_evaluate_mesh_scores_each_row_against_the_gt_mesh_in_the_json(tmp_path,
     folder = SyntheticSequence(num_frames=12, size=(64, 96), seed=4, step=0.08).write_dvmvs(tmp_path / "seq")
     out = tmp_path / "eval.json"
     assert main(["evaluate", str(folder), "--offsets", "-2", "-1", "1", "2", "--size", "64", "96",
-                 "--keyframes", "4", "--mesh", "--json", str(out), "--out", str(tmp_path / "figs")]) == 0
+                 "--keyframes", "4", "--mesh", "--json", str(out), "--out", str(tmp_path / "figs"),
+                 "--save-maps", str(tmp_path / "maps")]) == 0
+    maps = np.load(tmp_path / "maps" / "seq.npz")  # no checkpoint: no refined depth or sigma
+    assert set(maps.files) == {"keyframes", "image", "gt", "tri", "K", "cam_to_world"}
+    assert maps["tri"].shape == maps["gt"].shape == (4, 64, 96) and maps["K"].shape == (4, 3, 3)
     assert "| triangulated |" in capsys.readouterr().out
     entry = json.loads(out.read_text())["seq"]
     assert set(entry["mesh"]) == {"triangulated", "baseline"}  # no checkpoint: no refined rows
@@ -241,3 +245,46 @@ def test_mesh_table_scores_the_sigma_volume_at_each_meshing_threshold():
     assert set(sweep) == {"0.1", "1"}
     assert sweep["1"]["protocol"] == entries["mesh"]["refined_sigma"]  # the row is threshold 1
     assert sweep["1"]["whole"] == entries["mesh_whole"]["refined_sigma"]
+
+
+def _maps(tmp_path, bad_share=0.3):
+    """A maps file as evaluate.py --save-maps writes it: GT with 1 % noise, a share of pixels 25 %
+    too far, and a sigma that ranks them only by chance."""
+    from jaxmvd.evaluation.refined import KeyframeResults, save_maps
+
+    syn = SyntheticSequence(num_frames=8, size=(48, 64), seed=3)
+    keyframes = [1, 3, 5, 7]
+    gt = np.stack([syn[k].depth for k in keyframes]).astype(np.float32)
+    rng = np.random.default_rng(0)
+    bad = rng.random(gt.shape) < bad_share
+    depth = (gt * (1 + 0.01 * rng.standard_normal(gt.shape)) * np.where(bad, 1.25, 1.0)).astype(np.float32)
+    sigma = (0.05 * gt * rng.uniform(0.5, 2, gt.shape)).astype(np.float32)
+    none = np.zeros_like(gt)
+    res = KeyframeResults("syn", keyframes, [[]] * 4, np.stack([syn[k].image for k in keyframes]) / 255.0, gt,
+                          depth, none, none, depth, depth=depth[:, None], sigma=sigma)
+    path = tmp_path / "syn.npz"
+    save_maps(res, path, np.stack([syn.K] * 4), np.stack([syn.cam_to_world[k] for k in keyframes]))
+    return path, gt, depth, bad
+
+
+def test_fusion_weights_study_oracle_beats_uniform_and_consistency_counts_agreeing_keyframes(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import fusion_weights
+
+    path, gt, depth, bad = _maps(tmp_path)
+    m = np.load(path)
+    exact = fusion_weights.consistent_views(m["gt"], m["K"], m["cam_to_world"], 0.01)
+    assert (exact >= 1).mean() > 0.9  # exact depth agrees with the other keyframes wherever they see it
+    one_off = m["gt"] * np.array([1.25, 1, 1, 1], np.float32)[:, None, None]  # keyframe 0 is 25 % too far
+    counts = fusion_weights.consistent_views(one_off, m["K"], m["cam_to_world"], 0.05)
+    assert (counts[0] >= 1).mean() < 0.05 and (counts[1:] >= 1).mean() > 0.9
+    assert counts[1:].max() <= 2  # keyframe 0 agrees with none of them
+    res = fusion_weights.study(path)
+    mesh = res["mesh"]
+    assert mesh["oracle 1/err²"]["f_score"] > mesh["uniform"]["f_score"] + 5
+    # sigma was drawn independently of the error (over depth it is even lower where depth is too far)
+    assert res["spearman_sigma_error"] < 0.1
+    assert "| uniform |" in fusion_weights.table({str(path): res, str(tmp_path / "b" / "syn.npz"): res})
