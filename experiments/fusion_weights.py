@@ -41,26 +41,23 @@ def consistent_views(depths, K, cam_to_world, tolerance: float) -> np.ndarray:
     """[N, H, W] count of the other keyframes whose depth map agrees with each pixel's 3-D point
     (its projected depth within `tolerance` relative, at the nearest pixel): the geometric
     consistency filter of MVS fusion (COLMAP, MVSNet), which needs no GT."""
+    from jaxmvd.geometry.host import transform, unproject
+
     n, h, w = depths.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
-    counts = np.zeros((n, h * w), np.int32)
+    counts = np.zeros((n, h, w), np.int32)
     for i in range(n):
-        d = depths[i].reshape(-1).astype(np.float64)
-        rays = pix @ np.linalg.inv(K[i]).T
-        world = rays * d[:, None] @ cam_to_world[i][:3, :3].T + cam_to_world[i][:3, 3]
+        world = transform(unproject(depths[i], K[i]), cam_to_world[i])
         for j in set(range(n)) - {i}:
-            to_j = np.linalg.inv(cam_to_world[j])
-            cam = world @ to_j[:3, :3].T + to_j[:3, 3]
-            z = cam[:, 2]
-            front = (d > 0) & (z > 1e-6)  # points behind camera j are not compared
-            proj = cam @ K[j].T / np.where(front, z, 1.0)[:, None]
-            uj, vj = np.round(proj[:, 0]).astype(int), np.round(proj[:, 1]).astype(int)
+            cam = transform(world, np.linalg.inv(cam_to_world[j]))
+            z = cam[..., 2]
+            front = (depths[i] > 0) & (z > 1e-6)  # points behind camera j are not compared
+            proj = cam @ np.asarray(K[j], np.float64).T / np.where(front, z, 1.0)[..., None]
+            uj, vj = np.round(proj[..., 0]).astype(int), np.round(proj[..., 1]).astype(int)
             inside = front & (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
             dj = np.zeros_like(z)
             dj[inside] = depths[j][vj[inside], uj[inside]]
             counts[i] += inside & (dj > 0) & (np.abs(dj - z) <= tolerance * z)
-    return counts.reshape(n, h, w)
+    return counts
 
 
 def spearman(a, b) -> float:
