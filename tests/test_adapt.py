@@ -220,3 +220,13 @@ def test_predict_with_adapt_is_one_command(smoke_run, tmp_path, capsys):
     assert meta["adapted"]["settings"]["steps"] == 2
     settings = json.loads((out / "settings.json").read_text())
     assert settings["extra"]["checkpoint"] == str(out / "adapted")
+
+
+def test_settings_without_a_loss_that_sees_the_images_are_refused():
+    from jaxmvd.train.adapt import AdaptSettings
+
+    with pytest.raises(ValueError, match="smoothness loss alone flattens"):
+        AdaptSettings(photometric=0.0, smoothness=1e-3)
+    with pytest.raises(ValueError, match="one of them > 0"):
+        AdaptSettings(photometric=0.0)
+    AdaptSettings(photometric=0.0, self_label=1.0, smoothness=1e-3)  # anchored by the self-labels
