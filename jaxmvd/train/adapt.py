@@ -95,7 +95,7 @@ class AdaptSettings:
         if bad or not any(weights.values()):
             raise ValueError(f"loss weights must be finite and >= 0, one of them > 0; got {weights}")
         if not self.self_label and not self.photometric:
-            # Nothing then ties the depth to the images: measured, it flattens (RMSE 4-10x worse).
+            # Nothing then ties the depth to the images: measured, it flattens (RMSE 6-10x the unadapted).
             raise ValueError("the smoothness loss alone flattens the depth (docs/results/adaptation.md); "
                              "turn on the photometric loss or the self-labels beside it")
         if not 0.0 < self.learning_rate < float("inf"):
