@@ -37,6 +37,19 @@ def _intrinsics(text: str | None):
     return Path(text)
 
 
+def _ratio(text: str):
+    """--baseline-ratio: 'auto' or a finite number > 0."""
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give 'auto' or a finite ratio > 0")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -51,9 +64,9 @@ def main() -> None:
     parser.add_argument("--policy", default=None, choices=("fixed", "adaptive", "baseline"),
                         help="how views are chosen; default: fixed offsets for a catalogue sequence or "
                              "with --offsets, else baseline (from the poses)")
-    parser.add_argument("--baseline-ratio", type=float, default=None, metavar="R",
-                        help="--policy baseline: target camera distance over the scene depth (default "
-                             "jaxmvd.geometry.frames.BASELINE_RATIO)")
+    parser.add_argument("--baseline-ratio", type=_ratio, default="auto", metavar="R",
+                        help="--policy baseline: target camera distance over the scene depth, or 'auto' "
+                             "(the default: chosen per sequence by jaxmvd.pipeline.views.choose_ratio)")
     parser.add_argument("--flow", default=None, choices=("gt", "dis", "raft", "raft_flip"),
                         help="flow source (default: the checkpoint's, else dis)")
     parser.add_argument("--raft-weights", type=Path, help="RAFT weights for --flow raft: an orbax folder")
@@ -108,7 +121,7 @@ def main() -> None:
     from jaxmvd.models import RAFT
     from jaxmvd.models.raft import load_orbax_variables
     from jaxmvd.pipeline import RaftFlow, make_ensemble_refiner
-    from jaxmvd.pipeline.views import scene_depth
+    from jaxmvd.pipeline.views import choose_ratio, scene_depth
 
     refiner, relative, raft, sigma_scale = None, False, None, 1.0
     baseline = {"window": 7, "weighting": "inverse_residual"}
@@ -172,15 +185,18 @@ def main() -> None:
                 check_working_size(args.size, seq[0].image.shape[:2], "--size")
             keyframes = parse_keyframes(args.keyframes or "12", len(seq), margin)
             depth = scene_depth(seq, tuple(args.size)) if policy == "baseline" else None
+            ratio = BASELINE_RATIO if args.baseline_ratio == "auto" else args.baseline_ratio
+            if depth is not None and args.baseline_ratio == "auto":
+                ratio, _ = choose_ratio(seq, depth, tuple(args.size), num_views=args.views)
             if depth is not None:
-                print(f"{name}: views chosen from the poses, scene depth {depth:.3g}")
+                print(f"{name}: views chosen from the poses, scene depth {depth:.3g}, ratio {ratio:g}")
             res = run_keyframes(name, None, size=tuple(args.size), policy=policy, offsets=offsets,
                                 num_views=args.views, flow=flow, baseline=baseline, refiner=refiner,
                                 raft=raft,
                                 sigma_relative=relative, keyframes=keyframes, format=args.format,
                                 calibration=calibration, opened=(seq, default_offsets),
                                 sigma_scale=sigma_scale, scene_depth=depth,
-                                baseline_ratio=args.baseline_ratio or BASELINE_RATIO)
+                                baseline_ratio=ratio)
             summary = summarize(res)
             if args.save_maps:
                 args.save_maps.mkdir(parents=True, exist_ok=True)

@@ -6,7 +6,11 @@ keyframes and sequences of `views_study.py`.
 
 Per ratio, means over keyframes of: rmse (GT; scores only), gt_medrel (GT median |d - gt| / gt),
 share (pixels triangulated), med_rel / p90_rel (median / 90th percentile of the gate's test,
-residual / (sqrt_hessian * depth)), good / good1 (share of pixels whose test is <= 0.2 / 0.1).
+residual / (sqrt_hessian * depth)), good / good1 (share of pixels whose test is <= 0.2 / 0.1),
+fb_ok (share of pixels whose DIS flow to a view and back lands within FB_PIXELS of where it
+started, `jaxmvd.pipeline.views.forward_backward_ok`, mean over views: the flow's gross
+failures, which the gate's first-order test does not see), good_fb (share with test <= 0.2
+and the flow consistent in every view: what `choose_ratio` maximises).
 """
 
 import argparse
@@ -23,11 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from views_study import SIZE, rmse_on_gt, study_cases, triangulated  # noqa: E402
 
 from jaxmvd.geometry import select_frames  # noqa: E402
-from jaxmvd.pipeline.views import scene_depth  # noqa: E402
+from jaxmvd.pipeline.views import forward_backward_ok, scene_depth  # noqa: E402
 
 RATIOS = (0.007, 0.01, 0.014, 0.02, 0.028, 0.04)
-
-
 def stats(seq, refs, depth, ratio) -> dict:
     """Means over keyframes `refs` of the module's statistics at one ratio."""
     rows = []
@@ -41,9 +43,13 @@ def stats(seq, refs, depth, ratio) -> dict:
         rmse = rmse_on_gt(d, gt)
         scored = (gt > 0) & (d > 0)
         absrel = np.nanmedian(np.where(scored, np.abs(d - gt) / np.where(scored, gt, 1), np.nan))
+        images = sample["images"]
+        fb = np.stack([forward_backward_ok(images[0], view) for view in images[1:]])
+        good = np.where(has, rel, np.inf) <= 0.2
         rows.append(dict(rmse=rmse, share=float(has.mean()), med_rel=float(np.nanmedian(rel)),
                          p90_rel=float(np.nanpercentile(rel, 90)),
-                         good=float(np.mean(np.where(has, rel, np.inf) <= 0.2)),
+                         good=float(good.mean()), fb_ok=float(fb.mean()),
+                         good_fb=float(np.mean(good & fb.all(0))),
                          good1=float(np.mean(np.where(has, rel, np.inf) <= 0.1)),
                          gt_medrel=float(absrel)))
     return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}

@@ -67,7 +67,7 @@ def every_nth(seq, n: int):
 
 def study(name, seq, refs) -> dict:
     from jaxmvd.geometry import select_frames
-    from jaxmvd.pipeline.views import scene_depth
+    from jaxmvd.pipeline.views import choose_ratio, scene_depth
 
     t = time.perf_counter()
     depth = scene_depth(seq, SIZE)
@@ -80,9 +80,15 @@ def study(name, seq, refs) -> dict:
         return lambda r: select_frames(seq.cam_to_world, r, "baseline", scene_depth=depth, ratio=ratio)
 
     policy = {str(ratio): triangulation_rmse(seq, refs, baseline(ratio)) for ratio in RATIOS}
+    t_auto = time.perf_counter()
+    auto, shares = choose_ratio(seq, depth, SIZE)  # --baseline-ratio auto (the commands' default)
+    t_auto = time.perf_counter() - t_auto
+    policy["auto"] = triangulation_rmse(seq, refs, baseline(auto))
     best = min(fixed, key=fixed.get)
     out = {"keyframes": refs, "scene_depth": depth, "fixed": fixed, "baseline": policy, "best_fixed": best,
            "baseline_over_best": {r: v / fixed[best] for r, v in policy.items()},
+           "auto": {"ratio": auto, "usable_share": {str(r): v for r, v in shares.items()},
+                    "seconds": t_auto},
            "seconds": time.perf_counter() - t}
     print(name, json.dumps(out), flush=True)
     return out

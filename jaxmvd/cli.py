@@ -105,15 +105,23 @@ def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], floa
     (`baseline`, relative to the scene depth estimated from the images and poses, at
     --baseline-ratio)."""
     from jaxmvd.data.catalog import catalogued
-    from jaxmvd.pipeline.views import scene_depth
+    from jaxmvd.pipeline.views import choose_ratio, scene_depth
 
     policy = args.policy or ("fixed" if args.offsets or catalogued(args.sequence) else "baseline")
     offsets = tuple(args.offsets or default_offsets)
+    auto = getattr(args, "baseline_ratio", None) == "auto"
+    if auto:  # resolved here once, so that every later use sees a number
+        args.baseline_ratio = BASELINE_RATIO
     if policy != "baseline":
         return policy, offsets, None
     depth = scene_depth(seq, size)
+    chosen = ""
+    if auto:
+        args.baseline_ratio, shares = choose_ratio(seq, depth, size, num_views=args.views)
+        chosen = (" (--baseline-ratio auto: usable pixels " + ", ".join(f"{r:g}: {v:.0%}" for r, v in
+                                                                        shares.items()) + ")")
     print(f"views chosen from the poses (--policy baseline): baseline / scene depth near "
-          f"{args.baseline_ratio:g}, scene depth {depth:.3g} (pose units) from the images and poses")
+          f"{args.baseline_ratio:g}{chosen}, scene depth {depth:.3g} (pose units) from the images and poses")
     return policy, offsets, depth
 
 
@@ -405,7 +413,9 @@ POLICY_HELP = ("how views are chosen; default: fixed offsets for a catalogue seq
                "estimated from the images)")
 
 
-def _positive_ratio(text: str) -> float:
+def _positive_ratio(text: str) -> float | str:
+    if text == "auto":
+        return text
     value = float(text)
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"a baseline ratio must be finite and > 0, got {text}")
@@ -413,9 +423,11 @@ def _positive_ratio(text: str) -> float:
 
 
 def _add_ratio_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--baseline-ratio", type=_positive_ratio, default=BASELINE_RATIO, metavar="R",
-                   help=f"baseline policy: the views' target camera distance over the scene depth "
-                        f"(default {BASELINE_RATIO:g}, measured with DIS flow at 240x320)")
+    p.add_argument("--baseline-ratio", type=_positive_ratio, default="auto", metavar="R",
+                   help="baseline policy: the views' target camera distance over the scene depth, or "
+                        "'auto' (the default): the candidate from 0.007 to 0.04 whose views leave the "
+                        "most usable pixels (a consistent DIS flow passing the gate's test) on a few "
+                        f"probe keyframes; {BASELINE_RATIO:g} is the best single number measured")
 
 
 def _add_keyframe_arguments(p: argparse.ArgumentParser, keyframes_default: str) -> None:

@@ -8,7 +8,7 @@ import pytest
 from jaxmvd.data import SyntheticSequence
 from jaxmvd.geometry import select_frames
 from jaxmvd.geometry.frames import BASELINE_BAND, BASELINE_RATIO
-from jaxmvd.pipeline.views import scene_depth
+from jaxmvd.pipeline.views import CANDIDATE_RATIOS, choose_ratio, forward_backward_ok, scene_depth
 
 SIZE = (48, 64)
 
@@ -65,6 +65,36 @@ def test_commands_keep_catalogue_offsets_and_choose_views_from_the_poses_elsewhe
                               baseline_ratio=BASELINE_RATIO)
     policy, _, depth = _views(unknown, seq, (-2, -1, 1, 2), SIZE)
     assert policy == "baseline" and depth > 0
+    auto = SimpleNamespace(policy=None, offsets=None, sequence="/somewhere/else", baseline_ratio="auto",
+                           views=4)
+    assert _views(auto, seq, (-2, -1, 1, 2), SIZE)[2] == depth
+    assert auto.baseline_ratio in CANDIDATE_RATIOS  # resolved to a number for every later use
+    fixed = SimpleNamespace(policy=None, offsets=None, sequence="embedded", baseline_ratio="auto", views=4)
+    _views(fixed, seq, (-2, -1, 1, 2), SIZE)
+    assert fixed.baseline_ratio == BASELINE_RATIO  # (unused with fixed offsets, but a number)
+
+
+def test_forward_backward_consistency_holds_for_a_shift_and_fails_off_the_view():
+    rng = np.random.default_rng(0)
+    image = (255 * rng.random((48, 64, 3))).astype(np.float32)
+    image = np.stack([np.convolve(image[..., c].ravel(), np.ones(3) / 3, "same").reshape(48, 64)
+                      for c in range(3)], -1)  # a little smoother, so that DIS can follow it
+    assert forward_backward_ok(image, image).mean() > 0.99  # no motion: flow 0 there and back
+    shifted = np.roll(image, 3, axis=1)
+    ok = forward_backward_ok(image, shifted)
+    assert ok[8:-8, 8:-12].mean() > 0.9  # the interior follows the 3-pixel shift and back
+    assert not ok[:, -1:].any()  # the last column lands off the view: not consistent
+
+
+def test_choose_ratio_picks_the_candidate_with_most_usable_pixels_and_is_scale_free():
+    seq = SyntheticSequence(num_frames=60, size=SIZE, seed=3, step=0.01)
+    depth = scene_depth(seq, SIZE, probes=3)
+    ratio, shares = choose_ratio(seq, depth, SIZE, probes=3)
+    assert set(shares) == set(CANDIDATE_RATIOS) and ratio == max(shares, key=shares.get)
+    assert all(0.0 <= v <= 1.0 for v in shares.values()) and shares[ratio] > 0.3
+    again, shares_scaled = choose_ratio(seq.rescaled(0.2), 0.2 * depth, SIZE, probes=3)
+    assert again == ratio
+    np.testing.assert_allclose(list(shares_scaled.values()), list(shares.values()), atol=2e-3)
 
 
 def test_the_baseline_ratio_is_an_option_of_predict_check_and_adapt(tmp_path, capsys, monkeypatch):
@@ -73,7 +103,7 @@ def test_the_baseline_ratio_is_an_option_of_predict_check_and_adapt(tmp_path, ca
 
     for command in (["check", "seq"], ["predict", "seq", "--checkpoint", "c", "--out", "o"],
                     ["adapt", "seq", "--checkpoint", "c", "--workdir", "w"]):
-        assert build_parser().parse_args(command).baseline_ratio == BASELINE_RATIO
+        assert build_parser().parse_args(command).baseline_ratio == "auto"
         assert build_parser().parse_args(command + ["--baseline-ratio", "0.05"]).baseline_ratio == 0.05
         for bad in ("0", "-0.01", "nan"):
             with pytest.raises(SystemExit):

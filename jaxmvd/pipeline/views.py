@@ -7,6 +7,10 @@ frame rate or the camera's speed. The scene depth is one number per sequence: th
 few probe keyframes of their scale (`jaxmvd.geometry.keyframe_scale`), each triangulated from
 the one candidate view (frames 1, 2, 4, ... away) whose DIS triangulation is best conditioned
 (the smallest median relative error residual / (sqrt_hessian * depth), as the gate's test).
+
+The ratio itself can be chosen per sequence too (`choose_ratio`, `--baseline-ratio auto`): the
+candidate whose views give the probe keyframes the largest share of usable pixels, those that
+pass the gate's test with a DIS flow that is forward-backward consistent in every view.
 """
 
 from __future__ import annotations
@@ -16,14 +20,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxmvd.data.sample import build_sample
-from jaxmvd.geometry import pose_distance, triangulate_relative
+from jaxmvd.geometry import pose_distance, select_frames, triangulate_relative
 from jaxmvd.geometry.frames import MAX_VIEW_ROTATION
-from jaxmvd.pipeline.flow import compute_flows
-from jaxmvd.pipeline.keyframe import RELATIVE_DEPTH_RANGE
+from jaxmvd.pipeline.flow import compute_flows, dis_flow
+from jaxmvd.pipeline.keyframe import RELATIVE_DEPTH_RANGE, triangulate_sample
 
 PROBES = 5
 PROBE_OFFSETS = (1, 2, 4, 8, 16, 32, 64)
 MIN_VALID = 0.5  # a probe view must triangulate at least this share of the pixels
+# choose_ratio: the candidates (around BASELINE_RATIO), the gate's test a usable pixel passes (the
+# default recipe's gate), and how far (pixels) a flow may miss its start there and back.
+CANDIDATE_RATIOS = (0.007, 0.01, 0.014, 0.02, 0.028, 0.04)
+USABLE_TEST = 0.2
+FB_PIXELS = 1.0
 
 
 @jax.jit
@@ -58,13 +67,74 @@ def probe_depth(seq, ref: int, size=(240, 320), flow: str = "dis") -> tuple[floa
     return None if best is None else (best[1], best[2])
 
 
+def _probe_keyframes(seq, probes: int) -> list[int]:
+    return sorted({int(round(x)) for x in np.linspace(0, len(seq) - 1, probes + 2)[1:-1]})
+
+
 def scene_depth(seq, size=(240, 320), flow: str = "dis", probes: int = PROBES) -> float:
     """The sequence's scene depth (metres, in its poses' units) from `probes` keyframes spread
     over it; a ValueError naming the sequence when none has parallax (a static camera)."""
-    refs = sorted({int(round(x)) for x in np.linspace(0, len(seq) - 1, probes + 2)[1:-1]})
+    refs = _probe_keyframes(seq, probes)
     scales = [p[0] for p in (probe_depth(seq, r, size, flow) for r in refs) if p is not None]
     if not scales:
         raise ValueError(f"{seq.root}: no probe keyframe ({refs}) triangulates with any view up to "
                          f"{PROBE_OFFSETS[-1]} frames away: no parallax (a static camera?) or no overlap; "
                          "choose views with --offsets")
     return float(np.median(scales))
+
+
+def forward_backward_ok(image_ref: np.ndarray, image_view: np.ndarray,
+                        forward: np.ndarray | None = None) -> np.ndarray:
+    """[H, W] bool: the DIS flow from the keyframe to the view, then the view's flow back at the
+    landing point (bilinear), returns within FB_PIXELS of its start; a landing point off the
+    view is not consistent. `forward`: the keyframe's flow if already computed."""
+    import cv2
+
+    h, w = image_ref.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    forward = dis_flow(image_ref, image_view) if forward is None else forward
+    x, y = u + forward[..., 0], v + forward[..., 1]
+    back = cv2.remap(dis_flow(image_view, image_ref), x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    return inside & (np.linalg.norm(forward + back, axis=-1) <= FB_PIXELS)
+
+
+def usable_share(sample: dict, flows: np.ndarray, fb_ok: np.ndarray) -> float:
+    """Share of the keyframe's pixels triangulated (the scale-free gate) with the gate's test
+    residual / (sqrt_hessian * depth) <= USABLE_TEST and a consistent flow in every view."""
+    tri = triangulate_sample(sample, flows, np.ones(flows.shape[:-1], bool), scale_free=True)
+    d, res, sh = (np.asarray(x) for x in (tri.depth, tri.residual, tri.sqrt_hessian))
+    has = (d > 0) & (sh > 0)
+    test = np.where(has, res / np.where(has, sh * d, 1.0), np.inf)
+    return float(np.mean((test <= USABLE_TEST) & fb_ok.all(0)))
+
+
+def choose_ratio(seq, depth: float, size=(240, 320), ratios=CANDIDATE_RATIOS, probes: int = PROBES,
+                 num_views: int = 4) -> tuple[float, dict]:
+    """(ratio, {ratio: mean usable share over the probe keyframes}): the `baseline` policy's
+    ratio for this sequence, the candidate whose views leave the most usable pixels (DIS flow;
+    GT is never read). Flows are computed once per keyframe and view."""
+    cache = {}
+
+    def flow_pair(sample, ref, view, i):
+        if (ref, view) not in cache:
+            images = sample["images"]
+            forward = dis_flow(images[0], images[1 + i])
+            cache[ref, view] = forward, forward_backward_ok(images[0], images[1 + i], forward)
+        return cache[ref, view]
+
+    shares = {}
+    for ratio in ratios:
+        per_probe = []
+        for ref in _probe_keyframes(seq, probes):
+            views = select_frames(seq.cam_to_world, ref, "baseline", num_views=num_views,
+                                  scene_depth=depth, ratio=ratio)
+            if not views:
+                per_probe.append(0.0)
+                continue
+            sample = build_sample(seq, ref, views, size)
+            pairs = [flow_pair(sample, ref, view, i) for i, view in enumerate(views)]
+            per_probe.append(usable_share(sample, np.stack([p[0] for p in pairs]),
+                                          np.stack([p[1] for p in pairs])))
+        shares[ratio] = float(np.mean(per_probe))
+    return max(shares, key=shares.get), shares
