@@ -128,13 +128,17 @@ def _views(args, seq, default_offsets, size) -> tuple[str, tuple[int, ...], floa
 def _run_check(seq, offsets, strict: bool, policy: str = "fixed", scene_depth: float | None = None,
                num_views: int = 4, ratio: float = BASELINE_RATIO) -> bool:
     from jaxmvd.geometry import select_frames
-    from jaxmvd.inference.checks import check_sequence
+    from jaxmvd.geometry.frames import BASELINE_BAND
+    from jaxmvd.inference.checks import MIN_BASELINE_RATIO, check_sequence
 
     def views_of(ref):
         return select_frames(seq.cam_to_world, ref, policy, offsets, num_views, scene_depth=scene_depth,
                              ratio=ratio)
 
-    report = check_sequence(seq, offsets=offsets, views_of=views_of)
+    # Views the baseline policy chose at a small ratio (--baseline-ratio auto found it best) are
+    # judged against that ratio's band, not the fixed offsets' threshold.
+    min_ratio = min(MIN_BASELINE_RATIO, ratio / BASELINE_BAND) if policy == "baseline" else MIN_BASELINE_RATIO
+    report = check_sequence(seq, offsets=offsets, views_of=views_of, min_ratio=min_ratio)
     print(report.format())
     if report.problems and strict:
         raise SystemExit(f"stopped: {len(report.problems)} problem(s) found by the checks (--strict)")

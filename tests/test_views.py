@@ -117,3 +117,17 @@ def test_the_baseline_ratio_is_an_option_of_predict_check_and_adapt(tmp_path, ca
     monkeypatch.setattr("jaxmvd.pipeline.views.scene_depth", lambda *a, **k: 2.0)  # (tested above)
     assert main(["check", str(folder), "--baseline-ratio", "0.06"]) in (0, 1)
     assert "near 0.06" in capsys.readouterr().out
+
+
+def test_check_judges_auto_chosen_views_by_their_own_ratio_and_fixed_offsets_by_the_threshold(
+        tmp_path, capsys, monkeypatch):
+    from jaxmvd.cli import main
+
+    folder = SyntheticSequence(num_frames=40, size=SIZE, seed=2, step=0.005).write_dvmvs(tmp_path / "seq")
+    monkeypatch.setattr("jaxmvd.pipeline.views.scene_depth", lambda *a, **k: 2.0)
+    monkeypatch.setattr("jaxmvd.pipeline.views.choose_ratio", lambda *a, **k: (0.007, {0.007: 0.9}))
+    main(["check", str(folder)])  # views about 3 frames (0.0075 of the depth) away: what auto asked for
+    out = capsys.readouterr().out
+    assert "near 0.007" in out and "too little parallax" not in out
+    main(["check", str(folder), "--offsets", "-1", "1"])  # 0.0025 of the depth, fixed: warned
+    assert "below 0.01 of the scene depth, too little parallax" in capsys.readouterr().out

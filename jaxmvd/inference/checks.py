@@ -169,9 +169,10 @@ def check_intrinsics_fit(K: np.ndarray, size: tuple[int, int]) -> list[str]:
     return problems
 
 
-def _check_parallax(report: CheckReport, seq, refs, views_of, offsets, size, prepared: dict) -> None:
+def _check_parallax(report: CheckReport, seq, refs, views_of, offsets, size, prepared: dict,
+                    min_ratio: float = MIN_BASELINE_RATIO) -> None:
     """Each checked keyframe's views (the fixed offsets) as baseline / scene depth; a warning
-    naming the keyframes whose largest ratio is below MIN_BASELINE_RATIO. The scene depth is the
+    naming the keyframes whose largest ratio is below `min_ratio`. The scene depth is the
     median GT depth, or without GT the keyframe's scale from a scale-free DIS triangulation
     (`jaxmvd.geometry.keyframe_scale`)."""
     from jaxmvd.data.sample import build_sample
@@ -197,7 +198,7 @@ def _check_parallax(report: CheckReport, seq, refs, views_of, offsets, size, pre
         centre = seq.cam_to_world[ref][:3, 3]
         ratios = [float(np.linalg.norm(seq.cam_to_world[v][:3, 3] - centre) / scene) for v in views]
         report.parallax[ref] = (scene, source, ratios)
-        if max(ratios) < MIN_BASELINE_RATIO:
+        if max(ratios) < min_ratio:
             low.append(ref)
     static = [ref for ref, (_, _, ratios) in report.parallax.items() if max(ratios) < ZERO_BASELINE]
     if static:
@@ -208,7 +209,7 @@ def _check_parallax(report: CheckReport, seq, refs, views_of, offsets, size, pre
     if low:
         report.warnings.append(
             f"keyframe(s) {', '.join(map(str, low))}: the views' largest baseline is below "
-            f"{MIN_BASELINE_RATIO} of the scene depth, too little parallax for a useful triangulation; "
+            f"{min_ratio:g} of the scene depth, too little parallax for a useful triangulation; "
             f"choose views farther away (--policy baseline, or --offsets, e.g. "
             f"{tuple(4 * o for o in offsets)})")
 
@@ -257,10 +258,10 @@ def _check_depth_scale(report: CheckReport, seq, pairs, prepared, K) -> None:
 
 
 def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 320),
-                   pairs=None, views_of=None) -> CheckReport:
+                   pairs=None, views_of=None, min_ratio: float = MIN_BASELINE_RATIO) -> CheckReport:
     """Reproject `num_pairs` keyframe pairs under every pose hypothesis; check K and depth scale;
     report the views' parallax. `views_of(ref)` -> the views a command would use (default: the
-    fixed `offsets`).
+    fixed `offsets`); `min_ratio`: the parallax warning's threshold (baseline / scene depth).
 
     Returns the report; `report.problems` is empty when the poses as given fit best, K fits the
     images and the depth has a plausible scale."""
@@ -327,7 +328,8 @@ def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 3
     if runs:
         report.warnings.append(f"{len(runs)} run(s) of frames share one pose: {', '.join(runs[:5])}"
                                f"{' ...' if len(runs) > 5 else ''}; views among them have no parallax")
-    _check_parallax(report, seq, sorted({ref for ref, _ in pairs}), views_of, tuple(offsets), size, prepared)
+    _check_parallax(report, seq, sorted({ref for ref, _ in pairs}), views_of, tuple(offsets), size, prepared,
+                    min_ratio)
     poor = [row[key] for row in given if not row[key] <= POOR_FIT[key]]  # (nan and inf count as poor)
     if len(poor) > len(pairs) / 2:
         report.problems.append(
