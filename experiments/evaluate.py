@@ -21,6 +21,7 @@ import json
 import re
 from pathlib import Path
 
+from jaxmvd.cli import baseline_ratio_arg
 from jaxmvd.data import FORMATS
 from jaxmvd.data.keyframes import KEYFRAMES_HELP, parse_keyframes
 
@@ -37,19 +38,6 @@ def _intrinsics(text: str | None):
     return Path(text)
 
 
-def _ratio(text: str):
-    """--baseline-ratio: 'auto' or a finite number > 0."""
-    if text == "auto":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not 0.0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: give 'auto' or a finite ratio > 0")
-    return value
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -64,7 +52,7 @@ def main() -> None:
     parser.add_argument("--policy", default=None, choices=("fixed", "adaptive", "baseline"),
                         help="how views are chosen; default: fixed offsets for a catalogue sequence or "
                              "with --offsets, else baseline (from the poses)")
-    parser.add_argument("--baseline-ratio", type=_ratio, default="auto", metavar="R",
+    parser.add_argument("--baseline-ratio", type=baseline_ratio_arg, default="auto", metavar="R",
                         help="--policy baseline: target camera distance over the scene depth, or 'auto' "
                              "(the default: chosen per sequence by jaxmvd.pipeline.views.choose_ratio)")
     parser.add_argument("--flow", default=None, choices=("gt", "dis", "raft", "raft_flip"),

@@ -27,9 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from views_study import SIZE, rmse_on_gt, study_cases, triangulated  # noqa: E402
 
 from jaxmvd.geometry import select_frames  # noqa: E402
-from jaxmvd.pipeline.views import forward_backward_ok, scene_depth  # noqa: E402
+from jaxmvd.pipeline.views import CANDIDATE_RATIOS as RATIOS  # noqa: E402
+from jaxmvd.pipeline.views import USABLE_TEST, forward_backward_ok, scene_depth  # noqa: E402
 
-RATIOS = (0.007, 0.01, 0.014, 0.02, 0.028, 0.04)
+
 def stats(seq, refs, depth, ratio) -> dict:
     """Means over keyframes `refs` of the module's statistics at one ratio."""
     rows = []
@@ -45,7 +46,7 @@ def stats(seq, refs, depth, ratio) -> dict:
         absrel = np.nanmedian(np.where(scored, np.abs(d - gt) / np.where(scored, gt, 1), np.nan))
         images = sample["images"]
         fb = np.stack([forward_backward_ok(images[0], view) for view in images[1:]])
-        good = np.where(has, rel, np.inf) <= 0.2
+        good = np.where(has, rel, np.inf) <= USABLE_TEST
         rows.append(dict(rmse=rmse, share=float(has.mean()), med_rel=float(np.nanmedian(rel)),
                          p90_rel=float(np.nanpercentile(rel, 90)),
                          good=float(good.mean()), fb_ok=float(fb.mean()),

@@ -417,7 +417,8 @@ POLICY_HELP = ("how views are chosen; default: fixed offsets for a catalogue seq
                "estimated from the images)")
 
 
-def _positive_ratio(text: str) -> float | str:
+def baseline_ratio_arg(text: str) -> float | str:
+    """An argparse type for --baseline-ratio: 'auto' or a finite number > 0."""
     if text == "auto":
         return text
     value = float(text)
@@ -427,7 +428,7 @@ def _positive_ratio(text: str) -> float | str:
 
 
 def _add_ratio_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--baseline-ratio", type=_positive_ratio, default="auto", metavar="R",
+    p.add_argument("--baseline-ratio", type=baseline_ratio_arg, default="auto", metavar="R",
                    help="baseline policy: the views' target camera distance over the scene depth, or "
                         "'auto' (the default): the candidate from 0.007 to 0.04 whose views leave the "
                         "most usable pixels (a consistent DIS flow passing the gate's test) on a few "

@@ -264,7 +264,7 @@ def _maps(tmp_path, bad_share=0.3):
                           depth, none, none, depth, depth=depth[:, None], sigma=sigma)
     path = tmp_path / "syn.npz"
     save_maps(res, path, np.stack([syn.K] * 4), np.stack([syn.cam_to_world[k] for k in keyframes]))
-    return path, gt, depth, bad
+    return path
 
 
 def test_fusion_weights_study_oracle_beats_uniform_and_consistency_counts_agreeing_keyframes(tmp_path):
@@ -274,7 +274,7 @@ def test_fusion_weights_study_oracle_beats_uniform_and_consistency_counts_agreei
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     import fusion_weights
 
-    path, gt, depth, bad = _maps(tmp_path)
+    path = _maps(tmp_path)
     m = np.load(path)
     exact = fusion_weights.consistent_views(m["gt"], m["K"], m["cam_to_world"], 0.01)
     assert (exact >= 1).mean() > 0.9  # exact depth agrees with the other keyframes wherever they see it

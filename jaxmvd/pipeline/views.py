@@ -113,28 +113,29 @@ def choose_ratio(seq, depth: float, size=(240, 320), ratios=CANDIDATE_RATIOS, pr
                  num_views: int = 4) -> tuple[float, dict]:
     """(ratio, {ratio: mean usable share over the probe keyframes}): the `baseline` policy's
     ratio for this sequence, the candidate whose views leave the most usable pixels (DIS flow;
-    GT is never read). Flows are computed once per keyframe and view."""
-    cache = {}
+    GT is never read). Candidates often pick the same views: each keyframe's view set is
+    triangulated once, and each keyframe-view flow computed once."""
+    flows, share_of = {}, {}
 
-    def flow_pair(sample, ref, view, i):
-        if (ref, view) not in cache:
-            images = sample["images"]
+    def flow_pair(images, ref, view, i):
+        if (ref, view) not in flows:
             forward = dis_flow(images[0], images[1 + i])
-            cache[ref, view] = forward, forward_backward_ok(images[0], images[1 + i], forward)
-        return cache[ref, view]
+            flows[ref, view] = forward, forward_backward_ok(images[0], images[1 + i], forward)
+        return flows[ref, view]
 
-    shares = {}
-    for ratio in ratios:
-        per_probe = []
-        for ref in _probe_keyframes(seq, probes):
-            views = select_frames(seq.cam_to_world, ref, "baseline", num_views=num_views,
-                                  scene_depth=depth, ratio=ratio)
-            if not views:
-                per_probe.append(0.0)
-                continue
+    def share(ref, views):
+        if not views:
+            return 0.0
+        if (ref, tuple(views)) not in share_of:
             sample = build_sample(seq, ref, views, size)
-            pairs = [flow_pair(sample, ref, view, i) for i, view in enumerate(views)]
-            per_probe.append(usable_share(sample, np.stack([p[0] for p in pairs]),
-                                          np.stack([p[1] for p in pairs])))
-        shares[ratio] = float(np.mean(per_probe))
+            pairs = [flow_pair(sample["images"], ref, view, i) for i, view in enumerate(views)]
+            share_of[ref, tuple(views)] = usable_share(sample, np.stack([p[0] for p in pairs]),
+                                                       np.stack([p[1] for p in pairs]))
+        return share_of[ref, tuple(views)]
+
+    shares = {ratio: float(np.mean([share(ref, select_frames(seq.cam_to_world, ref, "baseline",
+                                                             num_views=num_views, scene_depth=depth,
+                                                             ratio=ratio))
+                                    for ref in _probe_keyframes(seq, probes)]))
+              for ratio in ratios}
     return max(shares, key=shares.get), shares
