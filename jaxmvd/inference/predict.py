@@ -37,7 +37,14 @@ from jaxmvd.inference import outputs
 from jaxmvd.inference.load import Member
 from jaxmvd.metrics import depth_metrics
 from jaxmvd.pipeline import compute_flows
-from jaxmvd.pipeline.keyframe import STEP_KEYS, ensemble_outputs, make_keyframe_predictor, sigma_metres
+from jaxmvd.pipeline.keyframe import (
+    STEP_KEYS,
+    ensemble_outputs,
+    make_keyframe_predictor,
+    pad_views,
+    sigma_metres,
+)
+from jaxmvd.pipeline.views import MIN_PARALLAX_RATIO, parallax_views, scene_depth_or_none
 
 
 @dataclass
@@ -185,14 +192,17 @@ _EXECUTABLES: dict = {}
 
 
 def _compiled(fn, args):
+    """(executable, seconds spent compiling it now: 0 when it was already compiled)."""
     leaves, tree = jax.tree.flatten(args)
     key = (fn, tree, tuple((np.shape(x), np.result_type(x)) for x in leaves))
-    if key not in _EXECUTABLES:
-        compiled = fn.lower(*args).compile()
-        sizes = {tuple(np.shape(x)) for x in leaves if np.ndim(x) >= 4}
-        check_memory(compiled, f"inference at images of shape {sorted(sizes)}")
-        _EXECUTABLES[key] = compiled
-    return _EXECUTABLES[key]
+    if key in _EXECUTABLES:
+        return _EXECUTABLES[key], 0.0
+    t = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    sizes = {tuple(np.shape(x)) for x in leaves if np.ndim(x) >= 4}
+    check_memory(compiled, f"inference at images of shape {sorted(sizes)}")
+    _EXECUTABLES[key] = compiled
+    return compiled, time.perf_counter() - t
 
 
 class Predictor:
@@ -222,17 +232,22 @@ class Predictor:
             self._fn = member.refiner(calibrated=True).jitted
             self._args = None
             self._variables = variables
-        self._compiled = None
-        self.compile_s = None  # seconds, once compiled
+        self.compile_s = None  # seconds spent compiling, once called
 
     @property
     def flow_outside(self) -> bool:
         """True where the flow is computed outside the network (DIS, GT), so that it can be shared."""
         return self._args is None
 
-    def __call__(self, sample: dict, flows: tuple | None = None) -> tuple[dict, dict]:
+    def __call__(self, sample: dict, flows: tuple | None = None, num_views: int | None = None,
+                 view_valid=None) -> tuple[dict, dict]:
         """(outputs without batch axis, timings {flow, network}) of one sample; `flows` =
-        (flows, valid) computed elsewhere for this sample (only where `flow_outside`)."""
+        (flows, valid) computed elsewhere for this sample (only where `flow_outside`).
+
+        Keyframes of one sequence may have different view counts (the baseline policy): with
+        the flow outside the network they are padded to `num_views` (`pad_views`), so that one
+        program serves them all; each other shape gets its own executable. `view_valid` [V]
+        (optional) leaves views out of the triangulation (views without parallax enough)."""
         timings = {}
         if self._args is None:
             if flows is None:
@@ -240,18 +255,22 @@ class Predictor:
                 flows = compute_flows(sample, self.flow)
                 timings["flow"] = time.perf_counter() - t
             flows, valid = flows
-            args = (self._variables, sample["images"][None], flows[None], valid[None],
-                    sample["K"][None], sample["rel_poses"][None], None, self.post)
+            if view_valid is not None:
+                valid = valid & np.asarray(view_valid, bool)[:, None, None]
+            images, flows, valid, rel_poses = pad_views(sample["images"], flows, valid, sample["rel_poses"],
+                                                        num_views or len(flows))
+            args = (self._variables, images[None], flows[None], valid[None],
+                    sample["K"][None], rel_poses[None], None, self.post)
         else:
             if flows is not None:
                 raise ValueError(f"flow {self.flow!r} is computed inside the network; got flows")
             args = self._args(sample)
-        if self._compiled is None:
-            t = time.perf_counter()
-            self._compiled = _compiled(self._fn, args)
-            self.compile_s = time.perf_counter() - t
+            if view_valid is not None:
+                args = (*args, np.asarray(view_valid, bool))
+        compiled, seconds = _compiled(self._fn, args)
+        self.compile_s = (self.compile_s or 0.0) + seconds
         t = time.perf_counter()
-        out = jax.tree.map(np.asarray, self._compiled(*args))
+        out = jax.tree.map(np.asarray, compiled(*args))
         timings["network"] = time.perf_counter() - t
         if self._args is None:  # drop the batch axis (it follows the IRM-step axis where there is one)
             out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}
@@ -278,7 +297,7 @@ class EnsemblePredictor:
         times = [m.compile_s for m in self.members]
         return None if None in times else sum(times)
 
-    def __call__(self, sample: dict) -> tuple[dict, dict]:
+    def __call__(self, sample: dict, num_views: int | None = None, view_valid=None) -> tuple[dict, dict]:
         outs, timings, flows = [], {}, None
         # Members with the same outside flow (DIS, GT) run on one computation of it.
         shared = all(m.flow_outside for m in self.members) and len({m.flow for m in self.members}) == 1
@@ -287,7 +306,7 @@ class EnsemblePredictor:
             flows = compute_flows(sample, self.members[0].flow)
             timings["flow"] = time.perf_counter() - t
         for member in self.members:
-            out, t = member(sample, flows)
+            out, t = member(sample, flows, num_views, view_valid)
             outs.append(out)
             for stage, seconds in t.items():
                 timings[stage] = timings.get(stage, 0.0) + seconds
@@ -346,9 +365,14 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
         (done if (out_dir / "frames" / f"{seq.names[k]}.json").is_file() else todo).append(k)
     if done:
         log(f"{len(done)} of {len(planned)} keyframes already in {out_dir}: skipped")
+    num_views = max(len(views) for views in planned.values())  # the views of all padded to this
+    # Views too near their keyframe for the scene's depth are left out of the triangulation.
+    depth = settings.scene_depth
+    if todo and depth is None:
+        depth = scene_depth_or_none(seq, settings.size, "dis")
     with _StopAfterKeyframe(log) as stop:
         for k in tqdm(todo, desc=f"predict {seq.root.name}", disable=not progress):
-            _predict_keyframe(seq, k, planned[k], out_dir, predictor, settings, log)
+            _predict_keyframe(seq, k, planned[k], out_dir, predictor, settings, log, num_views, depth)
             if stop.requested:
                 raise KeyboardInterrupt
     summary = summarize_run(seq, out_dir, list(planned), settings, predictor.compile_s)
@@ -359,22 +383,30 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
 
 
 def _predict_keyframe(seq, k: int, views: list[int], out_dir: Path, predictor, settings: PredictSettings,
-                      log) -> None:
+                      log, num_views: int, scene_depth: float | None) -> None:
     """One keyframe's files; its frames/NAME.json last (the mark of a finished keyframe)."""
     name = seq.names[k]
     t = time.perf_counter()
     sample = build_sample(seq, k, views, settings.size)
     timings = {"read": time.perf_counter() - t}
-    out, net_timings = predictor(sample)
+    view_valid = parallax_views(seq.cam_to_world, k, views, scene_depth)
+    if not view_valid.all():
+        near = [seq.names[v] for v, ok in zip(views, view_valid) if not ok]
+        floor = ("the keyframe's own camera position" if scene_depth is None
+                 else f"nearer than {MIN_PARALLAX_RATIO:g} of the scene depth {scene_depth:.3g}")
+        log(f"keyframe {name}: view(s) {', '.join(near)} left out of the triangulation ({floor}: too "
+            "little parallax)")
+    out, net_timings = predictor(sample, num_views=num_views,
+                                 view_valid=None if view_valid.all() else view_valid)
     timings.update(net_timings)
     t = time.perf_counter()
     depth = out["depth"][-1]  # clipped to the keyframe's depth range by the refiner
     sigma = sigma_metres(out["log_scale"][-1], depth, predictor.relative).astype(np.float32)
     unknown = bool(np.all(out["sigma_unknown"]))
     if unknown:
-        log(f"keyframe {name}: nothing triangulated (views {[seq.names[v] for v in views]} give no "
-            "parallax: a paused camera, or copied poses?): its sigma is unknown (at least the depth "
-            "range) and it is left out of the point cloud")
+        log(f"keyframe {name}: nothing triangulated (views {[seq.names[v] for v in views]} give no usable "
+            "parallax: a paused camera, copied poses, or views too near?): its sigma is unknown (at least "
+            "the depth range) and it is left out of the point cloud")
     outputs.write_depth_png(out_dir / "depth" / f"{name}.png", depth)
     outputs.write_npy(out_dir / "depth" / f"{name}.npy", depth)
     outputs.write_npy(out_dir / "uncertainty" / f"{name}.npy", sigma)

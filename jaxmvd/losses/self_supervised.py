@@ -83,26 +83,34 @@ def _unwarped(views, corner, shape):
     return jax.vmap(lambda v: jax.lax.dynamic_slice(v, (corner[0], corner[1], 0), (h, w, 3)))(views)
 
 
-def reprojection_error(depth, image, views, K, rel_poses, corner):
+def reprojection_error(depth, image, views, K, rel_poses, corner, view_valid=None):
     """(error [H, W], used [H, W]) of one keyframe crop: the minimum over views of
     `photometric_error(warped view, keyframe)`, used where some view sees the pixel and the
     minimum is below the unwarped views' minimum (Monodepth2's auto-mask: a pixel that a view
     matches as well without moving (static camera, textureless or moving with the camera)
-    says nothing about depth)."""
+    says nothing about depth). `view_valid` [V] (optional) leaves padded views out of both
+    minima."""
     warped, inside = warp_views(depth, views, K, rel_poses, corner)
+    if view_valid is not None:
+        inside = inside & view_valid[:, None, None]
     error = jnp.where(inside, photometric_error(warped, image[None]), OUTSIDE)
     identity = photometric_error(_unwarped(views, corner, depth.shape), image[None])
+    if view_valid is not None:  # a padded view is the keyframe itself: its identity error is 0
+        identity = jnp.where(view_valid[:, None, None], identity, OUTSIDE)
     best, best_identity = jnp.min(error, axis=0), jnp.min(identity, axis=0)
     used = jnp.any(inside, axis=0) & (best < best_identity)
     return jnp.where(used, best, 0.0), used
 
 
-def reprojection_loss(depth, image, views, K, rel_poses, corners):
+def reprojection_loss(depth, image, views, K, rel_poses, corners, view_valid=None):
     """Sum over the batch of the per-keyframe sum of `reprojection_error` over its used pixels,
     normalised by H W (as the DRN's loss: a sum over the batch). depth [B, H, W] > 0, image
     [B, H, W, 3] and views [B, V, Hf, Wf, 3] in [0, 1], K [B, 3, 3], rel_poses [B, V, 4, 4],
-    corners [B, 2] int. Returns (loss, share of pixels used)."""
-    error, used = jax.vmap(reprojection_error)(depth, image, views, K, rel_poses, corners)
+    corners [B, 2] int, view_valid [B, V] bool (optional: padded views). Returns (loss, share of
+    pixels used)."""
+    if view_valid is None:
+        view_valid = jnp.ones(rel_poses.shape[:2], bool)
+    error, used = jax.vmap(reprojection_error)(depth, image, views, K, rel_poses, corners, view_valid)
     height, width = depth.shape[-2:]
     return jnp.sum(error) / (height * width), jnp.mean(used)
 

@@ -59,6 +59,25 @@ def keyframe_samples(seq, pairs, size, flow: str | None = None, raft=None, progr
         yield (sample, *flows)
 
 
+def pad_views(images, flows, valid, rel_poses, num_views: int):
+    """(images [num_views+1, ...], flows, valid, rel_poses) of one keyframe with its V <=
+    num_views views padded: a padded view is the keyframe's own image at the identity pose with no
+    valid flow, so it adds nothing (`triangulate` leaves invalid views out, and the keyframe
+    scale counts valid flows only). Keyframes of one sequence may have different view counts
+    (the baseline policy); padded, they share one compiled program. NumPy."""
+    count = len(flows)
+    if count > num_views:
+        raise ValueError(f"{count} views, more than the {num_views} to pad to")
+    if count == num_views:
+        return images, flows, valid, rel_poses
+    pad = num_views - count
+    images = np.concatenate([images, np.repeat(np.asarray(images[:1]), pad, 0)])
+    flows = np.concatenate([flows, np.zeros((pad, *np.shape(flows)[1:]), np.asarray(flows).dtype)])
+    valid = np.concatenate([valid, np.zeros((pad, *np.shape(valid)[1:]), bool)])
+    eye = np.broadcast_to(np.eye(4, dtype=np.asarray(rel_poses).dtype), (pad, 4, 4))
+    return images, flows, valid, np.concatenate([rel_poses, eye])
+
+
 def sigma_metres(log_scale, depth, relative: bool):
     """The Laplace scale in metres of a DRN log-scale output: a model trained on the relative
     error predicts sigma / depth, so it is multiplied by the depth (the clipped one: the linear
@@ -300,7 +319,8 @@ def make_keyframe_predictor(model, variables, raft, flip: bool = False, normal_s
     predict(images [V+1, H, W, 3] in [0, 255], K [3, 3], rel_poses [V, 4, 4]) -> the dict of
     `make_refiner` without the batch axis, plus flows [V, H, W, 2]. `post` are the inference-only
     settings (`post_settings(...)`; default: none). `predict.jitted` is the jitted function of
-    (drn_variables, raft_variables, images, K, rel_poses, post) (for benchmarks and export).
+    (drn_variables, raft_variables, images, K, rel_poses, post, view_valid=None) (for benchmarks
+    and export; view_valid [V] bool leaves views out of the triangulation).
     """
     if normal_source == "gt_depth":
         raise ValueError("the whole-keyframe predictor has no GT depth; use another normal source")
@@ -308,9 +328,11 @@ def make_keyframe_predictor(model, variables, raft, flip: bool = False, normal_s
     post = post or post_settings()
 
     @jax.jit
-    def jitted(variables, raft_variables, images, K, rel_poses, post):
+    def jitted(variables, raft_variables, images, K, rel_poses, post, view_valid=None):
         flows = raft.flows(raft_variables, images, flip=flip)
         valid = jnp.ones(flows.shape[:-1], bool)
+        if view_valid is not None:  # [V]: views left out of the triangulation (too little parallax)
+            valid = valid & view_valid[:, None, None]
         out = refine(variables, images[None], flows[None], valid[None], K[None], rel_poses[None], None, post)
         # Drop the batch axis: it follows the IRM-step axis in depth, log_scale and irm_cost.
         out = {k: v[:, 0] if k in STEP_KEYS else v[0] for k, v in out.items()}

@@ -77,10 +77,48 @@ def scene_depth(seq, size=(240, 320), flow: str = "dis", probes: int = PROBES) -
     refs = _probe_keyframes(seq, probes)
     scales = [p[0] for p in (probe_depth(seq, r, size, flow) for r in refs) if p is not None]
     if not scales:
+        if same_pose_everywhere(seq.cam_to_world):
+            raise ValueError(f"{seq.root}: all {len(seq)} frames have one and the same camera position "
+                             "(copied poses, or a camera that never moved), so no views give parallax "
+                             "and nothing can be triangulated; each frame needs its own pose")
         raise ValueError(f"{seq.root}: no probe keyframe ({refs}) triangulates with any view up to "
                          f"{PROBE_OFFSETS[-1]} frames away: no parallax (a static camera?) or no overlap; "
                          "choose views with --offsets")
     return float(np.median(scales))
+
+
+def scene_depth_or_none(seq, size=(240, 320), flow: str = "dis") -> float | None:
+    """`scene_depth`, or None where no probe keyframe has parallax (a static camera)."""
+    try:
+        return scene_depth(seq, size, flow)
+    except ValueError:
+        return None
+
+
+# A view nearer to its keyframe than this share of the scene depth is left out of the
+# triangulation: DIS flow there triangulated 0.29-0.59x the true depth (median; abs_rel 0.47-0.68,
+# 19 pairs below 0.003 of the shared sequences, against 0.92x / 0.32 at 0.003-0.005;
+# docs/sequences.md), and identical poses gave 1e-15 m with a sigma of 1e-16 m.
+MIN_PARALLAX_RATIO = 0.003
+
+
+def parallax_views(cam_to_world, ref: int, views, depth: float | None) -> np.ndarray:
+    """[V] bool: the views of keyframe `ref` whose camera-centre distance from it is at least
+    MIN_PARALLAX_RATIO of the scene depth `depth` (pose units); with the depth unknown (None),
+    only views at the keyframe's own camera centre are left out. Camera centres, not relative
+    poses: identical poses give exactly 0 (inv(T_v) T_ref keeps ~1e-16 of round-off)."""
+    centres = np.asarray(cam_to_world)[:, :3, 3]
+    dist = np.linalg.norm(centres[list(views)] - centres[ref], axis=-1)
+    if depth is None or not np.isfinite(depth) or depth <= 0:
+        return dist > 0
+    return dist >= MIN_PARALLAX_RATIO * depth
+
+
+def same_pose_everywhere(cam_to_world) -> bool:
+    """True when every frame has one and the same camera centre (copied poses, a camera that
+    never moved): no choice of views can give parallax."""
+    centres = np.asarray(cam_to_world)[:, :3, 3]
+    return bool(np.all(centres == centres[0]))
 
 
 def forward_backward_ok(image_ref: np.ndarray, image_view: np.ndarray,

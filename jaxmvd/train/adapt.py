@@ -47,7 +47,14 @@ from jaxmvd.inference.predict import _digest, weights_digest
 from jaxmvd.losses import iteration_weights, refinement_loss, reprojection_loss, smoothness_loss
 from jaxmvd.metrics.uncertainty import fit_sigma_scale, laplace_coverage, laplace_nll
 from jaxmvd.pipeline import compute_flows, keyframe_normals, post_settings, triangulate_keyframe
-from jaxmvd.pipeline.keyframe import MIN_TRIANGULATED, gate_mask, is_scale_free, refine_inputs, sigma_metres
+from jaxmvd.pipeline.keyframe import (
+    MIN_TRIANGULATED,
+    gate_mask,
+    is_scale_free,
+    refine_inputs,
+    sigma_metres,
+)
+from jaxmvd.pipeline.views import parallax_views, scene_depth_or_none
 from jaxmvd.train.data import batch_indices, crop_windows
 from jaxmvd.train.loop import fit
 from jaxmvd.train.settings import LoopSettings
@@ -138,8 +145,11 @@ def prepare_inputs(seq, planned: dict[int, list[int]], member, size, flow: str, 
     inputs (image, normals, tri_depth, confidence), depth_range [2], the self-labels [H, W]
     (tri_depth where the gate's test at `tau` holds, else 0), the views [V, H, W, 3] (uint8),
     K [3, 3] and rel_poses [V, 4, 4]. Keyframes with less than MIN_TRIANGULATED of their pixels
-    triangulated are left out ("dropped": their names)."""
+    triangulated are left out ("dropped": their names), and so are views too near their keyframe
+    for the scene's depth (`jaxmvd.pipeline.views.parallax_views`: out of the triangulation and
+    the photometric loss, `view_valid` [V])."""
     seq = images_only(seq)  # no depth file is opened from here on
+    depth = scene_depth_or_none(seq, size)
     scale_free = is_scale_free(member.model.depth_scale)
     triangulate = jax.jit(triangulate_keyframe, static_argnames="scale_free")
     normals_of = jax.jit(lambda image, depth, K: keyframe_normals(member.normal_source, image, depth, K, None,
@@ -149,6 +159,8 @@ def prepare_inputs(seq, planned: dict[int, list[int]], member, size, flow: str, 
                          leave=False):
         sample = build_sample(seq, k, views, size)
         flows, valid = compute_flows(sample, flow, member.raft)
+        view_valid = parallax_views(seq.cam_to_world, k, views, depth)
+        valid = valid & view_valid[:, None, None]
         tri, depth_range = triangulate(jnp.asarray(flows), jnp.asarray(sample["K"]),
                                        jnp.asarray(sample["rel_poses"]), jnp.asarray(valid),
                                        scale_free=scale_free)
@@ -168,7 +180,7 @@ def prepare_inputs(seq, planned: dict[int, list[int]], member, size, flow: str, 
                                    -1).astype(np.float32),
             "labels": np.asarray(labels, np.float32), "depth_range": np.asarray(depth_range, np.float32),
             "K": sample["K"].astype(np.float32), "rel_poses": sample["rel_poses"].astype(np.float32),
-            "keyframe": np.int64(k),
+            "view_valid": view_valid, "keyframe": np.int64(k),
         })
     if not rows:
         raise ValueError(f"{seq.root}: no keyframe has {100 * MIN_TRIANGULATED:g} % of its pixels "
@@ -176,9 +188,40 @@ def prepare_inputs(seq, planned: dict[int, list[int]], member, size, flow: str, 
                          f"({', '.join(dropped[:5])}{'...' if len(dropped) > 5 else ''}): its views give no "
                          "parallax (a paused camera, copied poses?), so there is nothing to adapt to. "
                          "`jaxmvd check` shows the views' baselines")
+    # Keyframes with fewer views (the baseline policy) are padded to the most: padded views are
+    # the keyframe itself at the identity pose, left out of the loss by `view_valid`.
+    num_views = max(len(r["views"]) for r in rows)
+    for r in rows:
+        pad = num_views - len(r["views"])
+        r["view_valid"] = np.concatenate([r["view_valid"], np.zeros(pad, bool)])
+        r["views"] = np.concatenate([r["views"], np.repeat(r["image"][None], pad, 0)])
+        eye = np.broadcast_to(np.eye(4, dtype=np.float32), (pad, 4, 4))
+        r["rel_poses"] = np.concatenate([r["rel_poses"], eye])
     out = {key: np.stack([r[key] for r in rows]) for key in rows[0]}
     out["dropped"] = np.asarray(dropped, dtype=str)
     return out
+
+
+@jax.jit
+def _photometric_used(depth, image, views, K, rel_poses, view_valid):
+    # Untriangulated pixels at the keyframe's median depth (every kept keyframe has some): the
+    # share is a test of the views, not a loss.
+    median = jnp.nanmedian(jnp.where(depth > 0, depth, jnp.nan))
+    depth = jnp.where(depth > 0, depth, median)
+    _, used = reprojection_loss(depth[None], image[None], views[None], K[None], rel_poses[None],
+                                jnp.zeros((1, 2), jnp.int32), view_valid[None])
+    return used
+
+
+def photometric_share(examples: dict) -> float:
+    """Share of the examples' pixels where the photometric loss is used at all at the triangulated
+    depth (Monodepth2's auto-mask, `reprojection_error`): 0 where no view differs from its
+    keyframe more than unwarped (a static camera), and adapting would train at loss 0."""
+    e = examples
+    shares = [float(_photometric_used(e["tri_depth"][i, ..., 0], e["image"][i] / 255.0, e["views"][i] / 255.0,
+                                      e["K"][i], e["rel_poses"][i], e["view_valid"][i]))
+              for i in range(len(e["image"]))]
+    return float(np.mean(shares)) if shares else 0.0
 
 
 class AdaptBatches:
@@ -186,7 +229,8 @@ class AdaptBatches:
     drawn epoch by epoch (`batch_indices`), random crop windows (`crop_windows`); no flips (the
     photometric loss needs the real camera's geometry)."""
 
-    keys = ("image", "normals", "tri_depth", "confidence", "labels", "depth_range", "views", "K", "rel_poses")
+    keys = ("image", "normals", "tri_depth", "confidence", "labels", "depth_range", "views", "view_valid",
+            "K", "rel_poses")
 
     def __init__(self, examples: dict, batch_size: int, seed: int, crop):
         self.examples, self.batch_size, self.seed = examples, batch_size, seed
@@ -242,7 +286,7 @@ def adapt_loss_fn(model, loss: str, error: str, s: AdaptSettings):
             total = total + s.self_label * labelled
         if s.photometric:
             per_step = [reprojection_loss(d, batch["image"], batch["views"], batch["K"], batch["rel_poses"],
-                                          batch["corners"]) for d in clipped]
+                                          batch["corners"], batch["view_valid"]) for d in clipped]
             photometric = jnp.sum(weights * jnp.stack([p[0] for p in per_step]))
             metrics["photometric_loss"] = photometric
             metrics["photometric_used"] = per_step[-1][1]
@@ -338,6 +382,8 @@ def adapt_checkpoint(seq, planned: dict[int, list[int]], source: Path, workdir: 
     if inputs_path.is_file():  # a resumed run: the very examples it started with
         with np.load(inputs_path) as f:
             examples = {k: f[k] for k in f.files}
+        # (inputs written before views were padded: every view is real)
+        examples.setdefault("view_valid", np.ones(examples["rel_poses"].shape[:2], bool))
     else:
         examples = prepare_inputs(seq, planned, member, size, flow, tau, s.progress)
         tmp = inputs_path.with_name(inputs_path.name + ".tmp.npz")
@@ -351,6 +397,12 @@ def adapt_checkpoint(seq, planned: dict[int, list[int]], source: Path, workdir: 
     train = {k: v[train_idx] for k, v in examples.items()}
     held = {k: v[held_idx] for k, v in examples.items()}
     labelled = float(np.mean(train["labels"] > 0))
+    if s.photometric and not (s.self_label and labelled > 0):
+        used = photometric_share(train)
+        if used == 0.0:
+            raise ValueError(f"{seq.root}: no pixel of the {len(train_idx)} training keyframes has a usable "
+                             "photometric loss (every view matches its keyframe as well unwarped: a static "
+                             "camera, or images that do not change), so there is nothing to adapt to")
     if s.self_label and labelled == 0.0:
         raise ValueError(f"{seq.root}: no triangulated pixel passes the self-label test (relative error <= "
                          f"{tau:g}) in the {len(train_idx)} training keyframes: use --self-label 0 (the "
