@@ -20,7 +20,6 @@ text; auto-detected, or --format) or a catalogue name (embedded, hololens_dvmvs,
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import runpy
 import sys
@@ -158,6 +157,7 @@ def cmd_check(args) -> int:
 def cmd_predict(args) -> int:
     from jaxmvd.data.sample import check_working_size
     from jaxmvd.inference.load import EnsembleMismatch, load_members
+    from jaxmvd.inference.outputs import check_out_folder, check_writable, write_json
     from jaxmvd.inference.predict import (
         EnsemblePredictor,
         Predictor,
@@ -177,7 +177,9 @@ def cmd_predict(args) -> int:
             raise SystemExit("error: --rerun needs rerun-sdk: pip install 'jaxmvd[viewer]' (or rerun-sdk)")
     seq, default_offsets = _open(args)
     print(f"{seq}: {len(seq)} frames")
-    # Input that is easy to check fails before any loading: --keyframes, --size, the views.
+    # Input that is easy to check fails before any loading: --out, --keyframes, --size, the views.
+    check_out_folder(args.out, seq)
+    check_writable(args.out)
     keyframes = parse_keyframes(args.keyframes or "::5", len(seq))
     image_size = seq[keyframes[0]].image.shape[:2]
     if args.size:
@@ -227,7 +229,7 @@ def cmd_predict(args) -> int:
 
         summary["mesh"] = fuse_predictions(seq, args.out, summary["frames"], size, weights=args.weights,
                                            max_sigma=args.max_sigma, voxel=args.voxel, trunc=args.trunc)
-        (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_json(args.out / "summary.json", summary)
     if args.rerun is not None:
         from jaxmvd.inference.viewer import write_recording
 
@@ -274,12 +276,15 @@ def _adapt_for_predict(args, seq, policy, offsets, depth, keyframes) -> Path:
 
 def cmd_adapt(args) -> int:
     from jaxmvd.data.sample import check_working_size
+    from jaxmvd.inference.outputs import check_out_folder, check_writable
     from jaxmvd.inference.predict import plan_views
     from jaxmvd.train.adapt import adapt_checkpoint
 
     _check_out(args.workdir)
     seq, default_offsets = _open(args)
     print(f"{seq}: {len(seq)} frames (images and poses only: no depth file is read)")
+    check_out_folder(args.workdir, seq, "--workdir")
+    check_writable(args.workdir, "--workdir")
     keyframes = parse_keyframes(args.keyframes or "::5", len(seq))
     if args.size:
         check_working_size(args.size, seq[keyframes[0]].image.shape[:2], "--size")
@@ -588,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:  # OSError: a full disk, a folder that cannot be written
         print(f"error: {err}", file=sys.stderr)
         return 2
 

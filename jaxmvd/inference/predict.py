@@ -119,7 +119,7 @@ def _check_resume(stamp: Path, inputs: dict) -> None:
     """Refuse a folder whose recorded inputs differ, naming each that changed."""
     if not stamp.is_file():
         return
-    recorded = json.loads(stamp.read_text())
+    recorded = outputs.read_json(stamp, "the settings of the run in this folder")
     before = recorded.get("inputs")
     if before is None:  # a folder from an older version records only a key of its settings
         raise ValueError(f"{stamp.parent} holds a run whose inputs are not recorded ({stamp}); use "
@@ -351,14 +351,29 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"{out_dir} is a file, not a folder: give predict a folder (made if absent)")
+    outputs.check_out_folder(out_dir, seq)
     keyframes = parse_keyframes(settings.keyframes or "::5", len(seq))
     planned = plan_views(seq, keyframes, settings.policy, settings.offsets, settings.num_views,
                          settings.scene_depth, log, settings.baseline_ratio)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    outputs.check_writable(out_dir)
+    with outputs.folder_lock(out_dir, "predict"):
+        return _predict_locked(seq, out_dir, predictor, settings, planned, progress, log)
+
+
+def _predict_locked(seq, out_dir: Path, predictor, settings: PredictSettings, planned: dict, progress: bool,
+                    log) -> dict:
+    """`predict_sequence` once OUT is checked and locked."""
+    _, protected = outputs.sequence_inputs(seq)
+    outputs.refuse_inputs([out_dir / sub / f"{seq.names[k]}{suffix}" for k in planned
+                           for sub, suffix in (("depth", ".png"), ("depth", ".npy"), ("uncertainty", ".npy"),
+                                               ("uncertainty", ".png"), ("panels", ".png"),
+                                               ("frames", ".json"))]
+                          + [out_dir / name for name in ("settings.json", "summary.json", "points.ply",
+                                                         "mesh.ply")], protected)
     stamp = out_dir / "settings.json"
     inputs = run_inputs(seq, predictor, settings)
     _check_resume(stamp, inputs)
-    stamp.write_text(json.dumps({"inputs": inputs, **asdict(settings)}, indent=2, default=list) + "\n")
+    outputs.write_json(stamp, {"inputs": inputs, **asdict(settings)})
 
     done, todo = [], []
     for k in planned:
@@ -378,7 +393,7 @@ def predict_sequence(seq, out_dir: Path, predictor: Predictor, settings: Predict
     summary = summarize_run(seq, out_dir, list(planned), settings, predictor.compile_s)
     ply = fuse_point_cloud(seq, out_dir, summary["frames"], settings)
     summary["point_cloud"] = ply
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    outputs.write_json(out_dir / "summary.json", summary)
     return summary
 
 
@@ -440,7 +455,7 @@ def _predict_keyframe(seq, k: int, views: list[int], out_dir: Path, predictor, s
             record["metrics"].update(triangulated=depth_metrics(out["tri_depth"], gt, scored),
                                      refined=depth_metrics(depth, gt, scored))
     frame_json = out_dir / "frames" / f"{name}.json"
-    outputs._atomic(frame_json, lambda tmp, r=record: tmp.write_text(json.dumps(r, indent=2) + "\n"))
+    outputs.write_json(frame_json, record)
 
 
 def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, compile_s: float) -> dict:
@@ -448,7 +463,7 @@ def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, comp
     for k in keyframes:
         path = out_dir / "frames" / f"{seq.names[k]}.json"
         if path.is_file():
-            records.append(json.loads(path.read_text()))
+            records.append(outputs.read_json(path, "a finished keyframe's record"))
     stages = sorted({s for r in records for s in r["timings_s"]})
     timings = {s: {"median_s": statistics.median([r["timings_s"][s] for r in records if s in r["timings_s"]]),
                    "total_s": sum(r["timings_s"].get(s, 0.0) for r in records)} for s in stages}
@@ -474,7 +489,7 @@ def fuse_point_cloud(seq, out_dir: Path, frames: list[str], settings: PredictSet
     points, colours, sigmas = [], [], []
     index = {name: i for i, name in enumerate(seq.names)}
     for name in frames:
-        record = json.loads((out_dir / "frames" / f"{name}.json").read_text())
+        record = outputs.read_json(out_dir / "frames" / f"{name}.json", "a finished keyframe's record")
         if record.get("sigma_unknown"):  # nothing triangulated: no depth worth a point
             continue
         depth = np.load(out_dir / "depth" / f"{name}.npy")
