@@ -47,6 +47,20 @@ def _add_sequence_arguments(p: argparse.ArgumentParser) -> None:
                    help="depth file values per metre (default: the layout's; 1000 = millimetres)")
     g.add_argument("--depth-intrinsics",
                    help="'scaled' (depth registered to colour at another size) or a K file for depth")
+    g.add_argument("--max-dt", type=_positive_seconds, metavar="S",
+                   help="TUM RGB-D: the largest time between a colour frame and its depth and pose "
+                        "(default 0.02 s); frames without both are left out, with a warning")
+
+
+def _positive_seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a finite number of seconds > 0")
+    return value
 
 
 def _positive_metres(text: str) -> float:
@@ -80,7 +94,7 @@ def _open(args):
     # A catalogue name brings its own calibration (7-Scenes' colour K); given values replace it.
     return open_named(args.sequence, args.format, intrinsics=intrinsics,
                       pose_convention=args.pose_convention, depth_scale=args.depth_scale,
-                      depth_intrinsics=args.depth_intrinsics, strict=args.strict)
+                      depth_intrinsics=args.depth_intrinsics, strict=args.strict, max_dt=args.max_dt)
 
 
 def _add_mesh_arguments(p: argparse.ArgumentParser) -> None:

@@ -346,11 +346,15 @@ def test_bad_intrinsics_shape(dvmvs_copy):
 
 
 def test_wrong_image_size_is_named(dvmvs_copy):
+    """The odd one out is named when the sequence opens, whichever frame is read first."""
     cv2.imwrite(str(dvmvs_copy / "images" / "00005.png"), np.zeros((50, 60, 3), np.uint8))
-    seq = open_sequence(dvmvs_copy)
-    seq[0]
-    with pytest.raises(ValueError, match="00005.png is 60x50"):
-        seq[5]
+    with pytest.raises(ValueError, match=r"1 image\(s\) of another size than the other \d+ \(128x96, W x H\): "
+                                         r".*00005.png is 60x50"):
+        open_sequence(dvmvs_copy)
+    cv2.imwrite(str(dvmvs_copy / "depth" / "00002.png"), np.zeros((50, 60), np.uint16))
+    cv2.imwrite(str(dvmvs_copy / "images" / "00005.png"), np.zeros((96, 128, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"1 depth map\(s\) of another size.*00002.png is 60x50"):
+        open_sequence(dvmvs_copy)
 
 
 def test_unreadable_image_is_named(dvmvs_copy):

@@ -128,7 +128,8 @@ def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]], strict: bo
     found = {part: _numbered(folder, pattern) for part, (folder, pattern, _) in parts.items()}
     numbers = sorted(set().union(*found.values()))
     if not numbers:
-        raise ValueError(f"{root}: no frames found ({', '.join(e for _, _, e in parts.values())})")
+        raise ValueError(f"{root}: no frames found (files named like "
+                         f"{', '.join(str(f / e.format(n=0)) for f, _, e in parts.values())})")
     lacking = {n: [part for part in parts if n not in found[part]] for n in numbers}
     lacking = {n: missing for n, missing in lacking.items() if missing}
     hints = []
@@ -137,7 +138,7 @@ def _frame_table(root: Path, parts: dict[str, tuple[Path, str, str]], strict: bo
         others = _other_suffixes(folder, pattern)
         if others:
             hints.append(f"{len(others)} {part} file(s) such as {others[0]} have a suffix that is not "
-                         f"read (expected like {expected}): convert them"
+                         f"read (expected like {expected.format(n=0)}): convert them"
                          + (" to 16-bit PNG (millimetres)" if part == "depth" else ""))
     _leave_out(root, len(numbers), {str(n): missing for n, missing in lacking.items()},
                [f"{parts[part][0] / parts[part][2].format(n=n)}" for n, missing in lacking.items()
@@ -165,23 +166,33 @@ def _image_size(path: Path) -> tuple[int, int]:
     return image.shape[:2]
 
 
-def read_scannet(root: Path, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
+def read_scannet(root: Path, intrinsics=None, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
     """ScanNet SensReader export: color/N.jpg, depth/N.png|pgm (mm), pose/N.txt, intrinsic/.
 
-    Poses with non-finite entries (lost tracking) are left out with a warning."""
-    numbers, files = _frame_table(root, {
-        "colour": (root / "color", r"(\d+)\.(?:jpg|jpeg|png)", "{n}.jpg"),
-        "depth": (root / "depth", r"(\d+)\.(?:png|pgm)", "{n}.png"),
-        "pose": (root / "pose", r"(\d+)\.txt", "{n}.txt"),
-    }, strict)
+    `intrinsics` replaces intrinsic/intrinsic_color.txt (intrinsic/ may then be absent; the depth
+    maps are then taken as registered to the colour camera unless intrinsic_depth.txt exists, or
+    `--depth-intrinsics` says otherwise). A folder without depth/ opens without depth maps. Poses
+    with non-finite entries (lost tracking) are left out with a warning."""
+    parts = {"colour": (root / "color", r"(\d+)\.(?:jpg|jpeg|png)", "{n}.jpg"),
+             "depth": (root / "depth", r"(\d+)\.(?:png|pgm)", "{n}.png"),
+             "pose": (root / "pose", r"(\d+)\.txt", "{n}.txt")}
+    if not (root / "depth").is_dir():
+        del parts["depth"]
+    numbers, files = _frame_table(root, parts, strict)
     poses = [_load_matrix(p, (4, 4), "pose") for p in files["pose"]]
-    k_color = _load_intrinsics(root / "intrinsic" / "intrinsic_color.txt")
-    k_depth = _load_intrinsics(root / "intrinsic" / "intrinsic_depth.txt")
+    colour_k, depth_k = root / "intrinsic" / "intrinsic_color.txt", root / "intrinsic" / "intrinsic_depth.txt"
+    if intrinsics is not None:
+        k_color = np.asarray(intrinsics, np.float64)
+    elif colour_k.is_file():
+        k_color = _load_intrinsics(colour_k)
+    else:
+        raise FileNotFoundError(f"{colour_k} not found: write the colour camera's K there, or pass "
+                                "--intrinsics FILE or --fx --fy --cx --cy")
     n = len(numbers)
+    k_depth = np.repeat(_load_intrinsics(depth_k)[None], n, 0) if depth_k.is_file() else None
     return Sequence(
         root, "scannet", [str(i) for i in numbers], files["colour"], np.asarray(poses),
-        np.repeat(k_color[None], n, 0), files["depth"], depth_scale, np.repeat(k_depth[None], n, 0),
-        strict=strict,
+        np.repeat(k_color[None], n, 0), files.get("depth"), depth_scale, k_depth, strict=strict,
     )
 
 
@@ -297,21 +308,29 @@ def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02, depth_scale: flo
     colour frames without both are dropped. Depth is value / 5000. K comes from `intrinsics`,
     else K.txt in the folder, else the Freiburg camera named in the folder name.
     """
+    if not (np.isfinite(max_dt) and max_dt > 0):
+        raise ValueError(f"max_dt must be a number of seconds > 0, got {max_dt}")
     rgb = _read_tum_list(root / "rgb.txt", 2)
-    depth = _read_tum_list(root / "depth.txt", 2)
+    has_depth = (root / "depth.txt").is_file()
+    if not has_depth:  # predict needs no depth; evaluation says so when it needs it
+        warnings.warn(f"{root}: no depth.txt: the sequence opens without depth maps", stacklevel=3)
+    depth = _read_tum_list(root / "depth.txt", 2) if has_depth else []
     gt = _read_tum_list(root / "groundtruth.txt", 8)
     if not rgb or not gt:
         raise ValueError(f"{root}: rgb.txt or groundtruth.txt lists no entries")
     depth_t = np.array([t for t, _ in depth]) if depth else np.zeros(0)
     gt_t = np.array([t for t, _ in gt])
     names, images, depths, poses = [], [], [], []
+    unmatched = {"pose": [], "depth": []}  # colour timestamps without one within max_dt
     for t, (rel,) in rgb:
         g = int(np.argmin(np.abs(gt_t - t)))
         if abs(gt_t[g] - t) > max_dt:
+            unmatched["pose"].append(t)
             continue
         if depth:
             d = int(np.argmin(np.abs(depth_t - t)))
             if abs(depth_t[d] - t) > max_dt:
+                unmatched["depth"].append(t)
                 continue
             depths.append(root / depth[d][1][0])
         tx, ty, tz, qx, qy, qz, qw = map(float, gt[g][1])
@@ -322,7 +341,15 @@ def read_tum(root: Path, intrinsics=None, max_dt: float = 0.02, depth_scale: flo
         images.append(root / rel)
         poses.append(pose)
     if not names:
-        raise ValueError(f"{root}: no colour frame has a depth map and pose within {max_dt} s")
+        raise ValueError(f"{root}: no colour frame has a {'depth map and ' if depth else ''}pose within "
+                         f"{max_dt:g} s (--max-dt)")
+    lost = {part: times for part, times in unmatched.items() if times}
+    if lost:
+        said = "; ".join(f"{len(times)} without a {part} within {max_dt:g} s (first at "
+                         f"{', '.join(f'{t:.6f}' for t in times[:3])}{' ...' if len(times) > 3 else ''})"
+                         for part, times in lost.items())
+        warnings.warn(f"{root}: left out {sum(map(len, lost.values()))} of {len(rgb)} colour frames: {said}; "
+                      "a larger --max-dt (max_dt=) pairs them with farther timestamps", stacklevel=3)
     if intrinsics is not None:
         K = np.asarray(intrinsics, np.float64)
     elif (root / "K.txt").is_file():
@@ -349,16 +376,47 @@ def _colmap_dir(root: Path) -> Path | None:
     return None
 
 
+# COLMAP's perspective camera models: their parameter counts, and whether the first are
+# (f, cx, cy) or (fx, fy, cx, cy); the rest are distortion coefficients, which must be zero.
+COLMAP_PERSPECTIVE = {"SIMPLE_PINHOLE": (3, 1), "PINHOLE": (4, 2), "SIMPLE_RADIAL": (4, 1),
+                      "RADIAL": (5, 1), "OPENCV": (8, 2), "FULL_OPENCV": (12, 2)}
+
+
 def _colmap_camera(model: str, params: list[float], where: str) -> np.ndarray:
-    if model == "SIMPLE_PINHOLE" or (model in ("SIMPLE_RADIAL", "RADIAL") and not any(params[3:])):
-        f, cx, cy = params[:3]
-        fx = fy = f
-    elif model == "PINHOLE" or (model == "OPENCV" and not any(params[4:])):
-        fx, fy, cx, cy = params[:4]
-    else:
-        raise ValueError(f"{where}: camera model {model} has lens distortion; undistort the "
-                         f"images first (colmap image_undistorter gives PINHOLE cameras)")
+    """K of a COLMAP camera line's model and parameters: a perspective model without distortion
+    (its coefficients all zero); fisheye models and distortion are refused."""
+    if model not in COLMAP_PERSPECTIVE:
+        raise ValueError(f"{where}: camera model {model} is not a perspective camera jaxmvd reads "
+                         f"({', '.join(COLMAP_PERSPECTIVE)}); undistort the images first (colmap "
+                         "image_undistorter gives PINHOLE cameras)")
+    count, focals = COLMAP_PERSPECTIVE[model]
+    if len(params) != count:
+        raise ValueError(f"{where}: camera model {model} has {count} parameters, the line gives "
+                         f"{len(params)}")
+    if any(params[focals + 2:]):
+        raise ValueError(f"{where}: camera model {model} has lens distortion {params[focals + 2:]}; "
+                         "undistort the images first (colmap image_undistorter gives PINHOLE cameras)")
+    fx, fy = (params[0], params[0]) if focals == 1 else (params[0], params[1])
+    cx, cy = params[focals:focals + 2]
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def _numbers(parts: list[str], kind=float) -> list | None:
+    """The tokens as numbers of `kind`, or None when one is not."""
+    try:
+        return [kind(p) for p in parts]
+    except ValueError:
+        return None
+
+
+def _is_image_line(parts: list[str]) -> bool:
+    """An images.txt image line by its shape: IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, with
+    integer ids, a unit quaternion and a name that is not a number. A POINTS2D line (X Y
+    POINT3D_ID triples) has a number where the name is."""
+    if len(parts) < 10 or _numbers([parts[0], parts[8]], int) is None or _numbers(parts[9:10]) is not None:
+        return False
+    values = _numbers(parts[1:8])
+    return values is not None and abs(np.linalg.norm(values[:4]) - 1.0) < 1e-3
 
 
 def read_colmap(root: Path, depth_scale: float = 1000.0, strict: bool = False) -> Sequence:
@@ -369,24 +427,40 @@ def read_colmap(root: Path, depth_scale: float = 1000.0, strict: bool = False) -
     """
     del depth_scale
     model = _colmap_dir(root)
+    if model is None:
+        raise FileNotFoundError(f"{root}: not a COLMAP text model: no cameras.txt and images.txt in it, "
+                                "in sparse/ or in sparse/0 (a binary model: `colmap model_converter "
+                                "--output_type TXT`)")
     cam_path, img_path = model / "cameras.txt", model / "images.txt"
     cameras = {}
     for number, line in enumerate(cam_path.read_text().splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
         parts = line.split()
-        cameras[int(parts[0])] = _colmap_camera(
-            parts[1], [float(x) for x in parts[4:]], f"{cam_path}:{number}"
-        )
-    lines = [ln for ln in img_path.read_text().splitlines() if not ln.startswith("#")]
+        where = f"{cam_path}:{number}"
+        numbers = _numbers(parts[2:])
+        if len(parts) < 5 or _numbers(parts[:1], int) is None or numbers is None:
+            raise ValueError(f"{where}: a camera line is CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., "
+                             f"got {line!r}")
+        cameras[int(parts[0])] = _colmap_camera(parts[1], numbers[2:], where)
     entries = []
-    # images.txt holds two lines per image; the second (2-D points) may be empty.
-    for i in range(0, len(lines), 2):
-        parts = lines[i].split()
-        if not parts:
+    # images.txt holds an image line, then its POINTS2D line (which may be empty, or left out by
+    # hand-written and filtered files): image lines are recognised by their shape, not position.
+    expect_points = False
+    for number, line in enumerate(img_path.read_text().splitlines(), 1):
+        if line.startswith("#"):
             continue
-        if len(parts) < 10:
-            raise ValueError(f"{img_path}: malformed image line {lines[i]!r}")
+        parts = line.split()
+        if _is_image_line(parts):
+            expect_points = True
+        elif expect_points:  # the previous image's 2-D points (or their empty line)
+            expect_points = False
+            continue
+        elif not parts:
+            continue
+        else:
+            raise ValueError(f"{img_path}:{number}: not an image line (IMAGE_ID QW QX QY QZ TX TY TZ "
+                             f"CAMERA_ID NAME, a unit quaternion): {line[:80]!r}")
         qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:8])
         camera_id, name = int(parts[8]), " ".join(parts[9:])
         if camera_id not in cameras:
@@ -417,7 +491,10 @@ def read_colmap(root: Path, depth_scale: float = 1000.0, strict: bool = False) -
 
 def detect_format(root: Path) -> str:
     """The layout of a sequence folder (one of FORMATS)."""
-    if all((root / d).is_dir() for d in ("color", "pose", "intrinsic")):
+    # ScanNet: pose/N.txt (intrinsic/ may be replaced by --intrinsics); 7-Scenes' subfolders hold frame-N.*
+    if all((root / d).is_dir() for d in ("color", "pose")) and (
+            (root / "intrinsic").is_dir() or any(re.fullmatch(r"\d+\.txt", p.name)
+                                                 for p in (root / "pose").iterdir())):
         return "scannet"
     if (root / "poses.txt").is_file() and (root / "images").is_dir():  # K.txt, or --intrinsics
         return "dvmvs"
@@ -455,15 +532,17 @@ def load_intrinsics(source) -> np.ndarray:
 
 def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 (public API name)
                   pose_convention: str = "cam_to_world", depth_scale: float | None = None,
-                  depth_intrinsics=None, strict: bool = False, **kwargs) -> Sequence:
+                  depth_intrinsics=None, strict: bool = False, max_dt: float | None = None,
+                  **kwargs) -> Sequence:
     """Open a posed sequence folder; `format` is "auto" or one of FORMATS.
 
     Overrides for a user's own data: `intrinsics` (3x3, (fx, fy, cx, cy) or a file) for every
     frame; `pose_convention` "world_to_cam" when the pose files hold world-to-camera matrices;
     `depth_scale` (depth file values per metre; the layout's default otherwise);
     `depth_intrinsics` ("scaled", a 3x3 K or a file). Frames that lack a file, or whose pose has
-    non-finite entries, are left out with a warning; `strict=True` makes either an error. Extra
-    keyword arguments go to the reader (TUM: `max_dt`).
+    non-finite entries, are left out with a warning; `strict=True` makes either an error.
+    `max_dt`: TUM's largest time (s) between a colour frame and its depth and pose (default
+    0.02; other layouts ignore it). Extra keyword arguments go to the reader.
     """
     root = Path(path)
     if not root.is_dir():
@@ -476,12 +555,14 @@ def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 
     if fmt not in readers:
         raise ValueError(f"unknown format {fmt!r}; use 'auto' or one of {FORMATS}")
     K = None if intrinsics is None else load_intrinsics(intrinsics)
-    if K is not None and fmt in ("7scenes", "tum", "dvmvs"):
+    if K is not None and fmt in ("7scenes", "tum", "dvmvs", "scannet"):
         kwargs["intrinsics"] = K  # these readers would otherwise refuse or guess
     if depth_scale is not None:
         kwargs["depth_scale"] = float(depth_scale)
     if fmt != "tum":  # TUM associates colour, depth and poses by time: unmatched frames are dropped
         kwargs["strict"] = strict
+    elif max_dt is not None:
+        kwargs["max_dt"] = float(max_dt)
     seq = readers[fmt](root, **kwargs)
     if depth_intrinsics is not None and str(depth_intrinsics) != "scaled":
         depth_intrinsics = load_intrinsics(depth_intrinsics)

@@ -122,6 +122,37 @@ def read_depth(path: Path, scale: float, invalid_values=(0,)) -> np.ndarray:
     return depth
 
 
+def _header_size(path: Path) -> tuple[int, int] | None:
+    """(H, W) from an image file's header (PIL reads no pixels), or None when it cannot be read
+    (the frame's own read then names it)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except (OSError, UnidentifiedImageError, ValueError):
+        return None
+    return height, width
+
+
+def check_sizes(root: Path, paths, what: str) -> tuple[int, int] | None:
+    """The one (H, W) of every file in `paths`, read from their headers, or a ValueError naming
+    the files whose size differs from the others' (the most common size is the reference, so the
+    odd one out is named, not the first frame read)."""
+    sizes = {}
+    for path in paths:
+        size = _header_size(path)
+        if size is not None:
+            sizes.setdefault(size, []).append(Path(path))
+    if len(sizes) <= 1:
+        return next(iter(sizes), None)
+    usual = max(sizes, key=lambda k: len(sizes[k]))
+    odd = [f"{p} is {size[1]}x{size[0]}" for size, ps in sizes.items() if size != usual for p in ps]
+    raise ValueError(f"{root}: {len(odd)} {what} of another size than the other {len(sizes[usual])} "
+                     f"({usual[1]}x{usual[0]}, W x H): {_listing(odd, 5)}. Every frame needs the same "
+                     "size: resize or remove the odd ones")
+
+
 def invalid_pose_frames(cam_to_world, names) -> list[str]:
     """Names of the frames whose pose has non-finite entries (ScanNet exports hold such frames
     where tracking was lost)."""
@@ -155,6 +186,7 @@ class Sequence:
         depth_intrinsics: np.ndarray | str | None = None,
         depth_invalid: tuple[int, ...] = (0,),
         strict: bool = False,
+        check_files: bool = True,
     ):
         n = len(names)
         counts = {"images": len(image_paths), "poses": len(cam_to_world)}
@@ -204,8 +236,10 @@ class Sequence:
                 [check_intrinsics(k, f"{root} depth of frame {name}")
                  for k, name in zip(depth_intrinsics, names)]
             )
-        self._image_size = None
-        self._depth_size = None
+        # Every header read now, so that a frame of another size is named before any work.
+        self._image_size = check_sizes(root, self.image_paths, "image(s)") if check_files else None
+        self._depth_size = (check_sizes(root, self.depth_paths, "depth map(s)")
+                            if check_files and self.depth_paths is not None else None)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -267,7 +301,8 @@ class Sequence:
             depth_intrinsics = np.repeat(np.asarray(depth_intrinsics, np.float64)[None], n, 0)
         seq = Sequence(self.root, self.format, self.names, self.image_paths, poses, K, self.depth_paths,
                        self.depth_scale if depth_scale is None else depth_scale, depth_intrinsics,
-                       self.depth_invalid)
+                       self.depth_invalid, check_files=False)
+        seq._image_size, seq._depth_size = self._image_size, self._depth_size  # (checked at open)
         seq.dropped_frames = self.dropped_frames  # left out when this sequence was opened
         return seq
 
@@ -278,7 +313,8 @@ class Sequence:
     def images_only(self) -> Sequence:
         """The same frames without depth maps: no depth file is ever opened (`images_only`)."""
         seq = Sequence(self.root, self.format, self.names, self.image_paths, self.cam_to_world,
-                       self.intrinsics, None)
+                       self.intrinsics, None, check_files=False)
+        seq._image_size = self._image_size
         seq.dropped_frames = self.dropped_frames
         return seq
 

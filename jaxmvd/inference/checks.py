@@ -220,27 +220,34 @@ def _check_pairs(seq, num_pairs: int, offsets, views_of=None) -> list[tuple[int,
     if n < 2:
         raise ValueError(f"{seq.root}: a sequence of {n} frame(s) cannot be checked")
     refs = np.linspace(min(margin, n - 1), max(n - 1 - margin, 0), num_pairs).round().astype(int)
-    pairs = []
+    pairs, why = [], None
     for ref in sorted(set(refs.tolist())):
-        views = (views_of(ref) if views_of is not None
-                 else select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets)))
+        try:
+            views = (views_of(ref) if views_of is not None
+                     else select_frames(seq.cam_to_world, ref, "fixed", offsets, len(offsets)))
+        except IndexError as err:  # offsets beyond the sequence
+            why = why or str(err)
+            continue
         if views:
             # The farthest selected view: the most parallax, so the clearest verdict.
             pairs.append((ref, max(views, key=lambda v: abs(v - ref))))
     if not pairs:
-        raise ValueError(f"{seq.root}: no keyframe pair with offsets {offsets} to check")
+        raise ValueError(f"{seq.root}: no keyframe of a sequence of {n} frames has views with offsets "
+                         f"{tuple(offsets)} to check{f' ({why})' if why else ''}; choose other --offsets")
     return pairs
 
 
-def _check_depth_scale(report: CheckReport, seq, pairs, prepared, K) -> None:
+def _check_depth_scale(report: CheckReport, seq, pairs, prepared, K, poses) -> None:
     """A problem when the depth times 10 or 0.1 (DEPTH_FACTORS) fits the poses clearly better
     than the depth as read, on most pairs: a scene in centimetres read as millimetres looks like a
-    plausible 0.36 m tabletop on its own, but its points no longer land where the poses put them."""
+    plausible 0.36 m tabletop on its own, but its points no longer land where the poses put them.
+    `poses`: the best-fitting pose hypothesis (wrong poses make every depth scale fit badly, and
+    one of them by chance less badly)."""
     rows = {}
     for factor in (1.0, *DEPTH_FACTORS):
         rows[factor] = []
         for ref, view in pairs:
-            rel = np.linalg.inv(seq.cam_to_world[view]) @ seq.cam_to_world[ref]
+            rel = np.linalg.inv(poses[view]) @ poses[ref]
             (im_k, _, d_k), (im_v, _, d_v) = prepared[ref], prepared[view]
             rows[factor].append({"photometric": photometric(im_k, im_v, factor * d_k, K, rel),
                                  "geometric": geometric(factor * d_k, factor * d_v, K, rel)})
@@ -318,12 +325,13 @@ def check_sequence(seq, num_pairs: int = 6, offsets=(-2, -1, 1, 2), size=(240, 3
             ratios.append(mine[measures[-1]] / max(theirs[measures[-1]], 1e-12))
         if better > len(pairs) / 2:
             better_fits[name] = (better, np.nanmedian(ratios))
+    best = "as given"
     if better_fits:  # report the best-fitting alternative only: most pairs, then the lowest error
-        name = min(better_fits, key=lambda n: (-better_fits[n][0], better_fits[n][1]))
+        best = min(better_fits, key=lambda n: (-better_fits[n][0], better_fits[n][1]))
         report.problems.append(
-            f"{ADVICE[name]} (it fits better on {better_fits[name][0]} of {len(pairs)} pairs)")
+            f"{ADVICE[best]} (it fits better on {better_fits[best][0]} of {len(pairs)} pairs)")
     if seq.has_depth:
-        _check_depth_scale(report, seq, pairs, prepared, K)
+        _check_depth_scale(report, seq, pairs, prepared, K, HYPOTHESES[best](seq.cam_to_world))
     runs = repeated_poses(seq.cam_to_world, seq.names)
     if runs:
         report.warnings.append(f"{len(runs)} run(s) of frames share one pose: {', '.join(runs[:5])}"
