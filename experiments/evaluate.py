@@ -38,6 +38,22 @@ def _intrinsics(text: str | None):
     return Path(text)
 
 
+def _check_outputs(parser, args) -> None:
+    """Where the results go is checked before the work (an evaluation can take hours)."""
+    from jaxmvd.inference.outputs import check_writable
+
+    try:
+        if args.json is not None:
+            if args.json.is_dir():
+                raise ValueError(f"--json {args.json} is a folder: give a file name")
+            check_writable(args.json.parent, f"--json {args.json}: its folder")
+        for flag, folder in (("--save-maps", args.save_maps), ("--out", args.out if args.checkpoint else None)):
+            if folder is not None:
+                check_writable(folder, flag)
+    except ValueError as err:
+        parser.exit(2, f"error: {err}\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -91,6 +107,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="figures folder")
     args = parser.parse_args()
     explicit_size, args.size = args.size is not None, tuple(args.size or (240, 320))
+    _check_outputs(parser, args)
 
     from jaxmvd.data.catalog import catalogued, open_named
     from jaxmvd.data.sample import check_working_size
