@@ -47,7 +47,8 @@ def _check_outputs(parser, args) -> None:
             if args.json.is_dir():
                 raise ValueError(f"--json {args.json} is a folder: give a file name")
             check_writable(args.json.parent, f"--json {args.json}: its folder")
-        for flag, folder in (("--save-maps", args.save_maps), ("--out", args.out if args.checkpoint else None)):
+        figures = args.out if args.checkpoint else None  # (figures only with a checkpoint)
+        for flag, folder in (("--save-maps", args.save_maps), ("--out", figures)):
             if folder is not None:
                 check_writable(folder, flag)
     except ValueError as err:
