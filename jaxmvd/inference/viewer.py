@@ -13,12 +13,12 @@ Open it with `rerun FILE.rrd`.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from jaxmvd.data import prepare_frame
+from jaxmvd.inference.outputs import read_json, write_json
 
 
 def _colour_map(values: np.ndarray, vmax: float) -> np.ndarray:
@@ -75,7 +75,7 @@ def write_recording(path: Path, seq, out_dir: Path, frames: list[str], size) -> 
     rec.flush()  # everything on disk before the file is read
     summary = out_dir / "summary.json"
     if summary.is_file():
-        data = json.loads(summary.read_text())
+        data = read_json(summary, "the predict run's summary")
         data["rerun"] = str(path)
-        summary.write_text(json.dumps(data, indent=2) + "\n")
+        write_json(summary, data)
     return path

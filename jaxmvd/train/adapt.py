@@ -28,7 +28,6 @@ command with more `--steps` adapts further (the learning rate is constant).
 from __future__ import annotations
 
 import copy
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -43,6 +42,7 @@ from jaxmvd.checkpoint import Checkpointer, drn_model, resolve_path, write_calib
 from jaxmvd.data.sample import build_sample
 from jaxmvd.data.sequence import images_only
 from jaxmvd.inference.load import load_members
+from jaxmvd.inference.outputs import read_json, write_json
 from jaxmvd.inference.predict import _digest, weights_digest
 from jaxmvd.losses import iteration_weights, refinement_loss, reprojection_loss, smoothness_loss
 from jaxmvd.metrics.uncertainty import fit_sigma_scale, laplace_coverage, laplace_nll
@@ -132,7 +132,7 @@ def _check_record(workdir: Path, record: dict) -> None:
             raise ValueError(f"{workdir} holds checkpoints but no {RECORD_FILE}: not an adaptation; use "
                              "another --workdir")
         return
-    before = json.loads(path.read_text()).get("inputs", {})
+    before = read_json(path, "the record of the adaptation in this folder").get("inputs", {})
     changed = sorted(k for k in set(before) | set(record) if before.get(k) != record.get(k))
     if changed:
         raise ValueError(f"{workdir} holds an adaptation of other inputs ({', '.join(changed)} changed; "
@@ -421,7 +421,7 @@ def adapt_checkpoint(seq, planned: dict[int, list[int]], source: Path, workdir: 
     loop = LoopSettings(steps=s.steps, checkpoint_every=s.checkpoint_every,
                         keep_checkpoints=s.keep_checkpoints, num_devices=1, progress=s.progress,
                         kill_at_step=s.kill_at_step)
-    (workdir / RECORD_FILE).write_text(json.dumps({"inputs": record}, indent=2) + "\n")
+    write_json(workdir / RECORD_FILE, {"inputs": record})
     log(f"adapting {source} to {seq.root.name}: {len(train_idx)} keyframes ({100 * labelled:.1f} % of their "
         f"pixels self-labelled at tau {tau:g}), {len(held_idx)} held out for sigma's scale; {s.steps} steps")
     t = time.perf_counter()
@@ -447,5 +447,5 @@ def adapt_checkpoint(seq, planned: dict[int, list[int]], source: Path, workdir: 
                "timings": timings,
                "loss_first": records[0]["loss"] if records else None,
                "loss_last": records[-1]["loss"] if records else None}
-    (workdir / RECORD_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(workdir / RECORD_FILE, summary)
     return summary

@@ -42,6 +42,7 @@ from jaxmvd.checkpoint import (
 from jaxmvd.evaluation.refined import evaluate_ranges, fit_calibration, format_tables, json_summary
 from jaxmvd.evaluation.report import refinement_panel, sparsification_plot
 from jaxmvd.inference.load import load_trained
+from jaxmvd.inference.outputs import write_json
 from jaxmvd.models import DRN, init_variables
 from jaxmvd.pipeline import choose_baseline, make_refiner, post_settings
 from jaxmvd.train.data import Batches
@@ -102,7 +103,7 @@ def run_experiment(workdir: Path, s: RunSettings, cache_dir: Path | None = None)
     t0 = time.perf_counter()
     out, summaries, results = _evaluate_and_write(workdir, "eval", *args, sigma_scale)
     run.timings["eval_s"] = time.perf_counter() - t0
-    (workdir / "timings.json").write_text(json.dumps(run.timings, indent=2) + "\n")
+    write_json(workdir / "timings.json", run.timings)
     if s.figures:
         for res in results:
             refinement_panel(res, workdir / f"panel_{res.name}.png")
@@ -119,7 +120,7 @@ def train_run(workdir: Path, s: RunSettings, cache_dir: Path | None = None) -> T
     lead = jax.process_index() == 0
     progress = s.loop.progress and lead
     if lead:
-        (workdir / "settings.json").write_text(json.dumps(_to_json(s), indent=2) + "\n")
+        write_json(workdir / "settings.json", _to_json(s))
     d = s.data
     devices = s.loop.num_devices or jax.local_device_count()
     if s.model.irm == "solver" and (devices > 1 or jax.process_count() > 1):
