@@ -193,13 +193,13 @@ def cmd_predict(args) -> int:
     print(f"{seq}: {len(seq)} frames")
     # Input that is easy to check fails before any loading: --out, --keyframes, --size, the views.
     check_out_folder(args.out, seq)
-    check_writable(args.out)
     keyframes = parse_keyframes(args.keyframes or "::5", len(seq))
     image_size = seq[keyframes[0]].image.shape[:2]
     if args.size:
         check_working_size(args.size, image_size, "--size")
     policy, offsets, depth = _views(args, seq, default_offsets, tuple(args.size or (240, 320)))
     plan_views(seq, keyframes, policy, offsets, args.views, depth, ratio=args.baseline_ratio)
+    check_writable(args.out)
     if not args.no_check:
         if not _run_check(seq, offsets, args.strict, policy, depth, args.views, args.baseline_ratio):
             warnings.warn("the checks found problems (above); predicting anyway (--strict stops)",

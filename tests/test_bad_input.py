@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxmvd.cli import main
-from jaxmvd.data import EMBEDDED_SAMPLE, SyntheticSequence, open_sequence
+from jaxmvd.data import EMBEDDED_SAMPLE, SyntheticSequence, build_sample, open_sequence
 
 
 @pytest.fixture(scope="module")
@@ -313,8 +313,8 @@ def test_the_first_ctrl_c_in_predict_stops_after_the_keyframe_and_the_rerun_cont
     call = Predictor.__call__
     calls = []
 
-    def interrupted_once(self, sample, flows=None):
-        out = call(self, sample, flows)
+    def interrupted_once(self, sample, flows=None, **kwargs):
+        out = call(self, sample, flows, **kwargs)
         calls.append(1)
         if len(calls) == 1:
             _SigintWhenCollected()  # collected at once: Ctrl-C inside __del__
@@ -331,3 +331,173 @@ def test_the_first_ctrl_c_in_predict_stops_after_the_keyframe_and_the_rerun_cont
     assert _predict(workdir, "embedded", out, *args) == 0
     assert "1 of 3 keyframes already" in capsys.readouterr().out
     assert len(json.loads((out / "summary.json").read_text())["frames"]) == 3
+
+
+# --- what the defaults broke: data loss, view counts, zero parallax, faults -------------------
+
+def _dvmvs_copy_of_the_embedded_sample(tmp_path, frames=slice(140, 200)):
+    """Frames of the embedded sample as a DeepVideoMVS folder that is not in the catalogue, so
+    that commands choose its views from the poses (the `baseline` policy) as for a user's folder."""
+    seq = open_sequence(EMBEDDED_SAMPLE)
+    folder = tmp_path / "holo"
+    for sub in ("images", "depth"):
+        (folder / sub).mkdir(parents=True)
+    for image, depth in zip(seq.image_paths[frames], seq.depth_paths[frames]):
+        shutil.copy(image, folder / "images")
+        shutil.copy(depth, folder / "depth")
+    shutil.copy(EMBEDDED_SAMPLE / "K.txt", folder)
+    np.savetxt(folder / "poses.txt", seq.cam_to_world[frames].reshape(-1, 16))
+    return folder
+
+
+@pytest.mark.parametrize("layout", ["scannet", "dvmvs"])
+def test_predict_refuses_an_out_in_the_sequence_folder_and_leaves_its_depth_as_it_was(tmp_path, capsys,
+                                                                                      layout):
+    syn = SyntheticSequence(num_frames=6, size=(64, 96), seed=1)
+    folder = getattr(syn, f"write_{layout}")(tmp_path / layout)
+    before = {p: p.read_bytes() for p in sorted((folder / "depth").iterdir())}
+    (tmp_path / "link").symlink_to(folder)
+    never = str(tmp_path / "never_opened")
+    for out in (folder, folder / "depth", tmp_path / "link" / "predictions"):
+        assert main(["predict", str(folder), "--checkpoint", never, "--out", str(out), "--offsets", "-1", "1",
+                     "--no-check"]) == 2
+        err = capsys.readouterr().err
+        assert "a folder the sequence reads from" in err and str(folder.resolve()) in err, err
+    assert {p: p.read_bytes() for p in sorted((folder / "depth").iterdir())} == before
+    from jaxmvd.inference.outputs import refuse_inputs, sequence_inputs
+
+    _, protected = sequence_inputs(open_sequence(folder))
+    depth_file = next(iter(before))
+    with pytest.raises(ValueError, match="is one of the sequence's input files"):
+        refuse_inputs([tmp_path / "elsewhere.png", depth_file], protected)
+
+
+def test_default_predict_and_adapt_run_keyframes_with_different_view_counts_in_one_program(
+        smoke_run, tmp_path, monkeypatch, capsys):
+    """The `baseline` policy gives the keyframes of the HoloLens sample 2 to 4 views: they are
+    padded to one count (one compilation), and padding changes no output."""
+    import jaxmvd.inference.predict as predict_module
+    from jaxmvd.data import build_sample
+    from jaxmvd.inference.load import load_members
+    from jaxmvd.inference.predict import Predictor
+
+    workdir, _ = smoke_run
+    folder = _dvmvs_copy_of_the_embedded_sample(tmp_path)
+    monkeypatch.setattr(predict_module, "_EXECUTABLES", {})
+    out = tmp_path / "out"
+    assert _predict(workdir, folder, out, "--keyframes", "10:60:10", "--no-check") == 0
+    assert "views chosen from the poses" in capsys.readouterr().out
+    views = [len(json.loads(p.read_text())["views"]) for p in sorted((out / "frames").glob("*.json"))]
+    assert len(views) == 5 and len(set(views)) > 1, views
+    assert len(predict_module._EXECUTABLES) == 1
+    # Padding a keyframe's 2 views to 4 gives its unpadded outputs.
+    predictor = Predictor(load_members([workdir])[0], "dis")
+    sample = build_sample(open_sequence(folder), 20, [18, 22], (64, 96))
+    padded, _ = predictor(sample, num_views=4)
+    plain, _ = predictor(sample)
+    for key in ("depth", "log_scale", "tri_depth"):
+        np.testing.assert_allclose(padded[key], plain[key], rtol=1e-5, atol=1e-6)
+    assert main(["adapt", str(folder), "--checkpoint", str(workdir), "--workdir", str(tmp_path / "adapted"),
+                 "--keyframes", "10:60:10", "--steps", "2", "--crop", "0", "0", "--no-progress"]) == 0
+
+
+def test_copied_poses_give_no_triangulation_unknown_sigma_and_no_points(smoke_run, tmp_path, capsys):
+    """Every frame with one pose, moving images: the views have no baseline, so nothing is
+    triangulated (it was 1e-15 m with a sigma of 1e-16 m), and adapt has nothing to learn."""
+    workdir, _ = smoke_run
+    folder = _dvmvs_copy_of_the_embedded_sample(tmp_path, slice(140, 160))
+    poses = np.loadtxt(folder / "poses.txt")
+    np.savetxt(folder / "poses.txt", np.repeat(poses[:1], len(poses), 0))
+    out = tmp_path / "out"
+    assert _predict(workdir, folder, out, "--keyframes", "5,10", "--offsets", "-1", "1", "--no-check") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["point_cloud"]["points"] == 0 and summary["coverage"]["triangulated_pct"] == 0
+    for name in summary["frames"]:
+        assert json.loads((out / "frames" / f"{name}.json").read_text())["sigma_unknown"]
+    capsys.readouterr()
+    assert _predict(workdir, folder, tmp_path / "out2", "--keyframes", "5,10", "--no-check") == 2
+    err = capsys.readouterr().err
+    assert "one and the same camera position" in err and "--offsets" not in err
+    assert main(["adapt", str(folder), "--checkpoint", str(workdir), "--workdir", str(tmp_path / "a"),
+                 "--keyframes", "5,10", "--offsets", "-1", "1", "--steps", "2", "--no-progress"]) == 2
+    assert "nothing to adapt to" in capsys.readouterr().err
+
+
+def test_views_nearer_than_the_parallax_floor_are_left_out():
+    from jaxmvd.pipeline.views import MIN_PARALLAX_RATIO, parallax_views
+
+    poses = np.repeat(np.eye(4)[None], 4, 0)
+    poses[1, 0, 3] = 0.5 * MIN_PARALLAX_RATIO * 2.0  # half the floor at a 2 m scene depth
+    poses[2, 0, 3] = 2.0 * MIN_PARALLAX_RATIO * 2.0
+    np.testing.assert_array_equal(parallax_views(poses, 0, [1, 2, 3], 2.0), [False, True, False])
+    np.testing.assert_array_equal(parallax_views(poses, 0, [1, 2, 3], None), [True, True, False])
+
+
+def test_photometric_share_is_zero_where_no_view_differs_from_its_keyframe():
+    from jaxmvd.train.adapt import photometric_share
+
+    syn = SyntheticSequence(num_frames=3, size=(48, 64), seed=2)
+    sample = build_sample(syn, 1, [0, 2], (48, 64))
+    moving = {"tri_depth": sample["gt_depth"][None, ..., None], "image": sample["images"][None, 0],
+              "views": sample["images"][None, 1:], "K": sample["K"][None],
+              "rel_poses": sample["rel_poses"][None], "view_valid": np.ones((1, 2), bool)}
+    assert photometric_share(moving) > 0.3
+    static = {**moving, "views": np.repeat(sample["images"][None, :1], 2, 1)}
+    assert photometric_share(static) == 0.0
+    padded = {**moving, "view_valid": np.array([[True, False]])}
+    assert 0 < photometric_share(padded) <= photometric_share(moving) + 1e-6
+
+
+def test_an_unreadable_settings_file_is_named_and_writes_leave_no_half_file(smoke_run, tmp_path, capsys,
+                                                                           monkeypatch):
+    from jaxmvd.inference import outputs
+
+    workdir, _ = smoke_run
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "settings.json").write_text("")  # what a full disk left before writes were atomic
+    assert _predict(workdir, "embedded", out, "--keyframes", "152,", "--no-check") == 2
+    assert f"{out / 'settings.json'} (the settings of the run in this folder) cannot be read" in \
+        capsys.readouterr().err
+
+    def full_disk(self, text, *a, **k):
+        raise OSError(28, "No space left on device", str(self))
+
+    monkeypatch.setattr(type(out), "write_text", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        outputs.write_json(tmp_path / "new" / "summary.json", {"a": 1})
+    assert list((tmp_path / "new").iterdir()) == []
+
+
+def test_faults_found_before_the_work_name_the_path(tmp_path, capsys):
+    (tmp_path / "a_file").write_text("")
+    folder = SyntheticSequence(num_frames=4, size=(64, 96), seed=1).write_dvmvs(tmp_path / "seq")
+    never = str(tmp_path / "never_opened")
+    assert main(["predict", str(folder), "--checkpoint", never, "--out", str(tmp_path / "a_file" / "x"),
+                 "--offsets", "-1", "1"]) == 2
+    assert "cannot write there" in capsys.readouterr().err
+    assert main(["check", str(folder), "--offsets", "100"]) == 2
+    assert "no keyframe of a sequence of 4 frames has views with offsets (100,)" in capsys.readouterr().err
+    assert main(["check", str(folder), "--format", "colmap"]) == 2
+    assert "not a COLMAP text model" in capsys.readouterr().err
+    assert main(["evaluate", str(folder), "--json", str(tmp_path / "a_file" / "x.json")]) == 2
+    assert "--json" in capsys.readouterr().err
+
+
+def test_a_second_predict_into_a_folder_being_written_is_refused(smoke_run, tmp_path, capsys):
+    from jaxmvd.inference.outputs import folder_lock
+
+    workdir, _ = smoke_run
+    out = tmp_path / "out"
+    with folder_lock(out):
+        assert _predict(workdir, "embedded", out, "--keyframes", "152,", "--no-check") == 2
+    assert "another predict is writing here" in capsys.readouterr().err
+    assert _predict(workdir, "embedded", out, "--keyframes", "152,", "--no-check") == 0
+
+
+def test_inverted_poses_draw_no_depth_scale_advice():
+    from jaxmvd.inference.checks import check_sequence
+
+    report = check_sequence(open_sequence(EMBEDDED_SAMPLE, pose_convention="world_to_cam"))
+    assert any("poses look inverted" in p for p in report.problems)
+    assert not any("--depth-scale" in p for p in report.problems), report.problems

@@ -251,15 +251,16 @@ def test_tum_fixture(tmp_path, synthetic):
     _check_frame(seq[1])
 
 
-def _write_colmap(folder, seq, model="PINHOLE"):
+def _write_colmap(folder, seq, model="PINHOLE", params=None, points=""):
+    """A COLMAP text model of `seq`; `points`: each image's POINTS2D line (None: left out)."""
     from scipy.spatial.transform import Rotation
 
     (folder / "images").mkdir(parents=True)
     (folder / "sparse" / "0").mkdir(parents=True)
     k = seq.K
-    if model == "PINHOLE":
+    if params is None and model == "PINHOLE":
         params = f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}"
-    else:  # SIMPLE_RADIAL with k1 = 0.1
+    elif params is None:  # SIMPLE_RADIAL with k1 = 0.1
         params = f"{k[0, 0]} {k[0, 2]} {k[1, 2]} 0.1"
     h, w = seq.size
     (folder / "sparse" / "0" / "cameras.txt").write_text(f"# cameras\n1 {model} {w} {h} {params}\n")
@@ -270,8 +271,74 @@ def _write_colmap(folder, seq, model="PINHOLE"):
         cv2.imwrite(str(folder / "images" / name), frame.image[:, :, ::-1])
         w2c = np.linalg.inv(frame.cam_to_world)
         qx, qy, qz, qw = Rotation.from_matrix(w2c[:3, :3]).as_quat()
-        lines += [f"{i + 1} {qw} {qx} {qy} {qz} {w2c[0, 3]} {w2c[1, 3]} {w2c[2, 3]} 1 {name}", ""]
+        lines += [f"{i + 1} {qw} {qx} {qy} {qz} {w2c[0, 3]} {w2c[1, 3]} {w2c[2, 3]} 1 {name}"]
+        lines += [] if points is None else [points]
     (folder / "sparse" / "0" / "images.txt").write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("points", [None, "12.5 30.25 -1 40.0 50.5 7 1.0 2.0 -1 3.5 4.5 9"])
+def test_colmap_images_without_or_with_long_points2d_lines_keep_every_image(tmp_path, synthetic, points):
+    """Image lines are recognised by their shape: a hand-written images.txt without the POINTS2D
+    lines lost every second image when lines were paired by position."""
+    _write_colmap(tmp_path, synthetic, points=points)
+    seq = open_sequence(tmp_path)
+    assert len(seq) == len(synthetic)
+    np.testing.assert_allclose(seq.cam_to_world, synthetic.cam_to_world, atol=1e-6)
+
+
+def test_colmap_camera_lines_are_checked_per_model(tmp_path, synthetic):
+    k = synthetic.K
+    _write_colmap(tmp_path / "full", synthetic, "FULL_OPENCV",
+                  f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]} " + " ".join(["0"] * 8))
+    np.testing.assert_allclose(open_sequence(tmp_path / "full")[0].K, k)  # zero distortion: a pinhole
+    _write_colmap(tmp_path / "short", synthetic, "PINHOLE", f"{k[0, 0]} {k[1, 1]}")
+    with pytest.raises(ValueError, match=r"cameras\.txt:2: camera model PINHOLE has 4 parameters, the line "
+                                         r"gives 2"):
+        open_sequence(tmp_path / "short")
+    _write_colmap(tmp_path / "fisheye", synthetic, "OPENCV_FISHEYE",
+                  f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]} 0 0 0 0")
+    with pytest.raises(ValueError, match="OPENCV_FISHEYE is not a perspective camera"):
+        open_sequence(tmp_path / "fisheye")
+    with pytest.raises(FileNotFoundError, match="not a COLMAP text model"):
+        open_sequence(synthetic.write_dvmvs(tmp_path / "dvmvs"), "colmap")
+
+
+def test_tum_frames_without_depth_or_pose_in_time_are_counted_and_max_dt_pairs_them(tmp_path, synthetic):
+    _write_tum(tmp_path, synthetic)
+    depth = (tmp_path / "depth.txt").read_text().splitlines()
+    shifted = [line if line.startswith("#") or i % 2 else
+               f"{float(line.split()[0]) + 0.026:.6f} {line.split()[1]}" for i, line in enumerate(depth)]
+    (tmp_path / "depth.txt").write_text("\n".join(shifted) + "\n")
+    expected = (r"left out 4 of 8 colour frames: 4 without a depth within 0.02 s \(first at 100\.033333, "
+                r"100\.100000, 100\.166667 \.\.\.\).*--max-dt")
+    with pytest.warns(UserWarning, match=expected):
+        assert len(open_sequence(tmp_path)) == 4
+    assert len(open_sequence(tmp_path, max_dt=0.05)) == 8
+    (tmp_path / "depth.txt").unlink()  # predict needs no depth
+    with pytest.warns(UserWarning, match="no depth.txt: the sequence opens without depth maps"):
+        seq = open_sequence(tmp_path)
+    assert len(seq) == 8 and not seq.has_depth
+
+
+def test_a_scannet_export_without_intrinsic_opens_with_given_intrinsics(tmp_path, synthetic):
+    root = synthetic.write_scannet(tmp_path / "scan")
+    shutil.rmtree(root / "intrinsic")
+    with pytest.raises(FileNotFoundError, match=r"intrinsic_color\.txt not found.*--intrinsics"):
+        open_sequence(root)
+    k = synthetic.K
+    seq = open_sequence(root, intrinsics=(k[0, 0], k[1, 1], k[0, 2], k[1, 2]))
+    assert seq.format == "scannet" and len(seq) == len(synthetic)
+    np.testing.assert_allclose(seq[1].depth, synthetic[1].depth, atol=1e-3)
+
+
+def test_missing_frame_files_are_named_without_placeholders(tmp_path):
+    (tmp_path / "frame-000000.pose.txt").write_text("x")
+    (tmp_path / "frame-000000.pose.txt").unlink()
+    (tmp_path / "pose").mkdir()
+    (tmp_path / "pose" / "frame-000003.pose.txt").write_text(" ".join(["1"] * 16))
+    with pytest.raises((ValueError, FileNotFoundError)) as err:
+        open_sequence(tmp_path, "7scenes")
+    assert "{n" not in str(err.value) and "frame-000003.color.png" in str(err.value)
 
 
 def test_colmap_fixture(tmp_path, synthetic):
@@ -348,8 +415,8 @@ def test_bad_intrinsics_shape(dvmvs_copy):
 def test_wrong_image_size_is_named(dvmvs_copy):
     """The odd one out is named when the sequence opens, whichever frame is read first."""
     cv2.imwrite(str(dvmvs_copy / "images" / "00005.png"), np.zeros((50, 60, 3), np.uint8))
-    with pytest.raises(ValueError, match=r"1 image\(s\) of another size than the other \d+ \(128x96, W x H\): "
-                                         r".*00005.png is 60x50"):
+    with pytest.raises(ValueError, match=r"1 image\(s\) of another size than the other \d+ "
+                                         r"\(128x96, W x H\): .*00005.png is 60x50"):
         open_sequence(dvmvs_copy)
     cv2.imwrite(str(dvmvs_copy / "depth" / "00002.png"), np.zeros((50, 60), np.uint16))
     cv2.imwrite(str(dvmvs_copy / "images" / "00005.png"), np.zeros((96, 128, 3), np.uint8))
