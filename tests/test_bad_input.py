@@ -397,8 +397,10 @@ def test_default_predict_and_adapt_run_keyframes_with_different_view_counts_in_o
     plain, _ = predictor(sample)
     for key in ("depth", "log_scale", "tri_depth"):
         np.testing.assert_allclose(padded[key], plain[key], rtol=1e-5, atol=1e-6)
+    # (test_adapt's batch, crop and view count: its compiled step serves both)
     assert main(["adapt", str(folder), "--checkpoint", str(workdir), "--workdir", str(tmp_path / "adapted"),
-                 "--keyframes", "10:60:10", "--steps", "2", "--crop", "0", "0", "--no-progress"]) == 0
+                 "--keyframes", "10:60:10", "--steps", "2", "--crop", "32", "48", "--batch-size", "2",
+                 "--no-progress"]) == 0
 
 
 def test_copied_poses_give_no_triangulation_unknown_sigma_and_no_points(smoke_run, tmp_path, capsys):

@@ -49,8 +49,9 @@ def test_the_scene_depth_comes_from_the_images_and_poses_and_scales_with_the_wor
 def test_a_static_camera_has_no_scene_depth_and_says_so():
     seq = SyntheticSequence(num_frames=8, size=SIZE, seed=1, step=0.05)
     seq.cam_to_world = np.repeat(seq.cam_to_world[:1], 8, axis=0)
-    with pytest.raises(ValueError, match="no parallax"):
+    with pytest.raises(ValueError, match="one and the same camera position") as err:
         scene_depth(seq, SIZE, probes=2)
+    assert "--offsets" not in str(err.value)  # no choice of views can help
 
 
 def test_commands_keep_catalogue_offsets_and_choose_views_from_the_poses_elsewhere():
