@@ -331,14 +331,17 @@ def test_a_scannet_export_without_intrinsic_opens_with_given_intrinsics(tmp_path
     np.testing.assert_allclose(seq[1].depth, synthetic[1].depth, atol=1e-3)
 
 
-def test_missing_frame_files_are_named_without_placeholders(tmp_path):
-    (tmp_path / "frame-000000.pose.txt").write_text("x")
-    (tmp_path / "frame-000000.pose.txt").unlink()
-    (tmp_path / "pose").mkdir()
-    (tmp_path / "pose" / "frame-000003.pose.txt").write_text(" ".join(["1"] * 16))
-    with pytest.raises((ValueError, FileNotFoundError)) as err:
-        open_sequence(tmp_path, "7scenes")
-    assert "{n" not in str(err.value) and "frame-000003.color.png" in str(err.value)
+def test_missing_frame_files_are_named_without_placeholders(tmp_path, synthetic):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"no frames found \(files named like .*frame-000000\.color") as err:
+        open_sequence(tmp_path / "empty", "7scenes")
+    assert "{n" not in str(err.value)
+    folder = synthetic.write_7scenes(tmp_path / "seven")
+    for path in sorted(folder.glob("*.depth.png")):
+        path.rename(path.with_suffix(".tiff"))
+    with pytest.raises(FileNotFoundError, match=r"expected like frame-000000\.depth\.png") as err:
+        open_sequence(folder)
+    assert "{n" not in str(err.value)
 
 
 def test_colmap_fixture(tmp_path, synthetic):
