@@ -55,6 +55,31 @@ def _check_outputs(parser, args) -> None:
         parser.exit(2, f"error: {err}\n")
 
 
+def _dpsnet(args, *, refiner, raft, flow, baseline, relative, sigma_scale) -> None:
+    """--protocol dpsnet: DeMoN's pairs scored as DPSNet scores them."""
+    from jaxmvd.data.dataset import list_scenes
+    from jaxmvd.evaluation.benchmark import evaluate_split, format_table
+
+    scenes = [scene for root in args.sequences for scene in list_scenes(root, args.split or None)]
+    print(f"{len(scenes)} pair(s) of split {args.split!r}, {2 * len(scenes)} samples (each view the target "
+          f"once); working size {args.size[0]}x{args.size[1]}, flow {flow}")
+    out = evaluate_split(scenes, size=tuple(args.size), flow=flow, baseline=baseline, refiner=refiner,
+                         raft=raft, sigma_relative=relative, sigma_scale=sigma_scale)
+    pooled = out["pooled"]
+    print("DPSNet's protocol: GT at its own resolution, 0.5 <= z <= 10 m, the prediction resized bilinearly "
+          "(neither clipped nor scaled), metrics per image then the plain mean over samples; triangulated "
+          "and baseline on their own pixels")
+    print(format_table(pooled))
+    if "uncertainty" in pooled:
+        u = pooled["uncertainty"]
+        print(f"sigma: 90 % interval covers {u['coverage']['90']:.1f} % of the pixels; AUSE {u['ause']:.3f}")
+    print(f"{pooled['samples']} samples, {pooled['no_triangulation']} without a triangulated pixel; "
+          f"{pooled['seconds_per_sample']:.2f} s per sample (median)")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {args.json}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -87,6 +112,11 @@ def main() -> None:
     parser.add_argument("--split", help="the arguments are dataset roots: score every scene of this split "
                         "(splits/SPLIT.txt or scannetv2_SPLIT.txt; '' = every scene), one entry per scene "
                         "plus 'pooled' (every keyframe of every scene)")
+    parser.add_argument("--protocol", default="jaxmvd", choices=("jaxmvd", "dpsnet"),
+                        help="dpsnet: the arguments are roots of DeMoN two-view pairs in DPSNet's layout "
+                        "(with --split NAME: the list test_NAME.txt); every view the target once, GT at "
+                        "its own resolution, 0.5-10 m, DPSNet's eight metrics per image "
+                        "(jaxmvd.evaluation.benchmark); default: the paper's protocol")
     parser.add_argument("--no-calibration", action="store_true",
                         help="the raw sigma, without the checkpoint's post-hoc scale")
     parser.add_argument("--keep-triangulation", type=float, metavar="TAU",
@@ -160,6 +190,10 @@ def main() -> None:
         parser.error("--flow raft needs --raft-weights (an orbax folder, as "
                      "jaxmvd.models.raft.convert_pth_to_orbax writes it)")
 
+    if args.protocol == "dpsnet":
+        _dpsnet(args, refiner=refiner, raft=raft, flow=flow, baseline=baseline, relative=relative,
+                sigma_scale=sigma_scale)
+        return
     calibration = {"intrinsics": _intrinsics(args.intrinsics),
                    "depth_intrinsics": _intrinsics(args.depth_intrinsics), "strict": args.strict}
     names = list(args.sequences)

@@ -5,7 +5,8 @@
 
 A scene is a folder in any layout `open_sequence` reads (detected per scene). Scenes are the
 folders of ROOT, or of ROOT/scans and ROOT/scans_test in ScanNet's own tree. A split is a list
-of scene names, one a line: ROOT/splits/SPLIT.txt or ScanNet's ROOT/scannetv2_SPLIT.txt; no
+of scene names, one a line: ROOT/splits/SPLIT.txt, ScanNet's ROOT/scannetv2_SPLIT.txt, ROOT/SPLIT.txt
+or DeMoN's ROOT/test_SPLIT.txt (`--split sun3d` reads test_sun3d.txt); no
 split, or no list for it, means every scene. Each scene becomes one `FrameRange` over all its
 frames (every STRIDE-th a keyframe), so datasets and `SEQ:START:STOP` ranges mix in one list.
 """
@@ -47,7 +48,8 @@ def parse_dataset(spec: str) -> DatasetSpec:
 
 def split_list(root: Path, split: str) -> Path | None:
     """The file listing the scenes of `split`, or None."""
-    for path in (root / "splits" / f"{split}.txt", root / f"scannetv2_{split}.txt", root / f"{split}.txt"):
+    for path in (root / "splits" / f"{split}.txt", root / f"scannetv2_{split}.txt", root / f"{split}.txt",
+                 root / f"test_{split}.txt"):  # (DeMoN's test lists: test_sun3d.txt, test_mvs.txt, ...)
         if path.is_file():
             return path
     return None
@@ -81,8 +83,8 @@ def list_scenes(root, split: str | None = None) -> list[Path]:
     else:
         listing = split_list(root, split)
         if listing is None:
-            warnings.warn(f"{root}: no list for split {split!r} (splits/{split}.txt or "
-                          f"scannetv2_{split}.txt): using every scene", stacklevel=2)
+            warnings.warn(f"{root}: no list for split {split!r} (splits/{split}.txt, scannetv2_{split}.txt, "
+                          f"{split}.txt or test_{split}.txt): using every scene", stacklevel=2)
             scenes = list(folders.values())
         else:
             names = [line.strip() for line in listing.read_text().splitlines() if line.strip()]

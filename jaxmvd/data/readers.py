@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxmvd.data.sequence import Sequence, _listing
+from jaxmvd.data.sequence import Sequence, _listing, check_pose
 
-FORMATS = ("scannet", "7scenes", "dvmvs", "tum", "colmap")
+FORMATS = ("scannet", "7scenes", "dvmvs", "tum", "colmap", "demon")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 # TUM RGB-D calibrations of the three Freiburg Kinects (vision.in.tum.de, "File Formats").
@@ -489,8 +489,60 @@ def read_colmap(root: Path, depth_scale: float = 1000.0, strict: bool = False) -
     )
 
 
+DEMON_FILES = ("cam.txt", "poses.txt")
+
+
+def _demon_views(root: Path) -> list[Path]:
+    """The view images of a DeMoN / DPSNet pair folder: 0000.jpg, 0001.jpg, ... (or .png)."""
+    views = re.compile(r"\d{4}\.(?:jpg|jpeg|png)", re.IGNORECASE)
+    return sorted((p for p in root.iterdir() if views.fullmatch(p.name)), key=_natural_key)
+
+
+def read_demon(root: Path, intrinsics=None, depth_scale: float = 1.0, strict: bool = False) -> Sequence:
+    """A DeMoN two-view pair as DPSNet ships it: 0000.jpg, 0001.jpg (and more views), depth
+    0000.npy, 0001.npy (float16 or float32; metres, or the reconstruction's units for the MVS
+    split; 0 invalid), cam.txt (one 3x3 K) and poses.txt (one world-to-camera 3x4 [R|t] per
+    view, 12 numbers a row, in view order). Opens as a sequence of those views, camera-to-world.
+    Depth maps that are missing make the sequence depth-free only when all are (else an error
+    naming the file)."""
+    images = _demon_views(root)
+    if len(images) < 2:
+        raise FileNotFoundError(f"{root}: a DeMoN pair needs at least two views 0000.jpg, 0001.jpg; found "
+                                f"{[p.name for p in images] or 'none'}")
+    poses_path = root / "poses.txt"
+    rows = np.atleast_2d(_read_numbers(poses_path, "poses (world-to-camera 3x4 rows)"))
+    if rows.shape[1] != 12:
+        raise ValueError(f"{poses_path}: each row must hold the 12 numbers of a world-to-camera 3x4 [R|t], "
+                         f"found {rows.shape[1]}")
+    if len(rows) != len(images):
+        raise ValueError(f"{poses_path} has {len(rows)} pose rows but {root} has {len(images)} views "
+                         f"({', '.join(p.name for p in images)})")
+    cam_to_world = []
+    for i, row in enumerate(rows):
+        where = f"{poses_path} row {i + 1} (view {images[i].stem})"
+        if not np.all(np.isfinite(row)):
+            raise ValueError(f"{where}: pose has non-finite entries: {row}")
+        world_to_cam = np.vstack([row.reshape(3, 4), [0, 0, 0, 1]])
+        check_pose(world_to_cam, where)  # rigid as written, before inverting
+        cam_to_world.append(np.linalg.inv(world_to_cam))
+    if intrinsics is not None:
+        K = np.asarray(intrinsics, np.float64)
+    else:
+        K = _load_matrix(root / "cam.txt", (3, 3), "intrinsics (a 3x3 K)")
+    depths = [root / f"{p.stem}.npy" for p in images]
+    present = [d.is_file() for d in depths]
+    if any(present) and not all(present):
+        missing = [str(d) for d, ok in zip(depths, present) if not ok]
+        raise FileNotFoundError(f"{root}: depth file(s) missing: {', '.join(missing)}")
+    return Sequence(root, "demon", [p.stem for p in images], images, np.asarray(cam_to_world),
+                    np.repeat(K[None], len(images), 0), depths if all(present) else None, depth_scale,
+                    strict=strict)
+
+
 def detect_format(root: Path) -> str:
     """The layout of a sequence folder (one of FORMATS)."""
+    if all((root / f).is_file() for f in DEMON_FILES) and _demon_views(root):
+        return "demon"
     # ScanNet: pose/N.txt (intrinsic/ may be replaced by --intrinsics); 7-Scenes' subfolders hold frame-N.*
     if all((root / d).is_dir() for d in ("color", "pose")) and (
             (root / "intrinsic").is_dir() or any(re.fullmatch(r"\d+\.txt", p.name)
@@ -507,7 +559,8 @@ def detect_format(root: Path) -> str:
     raise ValueError(
         f"{root}: unknown sequence layout. Expected one of: ScanNet (color/ depth/ pose/ "
         f"intrinsic/), 7-Scenes (frame-NNNNNN.pose.txt ...), DeepVideoMVS (images/ K.txt "
-        f"poses.txt), TUM (rgb.txt groundtruth.txt), COLMAP (cameras.txt images.txt)"
+        f"poses.txt), TUM (rgb.txt groundtruth.txt), COLMAP (cameras.txt images.txt), DeMoN / DPSNet "
+        f"pairs (0000.jpg 0001.jpg cam.txt poses.txt)"
     )
 
 
@@ -550,12 +603,12 @@ def open_sequence(path, format: str = "auto", *, intrinsics=None,  # noqa: A002 
     fmt = detect_format(root) if format == "auto" else format
     readers = {
         "scannet": read_scannet, "7scenes": read_7scenes, "dvmvs": read_dvmvs,
-        "tum": read_tum, "colmap": read_colmap,
+        "tum": read_tum, "colmap": read_colmap, "demon": read_demon,
     }
     if fmt not in readers:
         raise ValueError(f"unknown format {fmt!r}; use 'auto' or one of {FORMATS}")
     K = None if intrinsics is None else load_intrinsics(intrinsics)
-    if K is not None and fmt in ("7scenes", "tum", "dvmvs", "scannet"):
+    if K is not None and fmt in ("7scenes", "tum", "dvmvs", "scannet", "demon"):
         kwargs["intrinsics"] = K  # these readers would otherwise refuse or guess
     if depth_scale is not None:
         kwargs["depth_scale"] = float(depth_scale)

@@ -92,13 +92,30 @@ def read_image(path: Path) -> np.ndarray:
 MIN_PLAUSIBLE_MAX_DEPTH = 0.1
 
 
+def read_npy_depth(path: Path, scale: float = 1.0) -> np.ndarray:
+    """float32 depth from a .npy map (float16 or float32 [H, W], value / scale; DeMoN's and
+    DPSNet's layout: metres, or the reconstruction's units); 0 and non-finite values are invalid
+    (0). Any unit is accepted: a scale-free pipeline needs none."""
+    try:
+        raw = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read depth file {path}: {err}") from None
+    if raw.ndim != 2 or raw.dtype.kind != "f":
+        raise ValueError(f"depth file {path} must be a float [H, W] array, got {raw.dtype} {raw.shape}")
+    depth = raw.astype(np.float32) / np.float32(scale)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
 def read_depth(path: Path, scale: float, invalid_values=(0,)) -> np.ndarray:
-    """float32 metres from a 16-bit depth image (value / scale); `invalid_values` become 0.
+    """float32 metres from a 16-bit depth image (value / scale); `invalid_values` become 0; a
+    .npy file is read by `read_npy_depth`.
 
     Refuses 8-bit files (what OpenCV makes of a float array written to PNG) and maps whose
     values cannot be depths at this scale (metres stored as integers), saying what to do."""
     if not path.is_file():
         raise FileNotFoundError(f"depth file not found: {path}")
+    if path.suffix.lower() == ".npy":
+        return read_npy_depth(path, scale)
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ValueError(f"cannot decode depth file {path}")
@@ -127,6 +144,12 @@ def _header_size(path: Path) -> tuple[int, int] | None:
     (the frame's own read then names it)."""
     from PIL import Image, UnidentifiedImageError
 
+    if Path(path).suffix.lower() == ".npy":
+        try:
+            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+        except (OSError, ValueError):
+            return None
+        return tuple(shape[:2]) if len(shape) == 2 else None
     try:
         with Image.open(path) as image:
             width, height = image.size

@@ -292,6 +292,24 @@ class SyntheticSequence:
         np.savetxt(folder / "poses.txt", self.cam_to_world.reshape(len(self), 16))
         return folder
 
+    def write_demon(self, folder, views=(0, 1), depth_dtype=np.float16) -> Path:
+        """Write frames `views` as a DeMoN / DPSNet pair folder: 0000.jpg, 0001.jpg, ..., depth
+        0000.npy, ... (metres, `depth_dtype`, 0 invalid), cam.txt (K) and poses.txt (one
+        world-to-camera 3x4 row of 12 numbers per view)."""
+        import cv2
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for j, i in enumerate(views):
+            frame = self[i]
+            cv2.imwrite(str(folder / f"{j:04d}.jpg"), frame.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+            np.save(folder / f"{j:04d}.npy", frame.depth.astype(depth_dtype))
+            rows.append(np.linalg.inv(frame.cam_to_world)[:3].ravel())
+        np.savetxt(folder / "cam.txt", self.K)
+        np.savetxt(folder / "poses.txt", np.asarray(rows))
+        return folder
+
     def _depth_mm(self, frame: Frame) -> np.ndarray:
         return np.round(frame.depth * 1000).astype(np.uint16)
 
