@@ -6,7 +6,7 @@
 A scene is a folder in any layout `open_sequence` reads (detected per scene). Scenes are the
 folders of ROOT, or of ROOT/scans and ROOT/scans_test in ScanNet's own tree. A split is a list
 of scene names, one a line: ROOT/splits/SPLIT.txt, ScanNet's ROOT/scannetv2_SPLIT.txt, ROOT/SPLIT.txt
-or DeMoN's ROOT/test_SPLIT.txt (`--split sun3d` reads test_sun3d.txt); no
+or DeMoN's ROOT/test_SPLIT.txt (`--split sun3d` reads test_sun3d.txt), or a list file's path; no
 split, or no list for it, means every scene. Each scene becomes one `FrameRange` over all its
 frames (every STRIDE-th a keyframe), so datasets and `SEQ:START:STOP` ranges mix in one list.
 """
@@ -47,7 +47,10 @@ def parse_dataset(spec: str) -> DatasetSpec:
 
 
 def split_list(root: Path, split: str) -> Path | None:
-    """The file listing the scenes of `split`, or None."""
+    """The file listing the scenes of `split`, or None. `split` may also be the path of a list
+    file of its own (e.g. a held-out list kept beside the code, for a dataset that ships none)."""
+    if split.endswith(".txt") and Path(split).expanduser().is_file():
+        return Path(split).expanduser()
     for path in (root / "splits" / f"{split}.txt", root / f"scannetv2_{split}.txt", root / f"{split}.txt",
                  root / f"test_{split}.txt"):  # (DeMoN's test lists: test_sun3d.txt, test_mvs.txt, ...)
         if path.is_file():

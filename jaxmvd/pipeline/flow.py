@@ -6,6 +6,7 @@
 | `dis`       | OpenCV DIS optical flow (medium preset)               | everywhere                       |
 | `raft`      | RAFT (`RaftFlow`: a model, its variables, iterations) | everywhere                       |
 | `raft_flip` | RAFT with flip test-time augmentation (REFERENCE §2.2) | everywhere                      |
+| `dis_rot`   | DIS on views warped by the known rotation (K R K^-1), composed | inside the warped view |
 
 The mask says where a flow is a match at all; `jaxmvd.geometry.triangulate(..., flow_valid=)`
 leaves the other views of a pixel out. (GT-induced flow is 0 where the point lies behind a
@@ -90,7 +91,56 @@ def _raft(flip: bool):
     return source
 
 
-FLOW_SOURCES: dict[str, Callable] = {"gt": _gt, "dis": _dis, "raft": _raft(False), "raft_flip": _raft(True)}
+def infinite_homography(K: np.ndarray, rel_pose: np.ndarray) -> np.ndarray:
+    """H = K R K^-1 of T_{view<-key} = [R | t]: where a keyframe pixel's point at infinity lands in
+    the view (homogeneous pixels). Warping the view by it removes the rotation's flow exactly,
+    leaving only the translation's parallax, along lines through the epipole."""
+    K = np.asarray(K, np.float64)
+    return K @ np.asarray(rel_pose, np.float64)[:3, :3] @ np.linalg.inv(K)
+
+
+def _apply_homography(H: np.ndarray, u: np.ndarray, v: np.ndarray):
+    x = H[0, 0] * u + H[0, 1] * v + H[0, 2]
+    y = H[1, 0] * u + H[1, 1] * v + H[1, 2]
+    w = H[2, 0] * u + H[2, 1] * v + H[2, 2]
+    # Guard: a point at infinity of the view (w ~ 0, a 90 degree turn) has no pixel; it is left
+    # out of `valid` by the caller.
+    ok = np.abs(w) > 1e-9
+    w = np.where(ok, w, 1.0)
+    return x / w, y / w, ok & (w > 0)
+
+
+def rotation_compensated(source: Callable) -> Callable:
+    """The flow source `source` run on views first warped by their infinite homography (the
+    known rotation undone: `infinite_homography`), its flows composed back through it: keyframe
+    pixel p matches H (p + f'(p)) in the view. The matcher then sees only the translation's
+    parallax; under pure rotation the result is exact whatever the matcher (f' = 0). Pixels whose
+    match leaves the warped view's image are not valid."""
+
+    def compensated(sample, raft):
+        images, K = sample["images"], np.asarray(sample["K"], np.float64)
+        height, width = images.shape[1:3]
+        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+        homographies = [infinite_homography(K, pose) for pose in sample["rel_poses"]]
+        warped = [cv2.warpPerspective(np.asarray(view, np.float32), H, (width, height),
+                                      flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                      borderMode=cv2.BORDER_REPLICATE)
+                  for view, H in zip(images[1:], homographies)]
+        flows, valid = source({**sample, "images": np.stack([images[0], *warped])}, raft)
+        out, ok = [], []
+        for f, good, H in zip(flows, valid, homographies):
+            su, sv = u + f[..., 0], v + f[..., 1]  # the match in the warped view
+            x, y, front = _apply_homography(H, su, sv)
+            inside = (su >= 0) & (su <= width - 1) & (sv >= 0) & (sv <= height - 1)
+            out.append(np.stack([x - u, y - v], -1).astype(np.float32))
+            ok.append(good & front & inside)
+        return np.stack(out), np.stack(ok)
+
+    return compensated
+
+
+FLOW_SOURCES: dict[str, Callable] = {"gt": _gt, "dis": _dis, "raft": _raft(False), "raft_flip": _raft(True),
+                                     "dis_rot": rotation_compensated(_dis)}
 
 
 def compute_flows(sample: dict, source: str, raft: RaftFlow | None = None):
