@@ -127,3 +127,19 @@ def test_the_sun3d_split_gives_the_published_gt_median_anchor():
     assert len(samples) == 160
     assert np.mean([s["abs_rel"] for s in samples]) == pytest.approx(0.2323, abs=5e-5)
     assert np.mean([s["delta_1.25"] for s in samples]) == pytest.approx(63.96, abs=5e-3)
+
+
+def test_a_dataset_of_pairs_trains_with_each_view_a_keyframe_once(tmp_path, synthetic):
+    """`dataset:ROOT:sun3d` in a training config: a pair (too short for the fixed offsets) gives
+    each view as a keyframe with the other as its view, as the benchmark scores them."""
+    from jaxmvd.data.dataset import dataset_ranges
+    from jaxmvd.data.keyframes import select_keyframes
+
+    for i, views in enumerate([(0, 3), (4, 7)]):
+        synthetic.write_demon(tmp_path / f"sun3d_test_{i:05d}", views=views)
+    (tmp_path / "test_sun3d.txt").write_text("sun3d_test_00001\n")
+    ranges = dataset_ranges(f"dataset:{tmp_path}:sun3d")
+    assert [r.sequence for r in ranges] == [str(tmp_path / "sun3d_test_00001")]
+    seq = open_sequence(ranges[0].sequence)
+    pairs = select_keyframes(seq.cam_to_world, ranges[0], "fixed", (-2, -1, 1, 2), 4, "pair")
+    assert pairs == [(0, [1]), (1, [0])]

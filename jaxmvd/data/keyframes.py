@@ -36,6 +36,11 @@ def select_keyframes(cam_to_world: np.ndarray, frames: FrameRange, policy: str, 
         raise ValueError(f"{name}: frame range [{start}, {stop}) has fewer than 2 frames")
     local = cam_to_world[start:stop]
     margin = max(abs(o) for o in offsets) if policy == "fixed" else 0
+    if len(local) <= min(num_views + 1, 2 * margin):
+        # Too short for the offsets, a group of views (DeMoN's pairs): each frame a keyframe, the
+        # others its views, as DeMoN's benchmark uses them.
+        frames_ = range(start, stop)
+        return [(k, [v for v in frames_ if v != k]) for k in frames_]
     pairs = []
     for ref in range(margin, len(local) - margin, frames.stride):
         views = select_frames(local, ref, policy, offsets, num_views, scene_depth=scene_depth, ratio=ratio)
