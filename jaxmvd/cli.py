@@ -1,4 +1,4 @@
-"""The `jaxmvd` command: predict, fuse, adapt, evaluate, train, convert, check, synth, prepare.
+"""The `jaxmvd` command: predict, fuse, adapt, evaluate, train, poses, convert, check, synth, prepare.
 
     jaxmvd check SEQUENCE                                  # poses, intrinsics, depth scale
     jaxmvd predict SEQUENCE --checkpoint runs/default --out out/   # depth, uncertainty, PLY
@@ -7,6 +7,8 @@
     jaxmvd adapt SEQUENCE --checkpoint runs/default --workdir runs/mine  # fine-tune on it, no depth
     jaxmvd predict SEQUENCE --checkpoint runs/default --out out/ --adapt  # adapt, then predict
     jaxmvd evaluate --checkpoint runs/default SEQUENCE     # = python experiments/evaluate.py
+    jaxmvd poses VIDEO_OR_FOLDER --out SEQ                 # poses by structure from motion (pycolmap)
+    jaxmvd predict PHOTOS --poses sfm --checkpoint runs/default --out out/  # the two in one
     jaxmvd train --config smoke --workdir runs/smoke       # = python experiments/train.py
     jaxmvd convert --raft raft-things.pth --out weights/raft      # PyTorch -> orbax
     jaxmvd synth data/synth --scenes 20 --frames 40 --size 64 96   # a procedural many-scene dataset
@@ -184,6 +186,15 @@ def cmd_predict(args) -> int:
     from jaxmvd.pipeline import RaftFlow
 
     _check_out(args.out)
+    if args.poses == "sfm":
+        from jaxmvd.sfm import reconstruct_sequence
+
+        source = Path(args.sequence)
+        if not source.exists():
+            raise SystemExit(f"error: {source} does not exist (a folder of images or a video file)")
+        check_writable(args.out)
+        reconstruct_sequence(source, args.out / "poses", _poses_settings(args))
+        args.sequence, args.format = str(args.out / "poses"), "colmap"
     if args.rerun is not None:
         import importlib.util
 
@@ -338,6 +349,79 @@ def _add_adapt_arguments(p: argparse.ArgumentParser, steps: bool) -> None:
                    help="hold every N-th keyframe out to refit sigma's scale on its self-labels (default "
                         "0: keep the checkpoint's scale; the refit is overconfident, see the docs)")
     g.add_argument("--kill-at-step", type=int, default=-1, help=argparse.SUPPRESS)  # tests of resumption
+
+
+def _intrinsics_tuple(args) -> tuple[float, float, float, float] | None:
+    """(fx, fy, cx, cy) from --intrinsics FILE or --fx --fy --cx --cy, or None."""
+    from jaxmvd.data.readers import load_intrinsics
+
+    given = [getattr(args, n, None) for n in ("fx", "fy", "cx", "cy")]
+    if any(v is not None for v in given):
+        if not all(v is not None for v in given):
+            raise SystemExit("error: --fx --fy --cx --cy go together (all four)")
+        if getattr(args, "intrinsics", None) is not None:
+            raise SystemExit("error: give --intrinsics FILE or --fx --fy --cx --cy, not both")
+        return tuple(float(v) for v in given)
+    if getattr(args, "intrinsics", None) is None:
+        return None
+    K = load_intrinsics(args.intrinsics)
+    return (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+
+def _poses_settings(args):
+    from jaxmvd.sfm import PosesSettings
+
+    scale_from = None
+    if args.scale_from:
+        a, b, metres = args.scale_from
+        try:
+            metres = float(metres)
+        except ValueError:
+            raise SystemExit(f"error: --scale-from A B METRES: {metres!r} is not a number of "
+                             "metres") from None
+        scale_from = (a, b, metres)
+    return PosesSettings(every=args.every, min_motion=args.min_motion, intrinsics=_intrinsics_tuple(args),
+                         keep_largest=args.keep_largest, scale_from=scale_from,
+                         scale_depth=tuple(args.scale_depth) if args.scale_depth else None,
+                         overlap=args.overlap, max_features=args.max_features)
+
+
+def cmd_poses(args) -> int:
+    from jaxmvd.inference.outputs import check_writable
+    from jaxmvd.sfm import reconstruct_sequence
+
+    source = Path(args.source)
+    if not source.exists():
+        raise SystemExit(f"error: {source} does not exist (a folder of images or a video file)")
+    check_writable(args.out)
+    record = reconstruct_sequence(source, args.out, _poses_settings(args))
+    print(f"use it as a sequence: jaxmvd predict {args.out} --checkpoint RUN --out OUT "
+          f"({record['scale']})")
+    return 0
+
+
+def _add_poses_arguments(p: argparse.ArgumentParser, flags_only: bool = False) -> None:
+    g = p.add_argument_group("poses by structure from motion (pycolmap: pip install 'jaxmvd[sfm]')")
+    if not flags_only:
+        for name in ("fx", "fy", "cx", "cy"):
+            g.add_argument(f"--{name}", type=float,
+                           help="the camera's intrinsics, pixels of the images (all four)")
+        g.add_argument("--intrinsics", type=Path,
+                       help="a text file with a 3x3 K (or fx fy cx cy) for the images; default: estimated")
+    g.add_argument("--every", type=int, metavar="N", help="keep every N-th frame (default: every image of a "
+                   "folder; a video's frames are chosen by motion)")
+    g.add_argument("--min-motion", type=float, metavar="F",
+                   help="keep a frame when it moved this share of the image width from the last kept one "
+                        "(default for a video: 0.02)")
+    g.add_argument("--keep-largest", action="store_true",
+                   help="a reconstruction split in parts: keep the largest (default: refuse, naming "
+                        "the parts)")
+    g.add_argument("--scale-from", nargs=3, metavar=("A", "B", "METRES"),
+                   help="frames A and B (names) whose cameras are METRES apart: depth and sigma in metres")
+    g.add_argument("--scale-depth", nargs=2, metavar=("FRAME", "FILE"),
+                   help="a metric depth map of one frame (16-bit PNG in mm, or .npy in m) sets the scale")
+    g.add_argument("--overlap", type=int, default=20, help="sequential matching: each frame with the next N")
+    g.add_argument("--max-features", type=int, default=2048, help="SIFT features per frame")
 
 
 def cmd_convert(args) -> int:
@@ -511,6 +595,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-panels", action="store_true", help="no per-keyframe figure (faster)")
     p.add_argument("--no-progress", action="store_true")
     _add_mesh_arguments(p)
+    p.add_argument("--poses", choices=("given", "sfm"), default="given",
+                   help="sfm: SEQUENCE is a folder of images or a video without poses; `jaxmvd poses` runs "
+                        "first into OUT/poses (its options below), then predict on it")
+    _add_poses_arguments(p, flags_only=True)
     p.add_argument("--adapt", type=int, nargs="?", const=300, metavar="STEPS",
                    help="first adapt the checkpoint to this sequence without its depth (`jaxmvd adapt`, "
                         "STEPS default 300) into OUT/adapted, then predict with it")
@@ -538,6 +626,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "meshed by marching cubes. Takes predict's arguments.",
                        add_help=False)
     p.set_defaults(func=None)
+
+    p = sub.add_parser("poses", help="camera poses for a folder of images or a video (structure from motion)",
+                       description="COLMAP's incremental structure from motion (pycolmap): SIFT, sequential "
+                                   "matching, mapping. Writes OUT as a COLMAP text model that every command "
+                                   "opens (OUT/images, OUT/sparse/0, OUT/jaxmvd_poses.json). The poses are "
+                                   "in the reconstruction's units unless --scale-from or --scale-depth set "
+                                   "metres.")
+    p.add_argument("source", help="a folder of images (in name order) or a video file")
+    p.add_argument("--out", type=Path, required=True, help="the sequence folder to write")
+    _add_poses_arguments(p)
+    p.set_defaults(func=cmd_poses)
 
     p = sub.add_parser("convert", help="official PyTorch RAFT / reference DRN checkpoints -> orbax",
                        description="--raft PTH: princeton-vl, torchvision or the reference's raft.ckpt. "

@@ -482,11 +482,23 @@ def read_colmap(root: Path, depth_scale: float = 1000.0, strict: bool = False) -
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rot.T, -rot.T @ trans
         poses.append(pose)
-    return Sequence(
+    seq = Sequence(
         root, "colmap", [Path(e[0]).stem for e in entries], images,
         np.asarray(poses).reshape(-1, 4, 4), np.asarray([e[2] for e in entries]).reshape(-1, 3, 3),
         strict=strict,
     )
+    # A reconstruction is up to scale unless `jaxmvd poses` set its scale (its record says so).
+    seq.units = "unknown (the reconstruction's units)"
+    marker = root / "jaxmvd_poses.json"
+    if marker.is_file():
+        import json
+
+        try:
+            seq.units = str(json.loads(marker.read_text()).get("scale", seq.units))
+        except ValueError:
+            raise ValueError(f"{marker} (the record of `jaxmvd poses`) cannot be read: run it "
+                             "again") from None
+    return seq
 
 
 DEMON_FILES = ("cam.txt", "poses.txt")
@@ -556,6 +568,11 @@ def detect_format(root: Path) -> str:
         return "colmap"
     if any(root.glob("frame-*.pose.txt")) or any((root / "pose").glob("frame-*.pose.txt")):
         return "7scenes"
+    images = [p for p in root.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    if len(images) >= 2:
+        raise ValueError(f"{root} holds {len(images)} images but no poses: run `jaxmvd poses {root} --out "
+                         "SEQ` (structure from motion) and use SEQ, or `jaxmvd predict ... --poses sfm`, "
+                         "which runs it")
     raise ValueError(
         f"{root}: unknown sequence layout. Expected one of: ScanNet (color/ depth/ pose/ "
         f"intrinsic/), 7-Scenes (frame-NNNNNN.pose.txt ...), DeepVideoMVS (images/ K.txt "

@@ -264,6 +264,10 @@ class Sequence:
         self._depth_size = (check_sizes(root, self.depth_paths, "depth map(s)")
                             if check_files and self.depth_paths is not None else None)
 
+    # What the poses' translations are measured in: metres for every layout but a reconstruction
+    # whose scale was never set (`jaxmvd.data.readers.read_colmap`).
+    units = "metres"
+
     def __len__(self) -> int:
         return len(self.names)
 
@@ -327,6 +331,7 @@ class Sequence:
                        self.depth_invalid, check_files=False)
         seq._image_size, seq._depth_size = self._image_size, self._depth_size  # (checked at open)
         seq.dropped_frames = self.dropped_frames  # left out when this sequence was opened
+        seq.units = self.units
         return seq
 
     def rescaled(self, s: float) -> RescaledSequence:
@@ -339,6 +344,7 @@ class Sequence:
                        self.intrinsics, None, check_files=False)
         seq._image_size = self._image_size
         seq.dropped_frames = self.dropped_frames
+        seq.units = self.units
         return seq
 
     @staticmethod

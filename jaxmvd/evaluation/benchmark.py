@@ -115,8 +115,9 @@ def uncertainty_rows(errors: list[np.ndarray], sigmas: list[np.ndarray], preds, 
 def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raft=None,
                    sigma_relative: bool = False, sigma_scale: float = 1.0, progress: bool = True,
                    log=print) -> dict:
-    """Every pair folder of `scenes` scored with DPSNet's protocol (module docstring): {scene name:
-    {"samples": [per-target rows]}, ..., "pooled": {row: pooled metrics, "uncertainty": ...,
+    """Every pair folder (or opened pair sequence) of `scenes` scored with DPSNet's protocol (module
+    docstring): {scene name: {"samples": [per-target rows]}, ..., "pooled": {row: pooled metrics,
+    "uncertainty": ...,
     "seconds_per_sample": ...}}. `refiner` from `jaxmvd.pipeline.make_refiner` (None: the
     triangulation and baseline only)."""
     from tqdm.auto import tqdm
@@ -126,12 +127,13 @@ def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raf
 
     out, samples, errors, sigmas, preds, gts, seconds = {}, [], [], [], [], [], []
     for folder in tqdm(list(scenes), desc="DeMoN pairs", disable=not progress):
-        seq = open_sequence(folder, "demon")
+        # A pair folder, or a sequence already opened (e.g. with other poses)
+        seq = folder if hasattr(folder, "cam_to_world") else open_sequence(folder, "demon")
         if not seq.has_depth:
-            raise ValueError(f"{folder} has no depth maps (.npy): the benchmark scores against them")
+            raise ValueError(f"{seq.root} has no depth maps (.npy): the benchmark scores against them")
         t = time.perf_counter()
         # Each view the target once, the other its source: offset +1, mirrored to -1 for view 1.
-        res = run_keyframes(str(folder), None, size=size, policy="fixed", offsets=(1,), num_views=1,
+        res = run_keyframes(str(seq.root), None, size=size, policy="fixed", offsets=(1,), num_views=1,
                             flow=flow, baseline=baseline, refiner=refiner, raft=raft,
                             sigma_relative=sigma_relative, keyframes=list(range(len(seq))),
                             opened=(seq, (1,)), sigma_scale=sigma_scale, progress=False, scale_free=True)

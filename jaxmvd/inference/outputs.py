@@ -159,8 +159,9 @@ def backproject(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, keep
 
 
 def write_point_cloud(path: Path, points: np.ndarray, colours: np.ndarray, sigma: np.ndarray | None = None,
-                      ) -> Path:
-    """Binary little-endian PLY: x y z (float32), red green blue (uchar), sigma (float32, metres)."""
+                      units: str = "metres") -> Path:
+    """Binary little-endian PLY: x y z (float32), red green blue (uchar), sigma (float32), in
+    `units` (metres, or a reconstruction's own units: said in a header comment)."""
     from plyfile import PlyData, PlyElement
 
     fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -173,5 +174,6 @@ def write_point_cloud(path: Path, points: np.ndarray, colours: np.ndarray, sigma
         vertex[channel] = colours[:, i]
     if sigma is not None:
         vertex["sigma"] = sigma
-    data = PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
+    data = PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<",
+                   comments=[f"jaxmvd units: {units}"])
     return _atomic(path, lambda tmp: data.write(str(tmp)))

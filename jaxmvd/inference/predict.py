@@ -469,6 +469,7 @@ def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, comp
                    "total_s": sum(r["timings_s"].get(s, 0.0) for r in records)} for s in stages}
     summary = {
         "sequence": str(seq.root), "format": seq.format, "frames": [r["name"] for r in records],
+        "units": sequence_units(seq),  # of depth, sigma and the points: metres, or a reconstruction's own
         "settings": {**asdict(settings), "size": list(settings.size), "offsets": list(settings.offsets)},
         "timings": {**timings, "compile_s": compile_s},
         "coverage": {key: float(np.mean([r[key] for r in records])) if records else 0.0
@@ -482,6 +483,12 @@ def summarize_run(seq, out_dir: Path, keyframes, settings: PredictSettings, comp
                               for row in rows if with_gt[row]}
         summary["metrics_keyframes"] = {row: len(with_gt[row]) for row in rows}
     return summary
+
+
+def sequence_units(seq) -> str:
+    """What the sequence's poses (hence depth and sigma) are measured in: "metres", or
+    "unknown (...)" for poses by structure from motion whose scale was never set."""
+    return getattr(seq, "units", "metres")
 
 
 def fuse_point_cloud(seq, out_dir: Path, frames: list[str], settings: PredictSettings) -> dict:
@@ -505,6 +512,6 @@ def fuse_point_cloud(seq, out_dir: Path, frames: list[str], settings: PredictSet
     if not points:
         return {"path": None, "points": 0}
     path = outputs.write_point_cloud(out_dir / "points.ply", np.concatenate(points), np.concatenate(colours),
-                                     np.concatenate(sigmas))
+                                     np.concatenate(sigmas), units=sequence_units(seq))
     return {"path": str(path), "points": int(sum(len(p) for p in points)),
             "max_sigma": settings.max_sigma}
