@@ -97,7 +97,7 @@ def main() -> None:
     parser.add_argument("--baseline-ratio", type=baseline_ratio_arg, default="auto", metavar="R",
                         help="--policy baseline: target camera distance over the scene depth, or 'auto' "
                              "(the default: chosen per sequence by jaxmvd.pipeline.views.choose_ratio)")
-    parser.add_argument("--flow", default=None, choices=("gt", "dis", "raft", "raft_flip"),
+    parser.add_argument("--flow", default=None, choices=("gt", "dis", "dis_rot", "raft", "raft_flip"),
                         help="flow source (default: the checkpoint's, else dis)")
     parser.add_argument("--raft-weights", type=Path, help="RAFT weights for --flow raft: an orbax folder")
     parser.add_argument("--raft-variant", default="large", choices=("large", "small"))

@@ -71,7 +71,7 @@ def sequence_rows(name, member, args, log) -> dict:
     seq, _ = open_named(name)
     keyframes, offsets = SEQUENCES[name]
     row = {"frames": len(seq), "image_size": list(seq[0].image.shape[:2])}
-    study = reconstruct_study(seq, PosesSettings(intrinsics=_intrinsics(seq)), log=log)
+    study = reconstruct_study(seq, PosesSettings(intrinsics=_intrinsics(seq), keep_largest=True), log=log)
     row.update(registration_rate=study["registration_rate"], seconds_per_frame=study["seconds_per_frame"],
                trajectory=study["trajectory"], seconds=study["record"]["seconds"],
                unregistered=study["record"]["unregistered"])
@@ -86,7 +86,7 @@ def sequence_rows(name, member, args, log) -> dict:
             f"{d['sfm']['refined']['abs_rel']:.4f} ({d['abs_rel_ratio']:.3f}x); sigma 90 % covers "
             f"{d['given']['sigma_coverage_90']:.1f} / {d['sfm']['sigma_coverage_90']:.1f} %")
     if name in args.no_k:
-        free = reconstruct_study(seq, PosesSettings(), log=log)
+        free = reconstruct_study(seq, PosesSettings(keep_largest=True), log=log)
         K = np.asarray(free["record"]["camera"]["K"])
         true = seq.intrinsics[0]
         row["estimated_camera"] = {
@@ -111,7 +111,8 @@ def pairs_rows(root: Path, member, args, log) -> dict:
     for folder in list_scenes(root, args.pairs_split):
         seq = open_sequence(folder)
         try:
-            study = reconstruct_study(seq, PosesSettings(intrinsics=_intrinsics(seq)), log=lambda *a: None)
+            study = reconstruct_study(seq, PosesSettings(intrinsics=_intrinsics(seq), keep_largest=True),
+                                      log=lambda *a: None)
         except ValueError as err:
             failed.append(f"{folder.name}: {err}")
             continue

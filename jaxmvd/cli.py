@@ -547,7 +547,8 @@ def _add_keyframe_arguments(p: argparse.ArgumentParser, keyframes_default: str) 
     _add_ratio_argument(p)
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"),
                    help="working size (default: the checkpoint's)")
-    p.add_argument("--flow", choices=("raft", "raft_flip", "dis"), help="default: the checkpoint's")
+    p.add_argument("--flow", choices=("raft", "raft_flip", "dis", "dis_rot"),
+                   help="default: the checkpoint's (dis_rot: DIS on rotation-compensated views)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -677,7 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="cache folder")
     p.add_argument("--config", default="default", help="training config (name or file) for the data settings")
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="default: the config's")
-    p.add_argument("--flow", choices=("gt", "dis", "raft", "raft_flip"), help="default: the config's")
+    p.add_argument("--flow", choices=("gt", "dis", "dis_rot", "raft", "raft_flip"),
+                   help="default: the config's")
     p.add_argument("--raft-weights", type=Path, help="RAFT weights (orbax) for --flow raft / raft_flip")
     p.add_argument("--raft-variant", default="large", choices=("large", "small"))
     p.add_argument("--raft-iters", type=int, default=12)
