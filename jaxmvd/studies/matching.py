@@ -147,7 +147,7 @@ class SweepNet(nn.Module):
         total, count = 0.0, 0.0
         for view in range(rel_poses.shape[0]):
             def plane(q, pose=rel_poses[view], f=feats[view + 1]):
-                x = (rays / q @ pose[:3, :3].T + pose[:3, 3]) @ k.T
+                x = (rays / q @ pose[:3, :3].T + pose[None, None, :3, 3]) @ k.T
                 z = jnp.maximum(x[..., 2], 1e-6)
                 px, py = x[..., 0] / z, x[..., 1] / z
                 inside = (x[..., 2] > 1e-6) & (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
@@ -167,7 +167,7 @@ class SweepNet(nn.Module):
         b = _Conv(96)(jnp.concatenate([jax.image.resize(c, b.shape[:-1] + (128,), "bilinear"), b], -1))
         a = _Conv(64)(jnp.concatenate([jax.image.resize(b, a.shape[:-1] + (96,), "bilinear"), a], -1))
         logits = nn.Conv(PLANES, (3, 3), padding=1)(a)[0]
-        q = jnp.sum(jax.nn.softmax(logits, -1) * inverse, -1)
+        q = jnp.sum(jax.nn.softmax(logits, -1) * inverse[None, None], -1)
         return 1.0 / jax.image.resize(q, images.shape[1:3], "bilinear")
 
 
