@@ -37,7 +37,9 @@ def parse_dataset(spec: str) -> DatasetSpec:
     stride = 1
     if len(parts) >= 3 and parts[-1].isdigit():
         stride = int(parts.pop())
-    split = parts.pop() or None if len(parts) >= 2 and "/" not in parts[-1] else None  # "ROOT::4": no split
+    # "ROOT::4": no split; a split may be a list file's path ("ROOT:lists/held_out.txt")
+    split = parts.pop() or None if len(parts) >= 2 and ("/" not in parts[-1] or parts[-1].endswith(".txt")) \
+        else None
     root = ":".join(parts)
     if not root:
         raise ValueError(f"{spec!r}: no dataset root")

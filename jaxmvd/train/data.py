@@ -84,7 +84,10 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     arrays["confidence"] = np.stack([arrays.pop("residual"), arrays.pop("sqrt_hessian")], axis=-1)
     arrays["tri_depth"] = arrays["tri_depth"][..., None]
     arrays["keyframe"] = np.asarray([p[0] for p in pairs])
-    arrays["views"] = np.asarray([p[1] for p in pairs])
+    # Views padded with -1 to one width, so that keyframes with fewer (the baseline policy, a
+    # DeMoN pair) stack with the others; the triangulation above used only the real ones.
+    width = max(num_views, len(offsets), max(len(p[1]) for p in pairs))
+    arrays["views"] = np.asarray([list(p[1]) + [-1] * (width - len(p[1])) for p in pairs])
     return arrays
 
 

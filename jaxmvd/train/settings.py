@@ -237,6 +237,12 @@ def settings_from_dict(c: dict) -> RunSettings:
                        "makes the whole pipeline scale-free")
     model = ModelSettings(**c.get("model", {}))
     data["scale_free"] = is_scale_free(model.depth_scale)
+    sources = data.pop("sources", None)
+    if sources is not None:  # {source: frame ranges or "dataset:..."; "": left out} -> the training list
+        if data.get("train"):
+            raise ValueError("config.data.train and config.data.sources both give the training data: "
+                             "give one")
+        data["train"] = ",".join(str(v) for v in dict(sources).values() if v)
     data["train"], data["eval"] = parse_sources(data["train"]), parse_sources(data["eval"])
     data["calibrate"] = parse_sources(data.get("calibrate", ""))
     if not data["train"]:
