@@ -54,26 +54,22 @@ def _add_sequence_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 0.02 s); frames without both are left out, with a warning")
 
 
-def _positive_seconds(text: str) -> float:
-    """An argparse type: a finite number of seconds > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a finite number of seconds > 0")
-    return value
+def _positive(unit: str):
+    """An argparse type: a finite number of `unit` > 0 (0, negative or nan would keep nothing)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not 0.0 < value < float("inf"):
+            raise argparse.ArgumentTypeError(f"{text!r}: give a finite number of {unit} > 0")
+        return value
+
+    return parse
 
 
-def _positive_metres(text: str) -> float:
-    """An argparse type: a finite number of metres > 0 (0, negative or nan would keep nothing)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a finite number of metres > 0")
-    return value
+_positive_metres, _positive_seconds = _positive("metres"), _positive("seconds")
 
 
 def _check_out(out: Path) -> None:
