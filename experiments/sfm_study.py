@@ -16,6 +16,7 @@ protocol with the pair's poses scaled to the given baseline.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 import warnings
@@ -54,7 +55,8 @@ def depth_rows(seq, indices, aligned, keyframes: str, offsets, member, size) -> 
                             sigma_scale=member.sigma_scale, progress=False)
         s = summarize(res)
         out[name] = {"keyframes": len(keys),
-                     "refined": {k: s["refined"][k] for k in ("abs_rel", "rmse", "delta_1.25")},
+                     # sc_inv: the scale-invariant log error, blind to a keyframe's own scale (drift)
+                     "refined": {k: s["refined"][k] for k in ("abs_rel", "rmse", "delta_1.25", "sc_inv")},
                      "triangulated": {k: s["triangulated"][k] for k in ("abs_rel", "rmse")},
                      "sigma_coverage_90": s["uncertainty"]["calibration"]["coverage"]["90"]}
     g, f = out["given"]["refined"]["abs_rel"], out["sfm"]["refined"]["abs_rel"]
@@ -130,8 +132,8 @@ def pairs_rows(root: Path, member, args, log) -> dict:
                float(np.median([p["translation_direction_deg"] for p in pairs])) if pairs else None),
            "per_pair": pairs}
     log(f"SUN3D pairs: {len(pairs)} of {row['pairs']} reconstructed; relative rotation error median "
-        f"{row['rotation_deg_median']:.2f} deg, translation direction "
-        f"{row['translation_direction_deg_median']:.2f} deg")
+        f"{row['rotation_deg_median']} deg, translation direction "
+        f"{row['translation_direction_deg_median']} deg")
     if member is not None and pairs:
         kw = dict(size=tuple(args.size), flow=member.flow, baseline=member.meta["baseline"],
                   refiner=member.refiner(False), sigma_relative=member.sigma_relative,
@@ -166,14 +168,21 @@ def main() -> None:
 
         member = load_members([args.checkpoint], size=tuple(args.size))[0]
     results, t = {}, time.perf_counter()
+
+    def save():  # after each part: a long study that fails later keeps what it measured
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({**results, "seconds": time.perf_counter() - t}, indent=1,
+                                            default=float) + "\n")
+
+    log = functools.partial(print, flush=True)
     for name in args.sequences:
-        results[name] = sequence_rows(name, member, args, print)
+        results[name] = sequence_rows(name, member, args, log)
+        save()
     if args.pairs:
-        results["sun3d_pairs"] = pairs_rows(args.pairs, member, args, print)
-    results["seconds"] = time.perf_counter() - t
+        results["sun3d_pairs"] = pairs_rows(args.pairs, member, args, log)
+        save()
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=1, default=float) + "\n")
         print(f"wrote {args.json}")
 
 

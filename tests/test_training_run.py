@@ -317,3 +317,30 @@ def test_a_synthetic_dataset_prepares_trains_and_evaluates_per_scene(tmp_path):
     (test_scene,) = (root / "splits" / "test.txt").read_text().split()
     (key,) = summary
     assert test_scene in key and np.isfinite(summary[key]["refined"]["rmse"])
+
+
+def test_the_scenes_recipe_trains_pairs_and_four_view_keyframes_in_one_batch(tmp_path):
+    """A tiny `scenes` run: two DeMoN pairs (one view per keyframe) beside frames of the embedded
+    sample (four views) through the prepared cache, in one batch shape."""
+    from experiments.configs import scenes
+    from jaxmvd.data import SyntheticSequence
+    from jaxmvd.train.prepare import PreparedCache
+
+    syn = SyntheticSequence(num_frames=6, size=(96, 128), seed=5, step=0.1)
+    for i, views in enumerate([(0, 2), (3, 5)]):
+        syn.write_demon(tmp_path / "pairs" / f"sun3d_test_{i:05d}", views=views)
+    (tmp_path / "train.txt").write_text("sun3d_test_00000\nsun3d_test_00001\n")
+    c = scenes.get_config().to_dict()
+    tiny = smoke.get_config().to_dict()
+    c.update(model=tiny["model"], fast_compile=True, baseline_windows=tiny["baseline_windows"])
+    c["data"].update(size=(64, 96), train_crop=(), eval="", calibrate="",
+                     sources={"sun3d": f"dataset:{tmp_path / 'pairs'}:{tmp_path / 'train.txt'}",
+                              "hololens": "embedded:0:12:3", "redkitchen": ""})
+    c["optim"].update(steps=3, warmup_steps=1)
+    c["loop"].update(progress=False, num_devices=1, checkpoint_every=3)
+    run_experiment(tmp_path / "run", settings_from_dict(c))
+    assert len(read_metrics(tmp_path / "run" / "metrics.jsonl")) == 3
+    (cache,) = [p for p in (tmp_path / "run" / "cache" / "prepared").iterdir() if p.is_dir()]
+    views = [np.asarray(PreparedCache(cache)[i]["views"]) for i in range(len(PreparedCache(cache)))]
+    counts = sorted({int((v >= 0).sum()) for v in views})
+    assert counts == [1, 4] and len({v.shape for v in views}) == 1, counts

@@ -154,10 +154,12 @@ def run_colmap(images_dir: Path, names: list[str], work: Path, s: PosesSettings,
     extraction.num_threads = s.num_threads
     extraction.max_image_size = s.max_image_size
     extraction.sift.max_num_features = s.max_features
-    # Low-texture indoor frames: affine-adapted, domain-size-pooled SIFT registered every frame of
-    # the 20-frame test set for 4 of 4 mapper seeds, plain SIFT for 1 to 3 (docs/results/sfm.md).
-    extraction.sift.estimate_affine_shape = True
-    extraction.sift.domain_size_pooling = True
+    if len(names) <= EXHAUSTIVE_UP_TO:
+        # Few low-texture frames: affine-adapted, domain-size-pooled SIFT registered every frame of
+        # a 20-frame HoloLens set for 4 of 4 mapper seeds, plain SIFT for 1 to 3. On long
+        # sequences the overlap makes up for it, and plain SIFT is about twice as fast.
+        extraction.sift.estimate_affine_shape = True
+        extraction.sift.domain_size_pooling = True
     t = time.perf_counter()
     pycolmap.extract_features(database, images_dir, image_names=names,
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
@@ -194,6 +196,14 @@ def run_colmap(images_dir: Path, names: list[str], work: Path, s: PosesSettings,
     # low-texture sequence's frames join one model (the HoloLens sample: 173 of 200 against 127).
     options.mapper.abs_pose_min_num_inliers = 15
     options.mapper.init_min_num_inliers = 50
+    if len(names) == 2:
+        # A pair: its tracks all have two views (COLMAP ignores those by default), and its one
+        # initial pair must be taken at DeMoN's SUN3D baselines (median 0.18 m at 2.3 m: about 4.5
+        # degrees of triangulation angle, where COLMAP asks 16 to start and 1.5 to keep a point).
+        options.triangulation.ignore_two_view_tracks = False
+        options.mapper.init_min_tri_angle = 1.0
+        options.mapper.filter_min_tri_angle = 0.5
+        options.triangulation.min_angle = 0.5
     # Global bundle adjustment less often and shorter (COLMAP: after 10 % more frames or points,
     # 50 iterations): 7-Scenes RedKitchen's 500 frames in 0.92 s each instead of 2.6, ATE 0.75 %
     # of the path either way (docs/results/sfm.md).
