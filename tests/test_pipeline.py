@@ -66,7 +66,7 @@ def test_invalid_gt_flow_would_corrupt_the_triangulation(embedded):
 
 
 def test_flow_sources_registry():
-    assert set(FLOW_SOURCES) == {"gt", "dis", "raft", "raft_flip"}
+    assert set(FLOW_SOURCES) == {"gt", "dis", "dis_rot", "raft", "raft_flip"}
     seq = SyntheticSequence(num_frames=5, size=(64, 96), seed=1)
     sample = build_sample(seq, 2, [0, 4], (64, 96))
     flows, valid = compute_flows(sample, "dis")

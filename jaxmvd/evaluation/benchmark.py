@@ -34,7 +34,7 @@ from jaxmvd.metrics import laplace_coverage, sparsification
 DPSNET_METRICS = ("abs_rel", "abs_diff", "sq_rel", "rmse", "rmse_log", "delta_1.25", "delta_1.25^2",
                   "delta_1.25^3")
 DPSNET_DEPTH = (0.5, 10.0)  # metres: DPSNet's mindepth, and the published tables' cap
-ROWS = ("triangulated", "baseline", "refined", "gt_median")
+ROWS = ("triangulated", "baseline", "refined", "refined_on_triangulated", "gt_median")
 
 
 def dpsnet_mask(gt: np.ndarray) -> np.ndarray:
@@ -148,6 +148,11 @@ def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raf
             if res.depth is not None:
                 refined = resize_to(res.depth[i, -1], gt.shape)
                 rows["refined"] = refined
+                # The refined depth where the triangulation has depth: the two on the same pixels
+                # (does the refinement fall back to the triangulation, or make it worse?).
+                rows["refined_on_triangulated"] = np.where(rows["triangulated"] > 0, refined, 0.0)
+                for step in range(res.depth.shape[1]):  # every IRM step, on every masked pixel
+                    rows[f"refined_step{step}"] = resize_to(res.depth[i, step], gt.shape)
                 sigma = resize_to(res.sigma[i], gt.shape)
                 errors.append(np.abs(refined - gt)[mask])
                 sigmas.append(sigma[mask])
@@ -159,6 +164,21 @@ def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raf
         out[seq.root.name] = {"samples": scene}
         samples += scene
     pooled = pool(samples)
+    steps = sorted(int(k[len("refined_step"):]) for k in (samples[0] if samples else {})
+                   if k.startswith("refined_step"))
+    if steps:
+        pooled["rmse_per_step"] = [float(np.mean([s[f"refined_step{k}"]["rmse"] for s in samples]))
+                                   for k in steps]
+        for s in samples:  # kept per sample only as the pooled per-step RMSE
+            for k in steps:
+                s.pop(f"refined_step{k}")
+    pairs = [(s["refined_on_triangulated"]["rmse"], s["triangulated"]["rmse"]) for s in samples
+             if "refined_on_triangulated" in s and "triangulated" in s]
+    if pairs:
+        ratios = np.array([r / t for r, t in pairs])
+        pooled["refined_over_triangulated_rmse"] = {
+            "median": float(np.median(ratios)), "p90": float(np.percentile(ratios, 90)),
+            "above_1.1_pct": float(100 * np.mean(ratios > 1.1)), "samples": len(ratios)}
     empty = sum("triangulated" not in s for s in samples)
     if empty:
         log(f"{empty} of {len(samples)} samples had no triangulated pixel (scored as they are in the rows "

@@ -1,0 +1,119 @@
+"""The `scenes` recipe, two seeds, with every source and with each room left out in turn; scored on
+the held-out SUN3D pairs (DPSNet's protocol, the gate on and off, RMSE after every IRM step, the
+refined RMSE over the triangulation's per sample) and on the rooms' held-out frames.
+
+    python experiments/scenes_study.py --workdir runs/scenes_study --json docs/results/scenes.json
+
+Runs (each resumable; the same command continues): WORKDIR/{all,no_hololens,no_redkitchen}_s{SEED},
+`python experiments/train.py --config scenes --config.seed=SEED [--config.data.sources.X=]`.
+The held-out pairs: experiments/splits/sun3d_heldout.txt (never trained on, never used to choose).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+VARIANTS = {"all": {}, "no_hololens": {"hololens": ""}, "no_redkitchen": {"redkitchen": ""}}
+ROOMS = {"embedded": ("150:200:5", (-2, -1, 1, 2)), "7scenes_redkitchen": ("400:500:5", (-6, -3, 3, 6))}
+
+
+def train(workdir: Path, seed: int, left_out: dict, steps: int | None) -> None:
+    cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "scenes", "--workdir",
+           str(workdir), f"--config.seed={seed}", "--config.loop.progress=False"]
+    cmd += [f"--config.data.sources.{k}={v}" for k, v in left_out.items()]
+    if steps:
+        cmd.append(f"--config.optim.steps={steps}")
+    print(" ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def sun3d_rows(workdir: Path, root: Path, gate: float | None) -> dict:
+    from jaxmvd.data.dataset import list_scenes
+    from jaxmvd.evaluation.benchmark import evaluate_split
+    from jaxmvd.inference.load import load_members
+
+    member = load_members([workdir], keep_triangulation=gate)[0]
+    scenes = list_scenes(root, str(ROOT / "experiments" / "splits" / "sun3d_heldout.txt"))
+    return evaluate_split(scenes, size=tuple(member.size), flow=member.flow, baseline=member.meta["baseline"],
+                          refiner=member.refiner(False), sigma_relative=member.sigma_relative,
+                          sigma_scale=member.sigma_scale, progress=False, log=lambda *a: None)["pooled"]
+
+
+def room_rows(workdir: Path, gate: float | None) -> dict:
+    from jaxmvd.data.catalog import open_named
+    from jaxmvd.data.keyframes import parse_keyframes
+    from jaxmvd.evaluation.refined import run_keyframes, summarize
+    from jaxmvd.inference.load import load_members
+
+    member = load_members([workdir], keep_triangulation=gate)[0]
+    out = {}
+    for name, (keyframes, offsets) in ROOMS.items():
+        try:
+            seq, _ = open_named(name)
+        except FileNotFoundError:
+            continue
+        res = run_keyframes(name, None, size=tuple(member.size), policy="fixed", offsets=offsets,
+                            num_views=len(offsets), flow=member.flow, baseline=member.meta["baseline"],
+                            refiner=member.refiner(False), sigma_relative=member.sigma_relative,
+                            keyframes=parse_keyframes(keyframes, len(seq)), opened=(seq, offsets),
+                            sigma_scale=member.sigma_scale, progress=False)
+        s = summarize(res)
+        tri, ref = res.tri_depth, res.depth[:, -1]
+        per = []
+        for i in range(len(res.keyframes)):
+            m = (res.gt_depth[i] > 0) & (tri[i] > 0)
+            if m.any():
+                per.append(np.sqrt(np.mean((ref[i][m] - res.gt_depth[i][m]) ** 2))
+                           / np.sqrt(np.mean((tri[i][m] - res.gt_depth[i][m]) ** 2)))
+        out[name] = {row: {k: s[row][k] for k in ("abs_rel", "rmse", "delta_1.25")}
+                     for row in ("triangulated", "refined")}
+        out[name]["rmse_per_step"] = s["rmse_per_iteration"]
+        out[name]["sigma_coverage_90"] = s["uncertainty"]["calibration"]["coverage"]["90"]
+        per = np.asarray(per)
+        out[name]["refined_over_triangulated_rmse"] = {"median": float(np.median(per)),
+                                                       "above_1.1_pct": float(100 * np.mean(per > 1.1))}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workdir", type=Path, default=Path("runs/scenes_study"))
+    parser.add_argument("--seeds", type=int, nargs="*", default=[0, 1])
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS))
+    parser.add_argument("--steps", type=int, help="training steps (default: the config's)")
+    parser.add_argument("--sun3d", type=Path, default=ROOT.parent / "shared" / "data" / "demon_sun3d")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore", category=UserWarning)
+    results = {}
+    if args.json and args.json.is_file():
+        results = json.loads(args.json.read_text())
+    for variant in args.variants:
+        for seed in args.seeds:
+            key = f"{variant}_s{seed}"
+            workdir = args.workdir / key
+            train(workdir, seed, VARIANTS[variant], args.steps)
+            row = {name: {"sun3d": sun3d_rows(workdir, args.sun3d, gate), "rooms": room_rows(workdir, gate)}
+                   for name, gate in (("gate_on", None), ("gate_off", 0.0))}
+            results[key] = row
+            s = row["gate_on"]["sun3d"]
+            print(f"{key}: SUN3D held-out refined abs_rel {s['refined']['abs_rel']:.4f} (triangulated "
+                  f"{s['triangulated']['abs_rel']:.4f}, gt_median {s['gt_median']['abs_rel']:.4f}); rooms "
+                  + "; ".join(f"{r} RMSE {v['refined']['rmse']:.3f} vs {v['triangulated']['rmse']:.3f}"
+                              for r, v in row["gate_on"]["rooms"].items()), flush=True)
+            if args.json:
+                args.json.parent.mkdir(parents=True, exist_ok=True)
+                args.json.write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
