@@ -92,11 +92,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, help="training steps (default: the config's)")
     parser.add_argument("--sun3d", type=Path, default=ROOT.parent / "shared" / "data" / "demon_sun3d")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--baseline", type=Path,
+                        help="a run scored alike without training (e.g. runs/default)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", category=UserWarning)
     results = {}
     if args.json and args.json.is_file():
         results = json.loads(args.json.read_text())
+    if args.baseline and "baseline" not in results:
+        results["baseline"] = {"run": str(args.baseline), **{
+            name: {"sun3d": sun3d_rows(args.baseline, args.sun3d, gate),
+                   "rooms": room_rows(args.baseline, gate)}
+            for name, gate in (("gate_on", None), ("gate_off", 0.0))}}
+        print(f"baseline {args.baseline}: SUN3D held-out refined abs_rel "
+              f"{results['baseline']['gate_on']['sun3d']['refined']['abs_rel']:.4f}", flush=True)
     for variant in args.variants:
         for seed in args.seeds:
             key = f"{variant}_s{seed}"
@@ -104,6 +113,9 @@ def main() -> None:
             train(workdir, seed, VARIANTS[variant], args.steps)
             row = {name: {"sun3d": sun3d_rows(workdir, args.sun3d, gate), "rooms": room_rows(workdir, gate)}
                    for name, gate in (("gate_on", None), ("gate_off", 0.0))}
+            timings = workdir / "timings.json"
+            if timings.is_file():  # the run's own stage times (data, train, calibrate, eval)
+                row["timings_s"] = json.loads(timings.read_text())
             results[key] = row
             s = row["gate_on"]["sun3d"]
             print(f"{key}: SUN3D held-out refined abs_rel {s['refined']['abs_rel']:.4f} (triangulated "
