@@ -58,7 +58,11 @@ def main(argv) -> None:
               f"{jax.process_count()} process(es)")
     c = config.to_dict()
     c.pop("transfer", None)  # a transfer config's targets: scored by experiments/transfer.py, not here
-    out = run_experiment(workdir, settings_from_dict(c))
+    try:
+        out = run_experiment(workdir, settings_from_dict(c))
+    except FileNotFoundError as e:  # data not where the config points: say which, no traceback
+        sys.exit(f"error: {e}\n(where to get each dataset and which config entry points at it: "
+                 "docs/training.md)")
     if out and jax.process_index() == 0:
         print(f"wrote {workdir}/eval.json ({', '.join(out)})")
 
