@@ -40,7 +40,15 @@ def test_umeyama_recovers_a_similarity_and_the_ate_of_a_scaled_path_is_zero():
     scaled[:, :3, 3] *= 0.1  # the same path in other units
     err = trajectory_error(scaled, poses)
     assert err["ate_rmse"] < 1e-9 and err["scale"] == pytest.approx(10.0)
-    assert err["rpe_rotation_median_deg"] == 0
+    assert err["rpe_rotation_median_deg"] < 1e-6
+    # A small rotation error survives rotations rounded slightly off SO(3) (as a file leaves them).
+    turned = poses.copy()
+    for i in range(1, 30, 2):  # every other camera turned 0.1 deg about z: each step errs by 0.1 deg
+        a = np.radians(0.1)
+        turned[i, :3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    turned[:, :3, :3] *= 1.000001
+    err = trajectory_error(turned, poses)
+    assert err["rpe_rotation_median_deg"] == pytest.approx(0.1, rel=1e-3)
     with pytest.raises(ValueError, match="on one line"):
         umeyama(np.outer(np.arange(5.0), [1, 0, 0]), np.outer(np.arange(5.0), [0, 1, 0]))
 

@@ -67,7 +67,14 @@ def trajectory_error(estimated: np.ndarray, reference: np.ndarray) -> dict:
     err = np.linalg.norm(sim.apply(est_c) - ref_c, axis=1)
     step = lambda p: np.einsum("nji,njk->nik", p[:-1, :3, :3], p[1:, :3, :3])  # noqa: E731  R_i^T R_i+1
     rel = np.einsum("nji,njk->nik", step(estimated), step(reference))
-    angles = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+    # The nearest rotation first (a file's rounding leaves rel slightly off SO(3), which pushes the
+    # trace past 3 and arccos to 0 for small errors), then the angle from |R - I|_F = 2 sqrt 2 sin(a/2),
+    # exact for small angles where arccos of the trace loses them.
+    u, _, vt = np.linalg.svd(rel)
+    rel = u @ vt
+    rel = np.where((np.linalg.det(rel) < 0)[:, None, None], u @ np.diag([1.0, 1.0, -1.0]) @ vt, rel)
+    chord = np.linalg.norm(rel - np.eye(3), axis=(1, 2)) / (2 * np.sqrt(2))
+    angles = np.degrees(2 * np.arcsin(np.clip(chord, 0.0, 1.0)))
     length = path_length(ref_c)
     rmse = float(np.sqrt(np.mean(err ** 2)))
     return {"ate_rmse": rmse, "ate_pct_of_path": 100 * rmse / length if length > 0 else float("nan"),
