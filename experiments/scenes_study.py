@@ -25,9 +25,11 @@ VARIANTS = {"all": {}, "no_hololens": {"hololens": ""}, "no_redkitchen": {"redki
 ROOMS = {"embedded": ("150:200:5", (-2, -1, 1, 2)), "7scenes_redkitchen": ("400:500:5", (-6, -3, 3, 6))}
 
 
-def train(workdir: Path, seed: int, left_out: dict, steps: int | None) -> None:
+def train(workdir: Path, seed: int, left_out: dict, steps: int | None, prepared: Path) -> None:
+    # One prepared cache for every run: seeds of a variant share their sources' shards (keyed by them).
     cmd = [sys.executable, str(ROOT / "experiments" / "train.py"), "--config", "scenes", "--workdir",
-           str(workdir), f"--config.seed={seed}", "--config.loop.progress=False"]
+           str(workdir), f"--config.seed={seed}", "--config.loop.progress=False",
+           f"--config.data.prepared={prepared}"]
     cmd += [f"--config.data.sources.{k}={v}" for k, v in left_out.items()]
     if steps:
         cmd.append(f"--config.optim.steps={steps}")
@@ -109,8 +111,10 @@ def main() -> None:
     for variant in args.variants:
         for seed in args.seeds:
             key = f"{variant}_s{seed}"
+            if key in results:  # scored by an earlier call of this study
+                continue
             workdir = args.workdir / key
-            train(workdir, seed, VARIANTS[variant], args.steps)
+            train(workdir, seed, VARIANTS[variant], args.steps, args.workdir / "prepared")
             row = {name: {"sun3d": sun3d_rows(workdir, args.sun3d, gate), "rooms": room_rows(workdir, gate)}
                    for name, gate in (("gate_on", None), ("gate_off", 0.0))}
             timings = workdir / "timings.json"
