@@ -207,8 +207,10 @@ def main() -> None:
         try:
             seq, default_offsets = open_named(name, args.format, **calibration)
         except (OSError, ValueError) as err:
-            if args.split is None or args.strict:
-                raise
+            if args.split is None or args.strict:  # the user's own sequence: a message, no traceback
+                hint = (" (a frame range goes in --keyframes START:STOP)"
+                        if ":" in name and not Path(name).exists() else "")
+                parser.exit(2, f"error: {err}{hint}\n")
             failed.append(f"{name}: {err}")  # a dataset scene that does not open: reported, skipped
             print(f"skipped {name}: {err}")
             continue

@@ -1,12 +1,13 @@
-"""default: the main job. The DRN on DIS triangulations of the embedded HoloLens sample.
+"""default: the main job. The DRN on rotation-compensated DIS triangulations of the embedded HoloLens
+sample.
 
     python experiments/train.py                       # = --config default --workdir runs/default
 
 Trains the `small` DRN (2.55 M parameters, surrogate IRM, K = 3 in training and evaluation),
 1,600 steps of batch 4 on 128x160 crops, on embedded frames 0-139 (keyframes 2-137, 4 views at
 offsets -2, -1, 1, 2), then evaluates on the held-out frames 150-199 (keyframes 152-197, views
-from the same range: no frame is shared with training). Flow: OpenCV DIS (no pretrained RAFT
-exists here; see docs/training.md). Normals: of the triangulated depth. Loss: the Laplace NLL
+from the same range: no frame is shared with training). Flow: OpenCV DIS on each view warped by the
+known rotation first (`dis_rot`; no pretrained RAFT exists here; see docs/training.md). Normals: of the triangulated depth. Loss: the Laplace NLL
 on the relative error (see `jaxmvd.losses.refinement_loss`; the reference's absolute error is
 `--config.optim.loss_error=absolute`).
 
@@ -28,7 +29,9 @@ def get_config() -> config_dict.ConfigDict:
         # Held-out frames of the training sources on which sigma's post-hoc scale is fitted after
         # training (stored beside the checkpoint; evaluate and predict apply it); "": none.
         calibrate="embedded:140:150",
-        size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis", normals="tri_depth",
+        # flow: dis_rot is DIS after warping each view by the known rotation (K R K^-1); on the three
+        # sequences it triangulates 0.65-0.97x DIS's RMSE (docs/results/matching.md).
+        size=(240, 320), policy="fixed", offsets=(), num_views=4, flow="dis_rot", normals="tri_depth",
         flip=True, cache=True,
         # none: each keyframe equally often; range: each training range equally often (epochs
         # repeat the smaller ranges), so that a long sequence does not dominate.

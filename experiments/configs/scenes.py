@@ -40,6 +40,9 @@ def get_config() -> config_dict.ConfigDict:
     c = default.get_config()
     c.name = "scenes"
     sun3d = shared_data_dir() / "demon_sun3d"
+    # Plain DIS: on the held-out SUN3D pairs it triangulates better than dis_rot (abs_rel 0.371
+    # against 0.401, docs/results/matching.md), and SUN3D is most of this recipe's scenes.
+    c.data.flow = "dis"
     c.data.train = ""
     c.data.sources = config_dict.ConfigDict(dict(
         sun3d=f"dataset:{sun3d}:{SPLITS / 'sun3d_drn_train.txt'}",
