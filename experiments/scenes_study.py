@@ -85,6 +85,29 @@ def room_rows(workdir: Path, gate: float | None) -> dict:
     return out
 
 
+def report(results: dict) -> str:
+    """Markdown tables of a study's JSON: every run (seeds apart), gate on and off."""
+    lines = ["| run | gate | SUN3D tri abs_rel | refined abs_rel | δ<1.25 | rmse | σ 90 % | AUSE σ | "
+             "refined > 1.1x tri (samples) | RMSE per step | embedded RMSE tri → ref | "
+             "RedKitchen RMSE tri → ref |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, row in results.items():
+        for gate in ("gate_on", "gate_off"):
+            s, rooms = row[gate]["sun3d"], row[gate]["rooms"]
+            rel = s.get("refined_over_triangulated_rmse", {})
+            room = [f"{v['triangulated']['rmse']:.3f} → {v['refined']['rmse']:.3f}" if v else "-"
+                    for v in (rooms.get("embedded"), rooms.get("7scenes_redkitchen"))]
+            u = s.get("uncertainty", {})
+            lines.append(
+                f"| {key} | {gate[5:]} | {s['triangulated']['abs_rel']:.3f} | "
+                f"{s['refined']['abs_rel']:.3f} | "
+                f"{s['refined']['delta_1.25']:.1f} | {s['refined']['rmse']:.3f} | "
+                f"{u.get('coverage', {}).get('90', float('nan')):.1f} | {u.get('ause', float('nan')):.3f} | "
+                f"{rel.get('above_1.1_pct', float('nan')):.1f} % | "
+                f"{', '.join(f'{x:.3f}' for x in s.get('rmse_per_step', []))} | {room[0]} | {room[1]} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -96,7 +119,11 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--baseline", type=Path,
                         help="a run scored alike without training (e.g. runs/default)")
+    parser.add_argument("--report", action="store_true", help="print the JSON's tables and stop")
     args = parser.parse_args()
+    if args.report:
+        print(report(json.loads(args.json.read_text())))
+        return
     warnings.filterwarnings("ignore", category=UserWarning)
     results = {}
     if args.json and args.json.is_file():

@@ -86,7 +86,7 @@ def test_prepared_cache_holds_the_training_arrays_and_resumes(tmp_path, synth):
         for key in EXAMPLE_KEYS:
             np.testing.assert_array_equal(ex[key], expected[key][i], err_msg=key)
     manifest = json.loads((cache.directory / "manifest.json").read_text())
-    assert manifest["flow"] == "dis" and manifest["size"] == [32, 48]
+    assert manifest["flow"] == "dis_rot" and manifest["size"] == [32, 48]
     # A changed setting writes a new cache beside it, never into it.
     other = prepare(d.train[:1], _data_settings(f"dataset:{synth}:train:2", num_views=2), tmp_path,
                     progress=False)
