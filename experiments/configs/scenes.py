@@ -22,7 +22,9 @@ frames (embedded 150-199, RedKitchen 400-499); the held-out SUN3D pairs are scor
 `python experiments/evaluate.py --checkpoint runs/scenes ROOT --split
 experiments/splits/sun3d_heldout.txt --protocol dpsnet`.
 
-Scale-free (the default's DRN), photometric augmentation, 128x160 crops, 4,000 steps of batch 4.
+Scale-free (the default's DRN), photometric augmentation, 128x160 crops, 1,600 steps of batch 4
+(what was measured: 14-19 minutes of training on 2 CPU cores with other jobs beside it, 3 of
+preparing the cache).
 Time and what it reaches: docs/results/scenes.md.
 """
 
@@ -51,6 +53,6 @@ def get_config() -> config_dict.ConfigDict:
     c.data.calibrate = (f"dataset:{sun3d}:{SPLITS / 'sun3d_calibrate.txt'},embedded:140:150,"
                         "7scenes_redkitchen:380:400")
     c.data.eval = "embedded:150:200,7scenes_redkitchen:400:500"
-    c.optim.steps = 4000
+    c.optim.steps = 1600
     c.loop.checkpoint_every = 500
     return c
