@@ -37,25 +37,36 @@ def train(workdir: Path, seed: int, left_out: dict, steps: int | None, prepared:
     subprocess.run(cmd, check=True, cwd=ROOT)
 
 
-def sun3d_rows(workdir: Path, root: Path, gate: float | None) -> dict:
-    from jaxmvd.data.dataset import list_scenes
-    from jaxmvd.evaluation.benchmark import evaluate_split
+GATES = (("gate_on", None), ("gate_off", 0.0))  # the checkpoint's triangulation gate, and none
+
+
+def score_run(workdir: Path, sun3d: Path) -> dict:
+    """{gate_on|gate_off: {"sun3d": pooled DPSNet rows, "rooms": room rows}} of one run."""
     from jaxmvd.inference.load import load_members
 
-    member = load_members([workdir], keep_triangulation=gate)[0]
+    out = {}
+    for name, gate in GATES:
+        member = load_members([workdir], keep_triangulation=gate)[0]
+        refiner = member.refiner(False)  # one compiled refiner for both sets
+        out[name] = {"sun3d": sun3d_rows(member, refiner, sun3d), "rooms": room_rows(member, refiner)}
+    return out
+
+
+def sun3d_rows(member, refiner, root: Path) -> dict:
+    from jaxmvd.data.dataset import list_scenes
+    from jaxmvd.evaluation.benchmark import evaluate_split
+
     scenes = list_scenes(root, str(ROOT / "experiments" / "splits" / "sun3d_heldout.txt"))
     return evaluate_split(scenes, size=tuple(member.size), flow=member.flow, baseline=member.meta["baseline"],
-                          refiner=member.refiner(False), sigma_relative=member.sigma_relative,
+                          refiner=refiner, sigma_relative=member.sigma_relative,
                           sigma_scale=member.sigma_scale, progress=False, log=lambda *a: None)["pooled"]
 
 
-def room_rows(workdir: Path, gate: float | None) -> dict:
+def room_rows(member, refiner) -> dict:
     from jaxmvd.data.catalog import open_named
     from jaxmvd.data.keyframes import parse_keyframes
     from jaxmvd.evaluation.refined import run_keyframes, summarize
-    from jaxmvd.inference.load import load_members
 
-    member = load_members([workdir], keep_triangulation=gate)[0]
     out = {}
     for name, (keyframes, offsets) in ROOMS.items():
         try:
@@ -64,7 +75,7 @@ def room_rows(workdir: Path, gate: float | None) -> dict:
             continue
         res = run_keyframes(name, None, size=tuple(member.size), policy="fixed", offsets=offsets,
                             num_views=len(offsets), flow=member.flow, baseline=member.meta["baseline"],
-                            refiner=member.refiner(False), sigma_relative=member.sigma_relative,
+                            refiner=refiner, sigma_relative=member.sigma_relative,
                             keyframes=parse_keyframes(keyframes, len(seq)), opened=(seq, offsets),
                             sigma_scale=member.sigma_scale, progress=False)
         s = summarize(res)
@@ -129,10 +140,7 @@ def main() -> None:
     if args.json and args.json.is_file():
         results = json.loads(args.json.read_text())
     if args.baseline and "baseline" not in results:
-        results["baseline"] = {"run": str(args.baseline), **{
-            name: {"sun3d": sun3d_rows(args.baseline, args.sun3d, gate),
-                   "rooms": room_rows(args.baseline, gate)}
-            for name, gate in (("gate_on", None), ("gate_off", 0.0))}}
+        results["baseline"] = {"run": str(args.baseline), **score_run(args.baseline, args.sun3d)}
         print(f"baseline {args.baseline}: SUN3D held-out refined abs_rel "
               f"{results['baseline']['gate_on']['sun3d']['refined']['abs_rel']:.4f}", flush=True)
     for variant in args.variants:
@@ -142,8 +150,7 @@ def main() -> None:
                 continue
             workdir = args.workdir / key
             train(workdir, seed, VARIANTS[variant], args.steps, args.workdir / "prepared")
-            row = {name: {"sun3d": sun3d_rows(workdir, args.sun3d, gate), "rooms": room_rows(workdir, gate)}
-                   for name, gate in (("gate_on", None), ("gate_off", 0.0))}
+            row = score_run(workdir, args.sun3d)
             timings = workdir / "timings.json"
             if timings.is_file():  # the run's own stage times (data, train, calibrate, eval)
                 row["timings_s"] = json.loads(timings.read_text())

@@ -7,9 +7,9 @@ Trains the `small` DRN (2.55 M parameters, surrogate IRM, K = 3 in training and 
 1,600 steps of batch 4 on 128x160 crops, on embedded frames 0-139 (keyframes 2-137, 4 views at
 offsets -2, -1, 1, 2), then evaluates on the held-out frames 150-199 (keyframes 152-197, views
 from the same range: no frame is shared with training). Flow: OpenCV DIS on each view warped by the
-known rotation first (`dis_rot`; no pretrained RAFT exists here; see docs/training.md). Normals: of the triangulated depth. Loss: the Laplace NLL
-on the relative error (see `jaxmvd.losses.refinement_loss`; the reference's absolute error is
-`--config.optim.loss_error=absolute`).
+known rotation first (`dis_rot`; no pretrained RAFT exists here; see docs/training.md). Normals:
+of the triangulated depth. Loss: the Laplace NLL on the relative error (see
+`jaxmvd.losses.refinement_loss`; the reference's absolute error is `--config.optim.loss_error=absolute`).
 
 Hardware: this project's 2-core CPU. Time and what it reaches: docs/results/default_run.md.
 """

@@ -117,15 +117,15 @@ def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raf
                    log=print) -> dict:
     """Every pair folder (or opened pair sequence) of `scenes` scored with DPSNet's protocol (module
     docstring): {scene name: {"samples": [per-target rows]}, ..., "pooled": {row: pooled metrics,
-    "uncertainty": ...,
-    "seconds_per_sample": ...}}. `refiner` from `jaxmvd.pipeline.make_refiner` (None: the
-    triangulation and baseline only)."""
+    "uncertainty": ..., "seconds_per_sample": ...}}. `refiner` from `jaxmvd.pipeline.make_refiner`
+    (None: the triangulation and baseline only)."""
     from tqdm.auto import tqdm
 
     from jaxmvd.data import open_sequence
     from jaxmvd.evaluation.refined import run_keyframes
 
     out, samples, errors, sigmas, preds, gts, seconds = {}, [], [], [], [], [], []
+    steps = 0  # IRM steps the refiner returns (0: no refiner)
     for folder in tqdm(list(scenes), desc="DeMoN pairs", disable=not progress):
         # A pair folder, or a sequence already opened (e.g. with other poses)
         seq = folder if hasattr(folder, "cam_to_world") else open_sequence(folder, "demon")
@@ -151,8 +151,10 @@ def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raf
                 # The refined depth where the triangulation has depth: the two on the same pixels
                 # (does the refinement fall back to the triangulation, or make it worse?).
                 rows["refined_on_triangulated"] = np.where(rows["triangulated"] > 0, refined, 0.0)
-                for step in range(res.depth.shape[1]):  # every IRM step, on every masked pixel
+                steps = res.depth.shape[1]
+                for step in range(steps - 1):  # every IRM step, on every masked pixel (the last: refined)
                     rows[f"refined_step{step}"] = resize_to(res.depth[i, step], gt.shape)
+                rows[f"refined_step{steps - 1}"] = refined
                 sigma = resize_to(res.sigma[i], gt.shape)
                 errors.append(np.abs(refined - gt)[mask])
                 sigmas.append(sigma[mask])
@@ -164,13 +166,11 @@ def evaluate_split(scenes, *, size, flow: str, baseline: dict, refiner=None, raf
         out[seq.root.name] = {"samples": scene}
         samples += scene
     pooled = pool(samples)
-    steps = sorted(int(k[len("refined_step"):]) for k in (samples[0] if samples else {})
-                   if k.startswith("refined_step"))
     if steps:
         pooled["rmse_per_step"] = [float(np.mean([s[f"refined_step{k}"]["rmse"] for s in samples]))
-                                   for k in steps]
+                                   for k in range(steps)]
         for s in samples:  # kept per sample only as the pooled per-step RMSE
-            for k in steps:
+            for k in range(steps):
                 s.pop(f"refined_step{k}")
     pairs = [(s["refined_on_triangulated"]["rmse"], s["triangulated"]["rmse"]) for s in samples
              if "refined_on_triangulated" in s and "triangulated" in s]

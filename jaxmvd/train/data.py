@@ -51,7 +51,8 @@ def triangulated_keyframes(frames: FrameRange, *, size, policy: str, offsets, nu
     offsets = tuple(offsets) if offsets else default_offsets
     pairs = select_keyframes(seq.cam_to_world, frames, policy, offsets, num_views, str(path))
     cache = None
-    if cache_dir is not None and flow in ("gt", "dis", "dis_rot"):  # RAFT flows depend on its weights: not cached
+    # RAFT flows depend on its weights: not cached
+    if cache_dir is not None and flow in ("gt", "dis", "dis_rot"):
         key = _cache_key(path=str(Path(path).resolve()), pairs=pairs, size=tuple(size), flow=flow,
                          calibration=_calibration(seq),
                          min_view_hessian=MIN_VIEW_HESSIAN,  # a new floor may change it
